@@ -1,0 +1,35 @@
+# Set-up lives here: `make demo` (the main job) and `make test` (the suite) each install what they need.
+PY ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+export MUJOCO_GL ?= egl
+export PYTHONUNBUFFERED := 1
+
+.PHONY: demo test bench-flow sysdeps install clean
+
+# Debian packages for offscreen MuJoCo rendering through EGL (Mesa on CPU machines).
+sysdeps:
+	@missing=""; for p in libegl1 libgl1-mesa-dri; do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
+	if [ -n "$$missing" ]; then \
+	  echo "installing$$missing"; SUDO=""; [ "$$(id -u)" = 0 ] || SUDO=sudo; \
+	  $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq $$missing; fi
+
+$(BIN)/.installed: pyproject.toml requirements/cpu-py311.txt
+	test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	$(BIN)/python -m pip install -q -U pip
+	$(BIN)/python -m pip install -q -c requirements/cpu-py311.txt -e '.[test]'
+	touch $@
+
+install: sysdeps $(BIN)/.installed
+
+demo: install
+	$(BIN)/python -m hydra0_jax.flow.demo --out runs/demo
+
+test: install
+	$(BIN)/python -m pytest -q tests
+
+bench-flow: install
+	$(BIN)/python -m hydra0_jax.bench flow
+
+clean:
+	rm -rf $(VENV) runs .pytest_cache

@@ -11,7 +11,7 @@ import sys
 
 import hydra0_jax.bench as bench_pkg
 
-SKIP = {"common", "__main__"}
+SKIP = {"common", "__main__"}  # helper modules; every other module is a suite
 
 
 def suites() -> list[str]:

@@ -61,8 +61,9 @@ def intrinsics_from_mujoco(model: mujoco.MjModel, camera: int | str, width: int,
 
   With `sensorsize` set (the focal/sensorsize/principal attributes), MuJoCo's renderer builds the
   frustum from them (`getFrustum`): the horizontal extent at unit depth is [(p_x - s_x/2)/f_x,
-  (p_x + s_x/2)/f_x] and the vertical (y up) one [-(s_y/2 - p_y)/f_y, (s_y/2 + p_y)/f_y], whatever the
-  render resolution. Otherwise f = (H/2)/tan(fovy/2) on both axes.
+  (p_x + s_x/2)/f_x] and the vertical (y up) one [-(s_y/2 + p_y)/f_y, (s_y/2 - p_y)/f_y], whatever the
+  render resolution: a positive p_x or p_y moves the principal point left or up the image (checked
+  against rendered segmentation centroids in tests/flow/test_camera.py). Otherwise f = (H/2)/tan(fovy/2).
   """
   cid = camera_id(model, camera)
   if int(model.cam_projection[cid]) != int(mujoco.mjtProjection.mjPROJ_PERSPECTIVE):
@@ -72,7 +73,7 @@ def intrinsics_from_mujoco(model: mujoco.MjModel, camera: int | str, width: int,
     f_x, f_y, p_x, p_y = np.asarray(model.cam_intrinsic[cid], np.float64)
     fx, fy = f_x / sensor[0] * width, f_y / sensor[1] * height
     cx = width / 2.0 - p_x / sensor[0] * width
-    cy = height / 2.0 + p_y / sensor[1] * height
+    cy = height / 2.0 - p_y / sensor[1] * height
     return intrinsics_from_calibration(fx, fy, cx, cy)
   return intrinsics_from_fovy(float(model.cam_fovy[cid]), width, height)
 

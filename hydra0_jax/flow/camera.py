@@ -17,6 +17,10 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+# Geometry runs its float32 contractions at full precision: GPUs default to TF32 for float32 dots, whose
+# 10-bit mantissa puts points metres away ~0.2 px off at 480p.
+HIGHEST = jax.lax.Precision.HIGHEST
+
 # MuJoCo camera frame (x right, y up, looking along -z) -> OpenCV camera frame (x right, y down, z forward).
 MUJOCO_TO_OPENCV = np.diag([1.0, -1.0, -1.0])
 
@@ -90,9 +94,10 @@ def extrinsics_from_pose(cam_xpos, cam_xmat) -> np.ndarray:
 
 def extrinsics_from_pose_jnp(cam_xpos, cam_xmat):
   """jnp twin of `extrinsics_from_pose` for MJX data: cam_xpos[..., 3], cam_xmat[..., 3, 3]."""
-  R_wc = cam_xmat @ jnp.asarray(MUJOCO_TO_OPENCV, cam_xmat.dtype)  # cam_xmat [..., 3, 3]
+  # diag(1, -1, -1) as an exact column sign flip (a matmul could run at TF32 on a GPU).
+  R_wc = cam_xmat * jnp.asarray([1.0, -1.0, -1.0], cam_xmat.dtype)  # cam_xmat [..., 3, 3]
   R_cw = jnp.swapaxes(R_wc, -1, -2)
-  t = -jnp.einsum("...ij,...j->...i", R_cw, cam_xpos)
+  t = -jnp.einsum("...ij,...j->...i", R_cw, cam_xpos, precision=HIGHEST)
   top = jnp.concatenate([R_cw, t[..., None]], axis=-1)
   bottom = jnp.broadcast_to(jnp.asarray([0.0, 0.0, 0.0, 1.0], top.dtype), top.shape[:-2] + (1, 4))
   return jnp.concatenate([top, bottom], axis=-2)
@@ -140,7 +145,7 @@ def project(K, T_CW, points_world):
   points_world = jnp.asarray(points_world)
   dtype = jnp.result_type(points_world.dtype, jnp.float32)
   R, t = T_CW[..., :3, :3].astype(dtype), T_CW[..., :3, 3].astype(dtype)
-  p_cam = jnp.einsum("...ij,...j->...i", R, points_world.astype(dtype)) + t
+  p_cam = jnp.einsum("...ij,...j->...i", R, points_world.astype(dtype), precision=HIGHEST) + t
   depth = p_cam[..., 2]
   safe = jnp.where(jnp.abs(depth) > 1e-9, depth, 1e-9)
   K = K.astype(dtype)
@@ -159,7 +164,7 @@ def unproject(K, T_CW, uv, depth):
   x = (uv[..., 0] - cx - skew * y) / fx
   p_cam = jnp.stack([x * depth, y * depth, depth], axis=-1)
   R, t = T_CW[..., :3, :3], T_CW[..., :3, 3]
-  return jnp.einsum("...ji,...j->...i", R, p_cam - t)
+  return jnp.einsum("...ji,...j->...i", R, p_cam - t, precision=HIGHEST)
 
 
 def check_camera(K, T_CW, *, name: str = "camera", frames: int | None = None) -> None:

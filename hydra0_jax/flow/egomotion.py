@@ -25,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from hydra0_jax.flow import camera
+from hydra0_jax.flow.visibility import depth_test
 from hydra0_jax.flow.tracks import PADDING, SCENE, ActionFlow, concat_flows, inside_image
 
 DEFAULT_GRID_STEP = 16  # pixels between default query points: 30 x 52 = 1560 tracks at 480 x 832
@@ -55,11 +56,11 @@ def relative_pose(T_CW_a, T_CW_b):
   R, t = T_CW_a[..., :3, :3], T_CW_a[..., :3, 3]
   # Rigid inverse [R^T, -R^T t] instead of a general matrix inverse: exact for a rotation block.
   R_inv = jnp.swapaxes(R, -1, -2)
-  t_inv = -jnp.einsum("...ij,...j->...i", R_inv, t)
+  t_inv = -jnp.einsum("...ij,...j->...i", R_inv, t, precision=jax.lax.Precision.HIGHEST)
   top = jnp.concatenate([R_inv, t_inv[..., None]], axis=-1)
   bottom = jnp.broadcast_to(jnp.asarray([0.0, 0.0, 0.0, 1.0], top.dtype), top.shape[:-2] + (1, 4))
   T_AC = jnp.concatenate([top, bottom], axis=-2)
-  return T_CW_b @ T_AC
+  return jnp.matmul(T_CW_b, T_AC, precision=jax.lax.Precision.HIGHEST)
 
 
 def sample_at_pixel(image, uv):
@@ -98,24 +99,6 @@ def egomotion_tracks(depth0, K, T_CW, query_uv):
   uv = jnp.where(ok[None, :, None], uv, query_uv[None])
   depth = jnp.where(ok[None], depth, 0.0)
   return uv, depth
-
-
-def _depth_agrees(uv, depth, depth_buffer, *, tol: float = 0.012, window: int = 3):
-  """[T, N] bool: some pixel of the `window` x `window` neighbourhood of (floor(v), floor(u)) that lies
-  inside the image holds a buffer depth within `tol` of `depth` (DESIGN §1.1; same semantics as
-  `hydra0_jax.flow.visibility.depth_test`). The neighbourhood absorbs half-pixel rounding and
-  depth-edge aliasing, which a single-pixel test would turn into flicker.
-  """
-  num_frames, h, w = depth_buffer.shape
-  radius = window // 2
-  offsets = jnp.arange(-radius, radius + 1)
-  col = jnp.floor(uv[..., 0]).astype(jnp.int32)[..., None, None] + offsets[None, :]  # [T, N, 1, win]
-  row = jnp.floor(uv[..., 1]).astype(jnp.int32)[..., None, None] + offsets[:, None]  # [T, N, win, 1]
-  inside = (col >= 0) & (col < w) & (row >= 0) & (row < h)
-  frame = jnp.arange(num_frames)[:, None, None, None]
-  buffer = depth_buffer[frame, jnp.clip(row, 0, h - 1), jnp.clip(col, 0, w - 1)]  # [T, N, win, win]
-  close = jnp.abs(depth[..., None, None] - buffer) <= tol
-  return (close & inside).any(axis=(-2, -1))
 
 
 def _check_array(x, name: str, shape_text: str, ndim: int) -> np.ndarray:
@@ -197,7 +180,7 @@ def _flow_arrays(depth0, K, T_CW, query_uv, static_mask, depth_buffers, *, width
     keep = keep & on_static
   visible = keep[None] & (depth > 0) & inside_image(uv, width, height)
   if depth_buffers is not None:
-    visible = visible & _depth_agrees(uv, depth, depth_buffers.astype(depth.dtype), tol=tol, window=window)
+    visible = visible & depth_test(uv, depth, depth_buffers.astype(depth.dtype), tol=tol, window=window)
   category = jnp.where(keep, SCENE, PADDING).astype(jnp.int8)
   # Padding slots keep their query pixel; points behind a camera keep their mirrored projection, masked
   # by `visible`; one that overflowed on a near-zero depth falls back to its query pixel to stay finite.

@@ -140,7 +140,8 @@ def points_world(xpos, xmat, points: SurfacePoints):
   body = points.body_id
   position = jnp.take(xpos, body, axis=-2)
   rotation = jnp.take(xmat, body, axis=-3)
-  return position + jnp.einsum("...nij,nj->...ni", rotation, points.local.astype(rotation.dtype))
+  return position + jnp.einsum("...nij,nj->...ni", rotation, points.local.astype(rotation.dtype),
+                               precision=jax.lax.Precision.HIGHEST)
 
 
 def flow_arrays(K, T_CW, world_points, valid, *, width: int, height: int, depth_buffer=None,

@@ -236,8 +236,8 @@ def _ray_cylinders(model, data, pnt, vec, geom_ids: np.ndarray):
   """Nearest hit (distance in units of |vec|, or inf) of the ray pnt + x vec on each given cylinder."""
   size = jnp.asarray(model.geom_size)[geom_ids]
   rot = data.geom_xmat[geom_ids]  # [G, 3, 3], geom frame -> world
-  local_pnt = jnp.einsum("gji,gj->gi", rot, pnt - data.geom_xpos[geom_ids])
-  local_vec = jnp.einsum("gji,j->gi", rot, vec)
+  local_pnt = jnp.einsum("gji,gj->gi", rot, pnt - data.geom_xpos[geom_ids], precision=jax.lax.Precision.HIGHEST)
+  local_vec = jnp.einsum("gji,j->gi", rot, vec, precision=jax.lax.Precision.HIGHEST)
   radius, half = size[:, 0], size[:, 1]
   # Round side: |xy(pnt + x vec)|^2 = r^2, accepted between the flat sides.
   a = jnp.sum(local_vec[:, :2]**2, axis=-1)

@@ -17,6 +17,8 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from hydra0_jax.flow.states import iter_states
+
 # Geometry runs its float32 contractions at full precision: GPUs default to TF32 for float32 dots, whose
 # 10-bit mantissa puts points metres away ~0.2 px off at 480p.
 HIGHEST = jax.lax.Precision.HIGHEST
@@ -115,22 +117,8 @@ def from_mujoco(model: mujoco.MjModel, data: mujoco.MjData, camera: int | str, w
 def extrinsics_sequence(model: mujoco.MjModel, camera: int | str, qpos, mocap_pos=None, mocap_quat=None) -> np.ndarray:
   """Per-frame T_CW[T,4,4] for recorded states qpos[T, nq] (and mocap poses), through the C API."""
   cid = camera_id(model, camera)
-  qpos = np.asarray(qpos, np.float64)
-  if qpos.ndim != 2 or qpos.shape[1] != model.nq:
-    raise ValueError(f"qpos: expected shape [T, nq={model.nq}], got {qpos.shape}")
-  data = mujoco.MjData(model)
-  out = np.empty((qpos.shape[0], 4, 4))
-  for t in range(qpos.shape[0]):
-    data.qpos[:] = qpos[t]
-    if mocap_pos is not None:
-      data.mocap_pos[:] = mocap_pos[t]
-    if mocap_quat is not None:
-      data.mocap_quat[:] = mocap_quat[t]
-    mujoco.mj_kinematics(model, data)
-    mujoco.mj_comPos(model, data)
-    mujoco.mj_camlight(model, data)
-    out[t] = extrinsics_from_pose(data.cam_xpos[cid], data.cam_xmat[cid])
-  return out
+  return np.stack([extrinsics_from_pose(data.cam_xpos[cid], data.cam_xmat[cid])
+                   for _, data in iter_states(model, qpos, mocap_pos, mocap_quat)])
 
 
 def project(K, T_CW, points_world):

@@ -29,6 +29,7 @@ from mujoco import mjx
 from hydra0_jax.flow import camera as camera_lib
 from hydra0_jax.flow import visibility
 from hydra0_jax.flow.surface import SurfacePoints
+from hydra0_jax.flow.states import check_qpos, iter_states
 from hydra0_jax.flow.tracks import ActionFlow, inside_image
 
 
@@ -113,24 +114,17 @@ def camera_poses_mjx(mjx_model: mjx.Model, qpos, camera_id, mocap_pos=None, moca
 
 def body_poses_cpu(model: mujoco.MjModel, qpos, mocap_pos=None, mocap_quat=None):
   """(xpos[T, nbody, 3], xmat[T, nbody, 3, 3]) float64 by `mujoco.mj_kinematics`, frame by frame."""
-  qpos = visibility.check_qpos(model, qpos)
-  data = mujoco.MjData(model)
+  qpos = check_qpos(model, qpos)
   xpos = np.empty((qpos.shape[0], model.nbody, 3))
   xmat = np.empty((qpos.shape[0], model.nbody, 3, 3))
-  for t in range(qpos.shape[0]):
-    data.qpos[:] = qpos[t]
-    if mocap_pos is not None:
-      data.mocap_pos[:] = np.asarray(mocap_pos)[t]
-    if mocap_quat is not None:
-      data.mocap_quat[:] = np.asarray(mocap_quat)[t]
-    mujoco.mj_kinematics(model, data)
+  for t, data in iter_states(model, qpos, mocap_pos, mocap_quat, cameras=False):
     xpos[t], xmat[t] = data.xpos, data.xmat.reshape(-1, 3, 3)
   return xpos, xmat
 
 
 def camera_poses_cpu(model: mujoco.MjModel, qpos, camera, mocap_pos=None, mocap_quat=None) -> np.ndarray:
   """T_CW[T, 4, 4] through the C API (`camera.extrinsics_sequence`)."""
-  qpos = visibility.check_qpos(model, qpos)
+  qpos = check_qpos(model, qpos)
   return camera_lib.extrinsics_sequence(model, camera, qpos, mocap_pos, mocap_quat)
 
 
@@ -235,7 +229,7 @@ def recorded_flow(model: mujoco.MjModel, qpos, points: SurfacePoints, camera, wi
   if not isinstance(points, SurfacePoints):
     raise ValueError(f"points: expected SurfacePoints, got {type(points).__name__}")
   cid = camera_lib.camera_id(model, camera)
-  qpos = visibility.check_qpos(model, qpos)
+  qpos = check_qpos(model, qpos)
   K = camera_lib.intrinsics_from_mujoco(model, cid, width, height)
   ray_seen = None
   if backend == "mjx":
@@ -258,16 +252,9 @@ def recorded_flow(model: mujoco.MjModel, qpos, points: SurfacePoints, camera, wi
 
 
 def _ray_visible_cpu_frames(model, qpos, mocap_pos, mocap_quat, T_CW, world, points, tol, geomgroup):
-  data = mujoco.MjData(model)
   valid = np.asarray(points.valid)
   seen = np.zeros(world.shape[:2], bool)
-  for t in range(qpos.shape[0]):
-    data.qpos[:] = qpos[t]
-    if mocap_pos is not None:
-      data.mocap_pos[:] = np.asarray(mocap_pos)[t]
-    if mocap_quat is not None:
-      data.mocap_quat[:] = np.asarray(mocap_quat)[t]
-    mujoco.mj_kinematics(model, data)
+  for t, data in iter_states(model, qpos, mocap_pos, mocap_quat, cameras=False):
     cam_pos = -T_CW[t, :3, :3].T @ T_CW[t, :3, 3]  # camera centre from the extrinsics
     seen[t] = visibility.ray_visible_cpu(model, data, cam_pos, world[t], valid=valid, tol=tol, geomgroup=geomgroup)
   return seen

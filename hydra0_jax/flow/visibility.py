@@ -36,6 +36,7 @@ import numpy as np
 from mujoco import mjx
 
 from hydra0_jax.flow import camera as camera_lib
+from hydra0_jax.flow.states import iter_states
 from hydra0_jax.flow.tracks import inside_image
 
 # Twice the triangle area relative to its longest squared edge below which a face counts as degenerate.
@@ -82,35 +83,8 @@ def _states(model: mujoco.MjModel, states, mocap_pos=None, mocap_quat=None):
   """Yields an up-to-date MjData per frame; `single` tells whether one MjData was given."""
   if isinstance(states, mujoco.MjData):
     return [states], True
-  qpos = check_qpos(model, states)
-  data = mujoco.MjData(model)
-
-  def frames():
-    for t in range(qpos.shape[0]):
-      data.qpos[:] = qpos[t]
-      if mocap_pos is not None:
-        data.mocap_pos[:] = np.asarray(mocap_pos)[t]
-      if mocap_quat is not None:
-        data.mocap_quat[:] = np.asarray(mocap_quat)[t]
-      # Geoms, cameras and lights are all the renderer reads.
-      mujoco.mj_kinematics(model, data)
-      mujoco.mj_comPos(model, data)
-      mujoco.mj_camlight(model, data)
-      yield data
-
-  return frames(), False
-
-
-def check_qpos(model: mujoco.MjModel, qpos, name: str = "qpos") -> np.ndarray:
-  """Host-side check of recorded states qpos[T, nq]: shape and finiteness."""
-  qpos = np.asarray(qpos, np.float64)
-  if qpos.ndim != 2 or qpos.shape[1] != model.nq:
-    raise ValueError(f"{name}: expected shape [T, nq={model.nq}], got {qpos.shape}")
-  bad = ~np.isfinite(qpos)
-  if bad.any():
-    t, k = np.argwhere(bad)[0]
-    raise ValueError(f"{name}: expected finite values, got {qpos[t, k]} at frame {t}, index {k}")
-  return qpos
+  # Geoms, cameras and lights are all the renderer reads.
+  return (data for _, data in iter_states(model, states, mocap_pos, mocap_quat)), False
 
 
 def _render(model, states, camera, width, height, *, segmentation: bool, mocap_pos=None, mocap_quat=None):

@@ -17,7 +17,7 @@ sysdeps:
 $(BIN)/.installed: pyproject.toml requirements/cpu-py311.txt
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install -q -U pip
-	$(BIN)/python -m pip install -q -c requirements/cpu-py311.txt -e '.[test]'
+	$(BIN)/python -m pip install -q -c requirements/cpu-py311.txt -e '.[test,parity]'
 	touch $@
 
 install: sysdeps $(BIN)/.installed

@@ -1,0 +1,115 @@
+"""Video codecs: the protocol every VAE follows, and a lossless space-time pixel-shuffle codec for tests.
+
+A codec maps a video [B, T, H, W, 3] in [-1, 1] to latents [B, K, h, w, C] in Wan's causal temporal
+layout (DESIGN §3 "Latent time"): T = 1 + 4 (K - 1); latent 0 <- frame 0 alone, latent k >= 1 <- frames
+4k-3 .. 4k; h = H / s, w = W / s for the spatial stride s. Channels-last throughout. The Wan2.1 / Wan2.2
+VAEs (strides 4x8x8 with 16 channels, 4x16x16 with 48) implement the same protocol in the VAE issue.
+
+`PixelShuffleCodec` is that layout without learning: each latent cell stacks the s x s pixels of its
+patch for the 4 frames of its group, so C = 4 * 3 * s^2 and the round trip is exact. Channel order is
+(frame in group, row in patch, column in patch, rgb), rgb fastest:
+
+    latent[b, k, i, j, ((f * s + p) * s + q) * 3 + c] = video[b, frame(k, f), i * s + p, j * s + q, c],
+    frame(0, f) = 0 (frame 0 repeated 4 times), frame(k, f) = 4k - 3 + f for k >= 1.
+
+Repeating frame 0 (rather than zero-padding it) keeps every latent frame a "4-frame clip" with the same
+statistics, and mirrors how Wan's I2V mask repeats frame 0 four times (notes motion_conditioning.md §3.3).
+Decoding returns frame 0 exactly where its 4 copies agree (always after `encode`) and their mean where
+they do not (a latent that came out of a model: the least-squares frame).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Protocol, runtime_checkable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+@runtime_checkable
+class Codec(Protocol):
+  """What the DiT, the data pipeline and the rollout rely on; a pure-function encode / decode pair."""
+
+  @property
+  def channels(self) -> int: ...  # C of the latents
+  @property
+  def temporal_stride(self) -> int: ...  # 4: latent k >= 1 covers 4 frames
+  @property
+  def spatial_stride(self) -> int: ...  # pixels per latent cell along H and W
+
+  def encode(self, video: jax.Array) -> jax.Array: ...  # [B, T, H, W, 3] in [-1, 1] -> [B, K, h, w, C]
+  def decode(self, latents: jax.Array) -> jax.Array: ...  # [B, K, h, w, C] -> [B, T, H, W, 3]
+
+
+def num_latent_frames(num_frames: int, temporal_stride: int = 4) -> int:
+  """K for T video frames, T = 1 + stride (K - 1); a ValueError for other T."""
+  if isinstance(num_frames, bool) or not isinstance(num_frames, (int, np.integer)) or num_frames < 1 \
+      or (num_frames - 1) % temporal_stride:
+    raise ValueError(f"num_frames: expected T = 1 + {temporal_stride} (K - 1) for some K >= 1 "
+                     f"(1, {1 + temporal_stride}, {1 + 2 * temporal_stride}, ...), got {num_frames!r}")
+  return 1 + (int(num_frames) - 1) // temporal_stride
+
+
+def num_video_frames(num_latents: int, temporal_stride: int = 4) -> int:
+  """T = 1 + stride (K - 1) video frames for K latent frames."""
+  if isinstance(num_latents, bool) or not isinstance(num_latents, (int, np.integer)) or num_latents < 1:
+    raise ValueError(f"num_latents: expected an integer >= 1, got {num_latents!r}")
+  return 1 + temporal_stride * (int(num_latents) - 1)
+
+
+@dataclasses.dataclass(frozen=True)
+class PixelShuffleCodec:
+  """Lossless space-time pixel shuffle in Wan's temporal layout (module docstring for the channel order).
+
+  spatial_stride: s; H and W must be multiples of it. temporal_stride: the group length (4, as Wan).
+  """
+  spatial_stride: int = 8
+  temporal_stride: int = 4
+
+  def __post_init__(self):
+    for name in ("spatial_stride", "temporal_stride"):
+      value = getattr(self, name)
+      if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+        raise ValueError(f"{name}: expected an integer >= 1, got {value!r}")
+
+  @property
+  def channels(self) -> int:
+    return self.temporal_stride * 3 * self.spatial_stride ** 2
+
+  def latent_shape(self, video_shape: tuple[int, ...]) -> tuple[int, ...]:
+    """[B, T, H, W, 3] -> [B, K, H / s, W / s, C], validating T, H and W."""
+    if len(video_shape) != 5 or video_shape[-1] != 3:
+      raise ValueError(f"video: expected shape [B, T, H, W, 3], got {tuple(video_shape)}")
+    b, t, height, width, _ = video_shape
+    s = self.spatial_stride
+    if height % s or width % s:
+      raise ValueError(f"video: expected H and W multiples of spatial_stride {s}, got H = {height}, W = {width}")
+    return (b, num_latent_frames(t, self.temporal_stride), height // s, width // s, self.channels)
+
+  def encode(self, video):
+    """video [B, T, H, W, 3] (float, in [-1, 1]) -> latents [B, K, H / s, W / s, 4 * 3 * s^2], same dtype."""
+    video = jnp.asarray(video)
+    b, k, h, w, c = self.latent_shape(video.shape)
+    s, g = self.spatial_stride, self.temporal_stride
+    # Frame 0 forms a group of its own, filled with g copies, so every latent frame has g frames.
+    groups = jnp.concatenate([jnp.repeat(video[:, :1], g, axis=1), video[:, 1:]], axis=1)
+    groups = groups.reshape(b, k, g, h, s, w, s, 3)
+    return groups.transpose(0, 1, 3, 5, 2, 4, 6, 7).reshape(b, k, h, w, c)
+
+  def decode(self, latents):
+    """latents [B, K, h, w, C] -> video [B, 1 + 4 (K - 1), h s, w s, 3], same dtype."""
+    latents = jnp.asarray(latents)
+    if latents.ndim != 5 or latents.shape[-1] != self.channels:
+      raise ValueError(f"latents: expected shape [B, K, h, w, {self.channels}], got {latents.shape}")
+    b, k, h, w, _ = latents.shape
+    s, g = self.spatial_stride, self.temporal_stride
+    groups = latents.reshape(b, k, h, w, g, s, s, 3).transpose(0, 1, 4, 2, 5, 3, 6, 7)
+    groups = groups.reshape(b, k, g, h * s, w * s, 3)
+    # The g copies of frame 0 are identical after `encode`: return them bit for bit; a latent that came
+    # out of a model gets their mean (the least-squares frame).
+    copies = groups[:, 0]
+    same = jnp.all(copies == copies[:, :1], axis=1)
+    first = jnp.where(same, copies[:, 0], jnp.mean(copies, axis=1))[:, None]
+    return jnp.concatenate([first, groups[:, 1:].reshape(b, (k - 1) * g, h * s, w * s, 3)], axis=1)

@@ -317,9 +317,11 @@ def read_index(root, index: str = INDEX) -> list[dict]:
   return records
 
 
-def load_window(root, record: dict, *, load_video: bool = True) -> layout.Episode:
-  """One indexed window as an Episode holding that camera only, resampled as the index was built."""
-  episode = layout.read_episode(root, record["episode_id"], cameras=[record["camera"]], load_video=load_video)
+def load_window(root, record: dict, *, load_video: bool = True, load_extras: bool = True) -> layout.Episode:
+  """One indexed window as an Episode holding that camera only, resampled as the index was built.
+  `load_extras=False` skips depth, segmentation and latents (the training pipeline never reads them)."""
+  episode = layout.read_episode(root, record["episode_id"], cameras=[record["camera"]], load_video=load_video,
+                                load_extras=load_extras)
   return resample_episode(episode, fps=record["fps"], size=(record["width"], record["height"]),
                           states=record["states"], start=record["start"], length=record["length"])
 

@@ -12,8 +12,8 @@ Every corpus, real or generated, is converted to one shared per-episode, per-cam
 docs/data_format.md documents every file and field. An episode is written into a hidden temporary
 folder next to its destination and renamed into place, so a crash never leaves half an episode;
 `read_episode` validates and reports the first bad field with its file, the expected and the actual
-value. `relative_ee_action` is the native-action baseline's control (Cosmos 2.5's relative 6D
-end-effector action, DESIGN §1.4); `integrate_ee_action` inverts it.
+value. `states.npz` carries the native-action baseline's control, `data/actions.relative_ee_action`
+(Cosmos 2.5's relative 6D end-effector action, DESIGN §1.4).
 """
 
 from __future__ import annotations
@@ -31,7 +31,8 @@ from typing import Any, Sequence
 import av
 import numpy as np
 
-from hydra0_jax.data import video_io
+from hydra0_jax.data import actions, video_io
+from hydra0_jax.data.files import fail, fsync_dir, fsync_tree, load_npz, read_json, require_keys, write_json
 from hydra0_jax.flow import video as flow_video
 from hydra0_jax.flow.camera import check_camera
 from hydra0_jax.flow.tracks import ActionFlow, validate_flow
@@ -111,110 +112,34 @@ class Manifest:
   format_version: int = FORMAT_VERSION
 
 
-# ------------------------------------------------------------------------ relative 6D ee action
-
-
-def _quat_to_matrix(q: np.ndarray) -> np.ndarray:
-  w, x, y, z = np.moveaxis(q / np.linalg.norm(q, axis=-1, keepdims=True), -1, 0)
-  return np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-                   2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-                   2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1
-                  ).reshape(q.shape[:-1] + (3, 3))
-
-
-def _matrix_to_quat(m: np.ndarray) -> np.ndarray:
-  """Unit quaternion (w, x, y, z), w >= 0. Row k of the symmetric matrix below is 4 q_k q; dividing by
-  the row with the largest 4 q_k^2 (Shepperd's method) never divides by a small number."""
-  r = lambda i, j: m[..., i, j]  # noqa: E731
-  trace = r(0, 0) + r(1, 1) + r(2, 2)
-  sq = [1 + trace, 1 + 2 * r(0, 0) - trace, 1 + 2 * r(1, 1) - trace, 1 + 2 * r(2, 2) - trace]
-  wx, wy, wz = r(2, 1) - r(1, 2), r(0, 2) - r(2, 0), r(1, 0) - r(0, 1)
-  xy, xz, yz = r(0, 1) + r(1, 0), r(0, 2) + r(2, 0), r(1, 2) + r(2, 1)
-  rows = np.stack([np.stack(row, -1) for row in ([sq[0], wx, wy, wz], [wx, sq[1], xy, xz],
-                                                  [wy, xy, sq[2], yz], [wz, xz, yz, sq[3]])], -2)
-  best = np.argmax(np.stack(sq, -1), -1)
-  q = np.take_along_axis(rows, best[..., None, None], -2)[..., 0, :]
-  q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-  return np.where(q[..., :1] < 0, -q, q)
-
-
-def relative_ee_action(ee_pose, gripper) -> np.ndarray:
-  """[T-1, ..., 10]: per transition t -> t+1, in the end-effector frame at t, the translation
-  R_t^T (p_{t+1} - p_t) (3), R_rel = R_t^T R_{t+1} as its first two columns [R_rel[:, 0], R_rel[:, 1]]
-  (the continuous 6D rotation representation, 6) and the gripper command at t+1 (1), pairing a
-  relative pose with the next gripper state as Cosmos-Predict's action-conditioned datasets do.
-  ee_pose[T, ..., 7]: position + quaternion (w, x, y, z); gripper[T, ...]."""
-  pose, grip = np.asarray(ee_pose, np.float64), np.asarray(gripper, np.float64)
-  if pose.ndim < 2 or pose.shape[-1] != 7 or pose.shape[0] < 2 or grip.shape != pose.shape[:-1]:
-    raise ValueError(f"relative_ee_action: expected ee_pose [T >= 2, ..., 7] and gripper [T, ...], got "
-                     f"ee_pose {pose.shape} gripper {grip.shape}")
-  R = _quat_to_matrix(pose[..., 3:])
-  R_prev_T = np.swapaxes(R[:-1], -1, -2)
-  translation = np.einsum("...ij,...j->...i", R_prev_T, pose[1:, ..., :3] - pose[:-1, ..., :3])
-  R_rel = R_prev_T @ R[1:]
-  return np.concatenate([translation, R_rel[..., :, 0], R_rel[..., :, 1], grip[1:, ..., None]], -1)
-
-
-def integrate_ee_action(ee_pose0, action, gripper0) -> tuple[np.ndarray, np.ndarray]:
-  """Inverse of `relative_ee_action`: (ee_pose[T, ..., 7] with w >= 0, gripper[T, ...]) from the first
-  pose [..., 7], the actions [T-1, ..., 10] and the first gripper command (which no action carries).
-  The 6D rotation is orthonormalised by Gram-Schmidt, so slightly noisy actions still give rotations."""
-  pose0, action = np.asarray(ee_pose0, np.float64), np.asarray(action, np.float64)
-  if pose0.shape[-1:] != (7,) or action.shape[-1:] != (10,) or action.shape[1:-1] != pose0.shape[:-1]:
-    raise ValueError(f"integrate_ee_action: expected ee_pose0 [..., 7] and action [T-1, ..., 10] with the "
-                     f"same middle axes, got ee_pose0 {pose0.shape} action {action.shape}")
-  b1 = action[..., 3:6] / np.linalg.norm(action[..., 3:6], axis=-1, keepdims=True)
-  b2 = action[..., 6:9] - np.sum(b1 * action[..., 6:9], -1, keepdims=True) * b1
-  b2 = b2 / np.linalg.norm(b2, axis=-1, keepdims=True)
-  R_rel = np.stack([b1, b2, np.cross(b1, b2)], -1)
-  positions, rotations = [pose0[..., :3]], [_quat_to_matrix(pose0[..., 3:])]
-  for t in range(action.shape[0]):
-    positions.append(positions[-1] + np.einsum("...ij,...j->...i", rotations[-1], action[t, ..., :3]))
-    rotations.append(rotations[-1] @ R_rel[t])
-  poses = np.concatenate([np.stack(positions), _matrix_to_quat(np.stack(rotations))], -1)
-  return poses, np.concatenate([np.asarray(gripper0, np.float64)[None], action[..., 9]], 0)
-
-
 # ----------------------------------------------------------------------------------- validation
-
-
-def _fail(where: str, field: str, expected, got):
-  raise ValueError(f"{where}: {field}: expected {expected}, got {got}")
 
 
 def _array(where: str, field: str, value, shape, label: str, kind: str) -> np.ndarray:
   """Checks dtype kind ("f" floating and finite, "i" integer, "u8", "i32") and a shape pattern (None =
   any size on that axis) of one field; returns it as an array."""
   if value is None:
-    _fail(where, field, f"an array {label}", None)
+    fail(where, field, f"an array {label}", None)
   arr = np.asarray(value)
   ok = {"f": np.issubdtype(arr.dtype, np.floating), "i": np.issubdtype(arr.dtype, np.integer),
         "u8": arr.dtype == np.uint8, "i32": arr.dtype == np.int32}[kind]
   if not ok:
-    _fail(where, field, {"f": "a floating dtype", "i": "an integer dtype"}.get(kind, f"dtype {kind}"), arr.dtype)
+    fail(where, field, {"f": "a floating dtype", "i": "an integer dtype"}.get(kind, f"dtype {kind}"), arr.dtype)
   mismatch = shape is not None and (arr.ndim != len(shape)
                                     or any(s is not None and s != a for s, a in zip(shape, arr.shape)))
   if mismatch:
     pattern = ", ".join("*" if s is None else str(s) for s in shape)
-    _fail(where, field, f"shape {label} = ({pattern})", arr.shape)
+    fail(where, field, f"shape {label} = ({pattern})", arr.shape)
   if kind == "f" and not np.isfinite(arr).all():
     index = tuple(int(i) for i in np.argwhere(~np.isfinite(arr))[0])
-    _fail(where, field, "finite values", f"{arr[index]} at index {index}")
+    fail(where, field, "finite values", f"{arr[index]} at index {index}")
   return arr
 
 
 def _check_name(value, where: str, field: str) -> str:
   if not isinstance(value, str) or not NAME_PATTERN.match(value):
-    _fail(where, field, f"a name matching {NAME_PATTERN.pattern}", repr(value))
+    fail(where, field, f"a name matching {NAME_PATTERN.pattern}", repr(value))
   return value
-
-
-def _require_keys(where: str, record, keys) -> None:
-  if not isinstance(record, dict):
-    _fail(where, "record", "a JSON object", type(record).__name__)
-  for key in keys:
-    if key not in record:
-      _fail(where, key, "a field of this name", f"fields {sorted(record)}")
 
 
 def check_states(states: States, num_frames: int, where: str) -> None:
@@ -226,11 +151,11 @@ def check_states(states: States, num_frames: int, where: str) -> None:
   e = pose.shape[1]
   _array(where, "gripper", states.gripper, (t, e), "[T, E]", "f")
   if len(states.ee_names) != e:
-    _fail(where, "ee_names", f"{e} names (one per end effector)", list(states.ee_names))
+    fail(where, "ee_names", f"{e} names (one per end effector)", list(states.ee_names))
   error = np.abs(np.linalg.norm(pose[..., 3:], axis=-1) - 1)
   if error.size and error.max() > 1e-3:
     index = tuple(int(i) for i in np.unravel_index(error.argmax(), error.shape))
-    _fail(where, "ee_pose", "unit quaternions (w, x, y, z) in [..., 3:7]", f"|norm - 1| {error.max():.2e} at {index}")
+    fail(where, "ee_pose", "unit quaternions (w, x, y, z) in [..., 3:7]", f"|norm - 1| {error.max():.2e} at {index}")
   if states.ee_action is not None:
     _array(where, "ee_action", states.ee_action, (max(t - 1, 0), e, 10), "[T-1, E, 10]", "f")
 
@@ -242,29 +167,29 @@ def check_camera_data(data: CameraData, num_frames: int, where: str) -> None:
                 width=w, height=h, name=f"{where}: tracks")
   n = data.flow.num_points
   if data.flow.num_frames != t:
-    _fail(where, "tracks", f"{t} frames (num_frames)", data.flow.num_frames)
+    fail(where, "tracks", f"{t} frames (num_frames)", data.flow.num_frames)
   _array(where, "query_points", data.query_points, (n, 2), "[N, 2]", "f")
   if data.query_frames is not None:
     _array(where, "query_frames", data.query_frames, (n,), "[N]", "i")  # may lie outside a window
   if data.query_grid is not None and (len(data.query_grid) != 2 or int(np.prod(data.query_grid)) > n):
-    _fail(where, "query_grid", f"(rows, cols) with rows * cols <= N = {n}", data.query_grid)
+    fail(where, "query_grid", f"(rows, cols) with rows * cols <= N = {n}", data.query_grid)
   check_camera(data.K, data.T_CW, name=where, frames=t)
   if np.ndim(data.K) != 2:
-    _fail(where, "K", "shape [3, 3]", np.shape(data.K))
+    fail(where, "K", "shape [3, 3]", np.shape(data.K))
   if data.video is not None:
     _array(where, "video", data.video, (t, h, w, 3), "[T, H, W, 3]", "u8")
   if data.depth is not None:
     if data.depth_encoding not in DEPTH_ENCODINGS:
-      _fail(where, "depth_encoding", f"one of {DEPTH_ENCODINGS}", repr(data.depth_encoding))
+      fail(where, "depth_encoding", f"one of {DEPTH_ENCODINGS}", repr(data.depth_encoding))
     depth = _array(where, "depth", data.depth, (t, h, w), "[T, H, W]", "f")
     if depth.size and depth.min() < 0:
-      _fail(where, "depth", "z-depth >= 0 metres (0 = unknown)", f"minimum {depth.min()}")
+      fail(where, "depth", "z-depth >= 0 metres (0 = unknown)", f"minimum {depth.min()}")
   if data.segmentation is not None:
     _array(where, "segmentation", data.segmentation, (t, h, w), "[T, H, W]", "i32")
   for codec, latent in data.latents.items():
     _check_name(codec, where, "latents")
     if _array(where, f"latents/{codec}", latent, None, "[k, h, w, C]", "f").ndim not in (4, 5):
-      _fail(where, f"latents/{codec}", "channels-last [k, h, w, C] or [windows, k, h, w, C]", np.shape(latent))
+      fail(where, f"latents/{codec}", "channels-last [k, h, w, C] or [windows, k, h, w, C]", np.shape(latent))
 
 
 def validate_episode(episode: Episode, *, manifest: Manifest | None = None) -> None:
@@ -273,19 +198,19 @@ def validate_episode(episode: Episode, *, manifest: Manifest | None = None) -> N
   for field in ("episode_id", "embodiment_id", "task_id"):
     _check_name(getattr(episode, field), where, field)
   if not isinstance(episode.caption, str):
-    _fail(where, "caption", "a string", type(episode.caption).__name__)
+    fail(where, "caption", "a string", type(episode.caption).__name__)
   if not (isinstance(episode.fps, (int, float)) and np.isfinite(episode.fps) and episode.fps > 0):
-    _fail(where, "fps", "a positive frame rate", episode.fps)
+    fail(where, "fps", "a positive frame rate", episode.fps)
   if episode.success is not None and not isinstance(episode.success, (bool, np.bool_)):
-    _fail(where, "success", "True, False or None", repr(episode.success))
+    fail(where, "success", "True, False or None", repr(episode.success))
   if episode.seed is not None and not isinstance(episode.seed, (int, np.integer)):
-    _fail(where, "seed", "an integer or None", repr(episode.seed))
+    fail(where, "seed", "an integer or None", repr(episode.seed))
   try:
     json.dumps(episode.extra, allow_nan=False)
   except (TypeError, ValueError) as err:
-    _fail(where, "extra", "JSON-serialisable metadata", err)
+    fail(where, "extra", "JSON-serialisable metadata", err)
   if episode.num_frames < 1 or not episode.cameras:
-    _fail(where, "num_frames/cameras", "T >= 1 frames and at least one camera",
+    fail(where, "num_frames/cameras", "T >= 1 frames and at least one camera",
          f"T = {episode.num_frames}, cameras {list(episode.cameras)}")
   check_states(episode.states, episode.num_frames, f"{where}: states")
   for name, data in episode.cameras.items():
@@ -300,76 +225,20 @@ def _check_against_manifest(embodiment: str, fps: float, sizes: dict, manifest: 
   if manifest is None:
     return
   if embodiment not in manifest.embodiments:
-    _fail(where, "embodiment_id", f"one of the manifest's embodiments {sorted(manifest.embodiments)}",
+    fail(where, "embodiment_id", f"one of the manifest's embodiments {sorted(manifest.embodiments)}",
           repr(embodiment))
   unknown = [c for c in sizes if c not in manifest.cameras]
   if unknown:
-    _fail(where, "cameras", f"names from the manifest's cameras {list(manifest.cameras)}", unknown)
+    fail(where, "cameras", f"names from the manifest's cameras {list(manifest.cameras)}", unknown)
   if not np.isclose(fps, manifest.fps):
-    _fail(where, "fps", f"the manifest's {manifest.fps}", fps)
+    fail(where, "fps", f"the manifest's {manifest.fps}", fps)
   for camera, size in sizes.items():
     if tuple(size) != tuple(manifest.resolution):
-      _fail(where, f"cameras.{camera} width/height", f"the manifest's resolution {tuple(manifest.resolution)}",
+      fail(where, f"cameras.{camera} width/height", f"the manifest's resolution {tuple(manifest.resolution)}",
             tuple(size))
 
 
 # ------------------------------------------------------------------------------------- file helpers
-
-
-def _write_json(path: str, record: dict) -> None:
-  """Atomic JSON write: a temporary file in the same folder, fsynced, then renamed over `path`."""
-  fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".json", dir=os.path.dirname(os.path.abspath(path)))
-  try:
-    with os.fdopen(fd, "w") as handle:
-      json.dump(record, handle, indent=1, sort_keys=False, allow_nan=False)
-      handle.flush()
-      os.fsync(handle.fileno())
-    os.replace(tmp, path)
-  except BaseException:
-    if os.path.exists(tmp):
-      os.remove(tmp)
-    raise
-
-
-def _read_json(path: str):
-  if not os.path.isfile(path):
-    _fail(path, "file", "a JSON file", "no such file")
-  try:
-    with open(path) as handle:
-      return json.load(handle)
-  except (json.JSONDecodeError, UnicodeDecodeError) as err:
-    _fail(path, "json", "valid JSON", f"{type(err).__name__}: {err}")
-
-
-def _load_npz(path: str, required: Sequence[str], optional: Sequence[str] = ()) -> dict[str, np.ndarray]:
-  """Reads only the named fields of an .npz (never unpickling); missing or corrupt files name the file."""
-  if not os.path.isfile(path):
-    _fail(path, "file", "an .npz file", "no such file")
-  try:
-    with np.load(path, allow_pickle=False) as archive:
-      for key in required:
-        if key not in archive.files:
-          _fail(path, key, "a field of this name", f"fields {sorted(archive.files)}")
-      return {key: archive[key] for key in (*required, *optional) if key in archive.files}
-  except (OSError, EOFError, zipfile.BadZipFile, zlib.error) as err:
-    _fail(path, "file", "a readable .npz archive", f"{type(err).__name__}: {err}")
-
-
-def _fsync_tree(folder: str) -> None:
-  """Flushes every file and folder below `folder` so that the rename publishes complete data."""
-  for dirpath, _, files in os.walk(folder):
-    for name in files:
-      with open(os.path.join(dirpath, name), "rb") as handle:
-        os.fsync(handle.fileno())
-    _fsync_dir(dirpath)
-
-
-def _fsync_dir(folder: str) -> None:
-  fd = os.open(folder, os.O_RDONLY)
-  try:
-    os.fsync(fd)
-  finally:
-    os.close(fd)
 
 
 def _encode_depth(depth: np.ndarray, encoding: str) -> np.ndarray:
@@ -381,9 +250,9 @@ def _encode_depth(depth: np.ndarray, encoding: str) -> np.ndarray:
 def _decode_depth(path: str, raw: np.ndarray, encoding: str) -> np.ndarray:
   dtype = {"uint16_mm": np.uint16, "float16": np.float16}.get(encoding)
   if dtype is None:
-    _fail(path, "encoding", f"one of {DEPTH_ENCODINGS}", repr(encoding))
+    fail(path, "encoding", f"one of {DEPTH_ENCODINGS}", repr(encoding))
   if raw.dtype != dtype:
-    _fail(path, "depth", f"dtype {np.dtype(dtype).name} for encoding {encoding!r}", raw.dtype)
+    fail(path, "depth", f"dtype {np.dtype(dtype).name} for encoding {encoding!r}", raw.dtype)
   return raw.astype(np.float32) / np.float32(1000.0) if encoding == "uint16_mm" else raw.astype(np.float32)
 
 
@@ -397,42 +266,42 @@ def write_manifest(root, manifest: Manifest) -> str:
   path = os.path.join(os.fspath(root), "manifest.json")
   _manifest_from_record(json.loads(json.dumps(record)), path)
   os.makedirs(os.fspath(root), exist_ok=True)
-  _write_json(path, record)
+  write_json(path, record)
   return path
 
 
 def read_manifest(root) -> Manifest:
   path = os.path.join(os.fspath(root), "manifest.json")
-  return _manifest_from_record(_read_json(path), path)
+  return _manifest_from_record(read_json(path), path)
 
 
 def _manifest_from_record(record: dict, path: str) -> Manifest:
-  _require_keys(path, record, ("format", "format_version", "name", "fps", "resolution", "embodiments", "cameras",
+  require_keys(path, record, ("format", "format_version", "name", "fps", "resolution", "embodiments", "cameras",
                                "splits", "license"))
   if record["format"] != FORMAT or record["format_version"] != FORMAT_VERSION:
-    _fail(path, "format/format_version", f"{FORMAT!r} version {FORMAT_VERSION}",
+    fail(path, "format/format_version", f"{FORMAT!r} version {FORMAT_VERSION}",
          f"{record['format']!r} version {record['format_version']!r}")
   fps, resolution = record["fps"], record["resolution"]
   if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not fps > 0:
-    _fail(path, "fps", "a positive frame rate", repr(fps))
+    fail(path, "fps", "a positive frame rate", repr(fps))
   if not (isinstance(resolution, list) and len(resolution) == 2
           and all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in resolution)):
-    _fail(path, "resolution", "[W, H] positive integers", repr(resolution))
+    fail(path, "resolution", "[W, H] positive integers", repr(resolution))
   embodiments, cameras, splits = record["embodiments"], record["cameras"], record["splits"]
   if not isinstance(embodiments, dict) or not all(isinstance(v, str) for v in embodiments.values()):
-    _fail(path, "embodiments", "an object {embodiment id: description}", repr(embodiments))
+    fail(path, "embodiments", "an object {embodiment id: description}", repr(embodiments))
   if not isinstance(cameras, list) or not cameras or len(set(cameras)) != len(cameras):
-    _fail(path, "cameras", "a non-empty list of distinct camera names", repr(cameras))
+    fail(path, "cameras", "a non-empty list of distinct camera names", repr(cameras))
   for name in (*embodiments, *cameras):
     _check_name(name, path, "embodiments/cameras")
   if not isinstance(splits, dict) or set(splits) - set(SPLITS):
-    _fail(path, "splits", f"an object with keys from {SPLITS}", repr(splits))
+    fail(path, "splits", f"an object with keys from {SPLITS}", repr(splits))
   seen: dict[str, str] = {}
   for split, ids in splits.items():
     for episode_id in ids:
       _check_name(episode_id, path, f"splits.{split}")
       if episode_id in seen:
-        _fail(path, f"splits.{split}", "disjoint splits", f"{episode_id!r} also in {seen[episode_id]!r}")
+        fail(path, f"splits.{split}", "disjoint splits", f"{episode_id!r} also in {seen[episode_id]!r}")
       seen[episode_id] = split
   return Manifest(name=str(record["name"]), fps=float(fps), resolution=(resolution[0], resolution[1]),
                   embodiments=dict(embodiments), cameras=tuple(cameras),
@@ -475,9 +344,9 @@ def write_episode(root, episode: Episode, *, lossless: bool = False, crf: int = 
   for name, data in episode.cameras.items():
     where = f"episode {episode.episode_id!r}: camera {name!r}"
     if data.video is None:
-      _fail(where, "video", "frames [T, H, W, 3] to write", None)
+      fail(where, "video", "frames [T, H, W, 3] to write", None)
     if not lossless and (data.size[0] % 2 or data.size[1] % 2):
-      _fail(where, "video", "even width and height for lossy H.264 (or lossless=True)", "x".join(map(str, data.size)))
+      fail(where, "video", "even width and height for lossy H.264 (or lossless=True)", "x".join(map(str, data.size)))
   final = episode_dir(root, episode.episode_id)
   if os.path.exists(final) and not overwrite:
     raise FileExistsError(f"{final}: episode exists; pass overwrite=True to replace it")
@@ -489,7 +358,7 @@ def write_episode(root, episode: Episode, *, lossless: bool = False, crf: int = 
   tmp = tempfile.mkdtemp(prefix=f".tmp-{episode.episode_id}-", dir=parent)
   try:
     _write_files(tmp, episode, lossless=lossless, crf=crf)
-    _fsync_tree(tmp)
+    fsync_tree(tmp)
     if os.path.exists(final):
       old = tempfile.mkdtemp(prefix=f".old-{episode.episode_id}-", dir=parent)
       os.replace(final, os.path.join(old, "episode"))
@@ -497,7 +366,7 @@ def write_episode(root, episode: Episode, *, lossless: bool = False, crf: int = 
       shutil.rmtree(old, ignore_errors=True)
     else:
       os.replace(tmp, final)
-    _fsync_dir(parent)
+    fsync_dir(parent)
   except BaseException:
     shutil.rmtree(tmp, ignore_errors=True)
     raise
@@ -508,7 +377,7 @@ def _write_files(folder: str, episode: Episode, *, lossless: bool, crf: int) -> 
   states, e = episode.states, np.shape(episode.states.ee_pose)[1]
   action = states.ee_action
   if action is None:
-    action = relative_ee_action(states.ee_pose, states.gripper) if episode.num_frames >= 2 else np.zeros((0, e, 10))
+    action = actions.relative_ee_action(states.ee_pose, states.gripper) if episode.num_frames >= 2 else np.zeros((0, e, 10))
   f64 = lambda x: np.asarray(x, np.float64)  # noqa: E731
   np.savez_compressed(os.path.join(folder, "states.npz"), qpos=f64(states.qpos),
                       joint_targets=f64(states.joint_targets), ee_pose=f64(states.ee_pose),
@@ -541,7 +410,7 @@ def _write_files(folder: str, episode: Episode, *, lossless: bool, crf: int) -> 
     cameras[name] = dict(width=flow.width, height=flow.height, num_tracks=flow.num_points, lossless=bool(lossless),
                          moving=np.ndim(data.T_CW) == 3, segmentation=data.segmentation is not None,
                          depth=data.depth_encoding if data.depth is not None else None, latents=sorted(data.latents))
-  _write_json(os.path.join(folder, "episode.json"), dict(
+  write_json(os.path.join(folder, "episode.json"), dict(
       format_version=FORMAT_VERSION, episode_id=episode.episode_id, embodiment_id=episode.embodiment_id,
       task_id=episode.task_id, caption=episode.caption,
       success=None if episode.success is None else bool(episode.success), fps=float(episode.fps),
@@ -552,25 +421,25 @@ def _write_files(folder: str, episode: Episode, *, lossless: bool, crf: int) -> 
 def read_episode_info(root, episode_id: str) -> dict:
   """episode.json of one episode, checked (fields, types, id), without opening the other files."""
   path = os.path.join(episode_dir(root, episode_id), "episode.json")
-  record = _read_json(path)
-  _require_keys(path, record, _EPISODE_KEYS)
+  record = read_json(path)
+  require_keys(path, record, _EPISODE_KEYS)
   if record["format_version"] != FORMAT_VERSION:
-    _fail(path, "format_version", FORMAT_VERSION, repr(record["format_version"]))
+    fail(path, "format_version", FORMAT_VERSION, repr(record["format_version"]))
   if record["episode_id"] != episode_id:
-    _fail(path, "episode_id", f"the folder's name {episode_id!r}", repr(record["episode_id"]))
+    fail(path, "episode_id", f"the folder's name {episode_id!r}", repr(record["episode_id"]))
   if isinstance(record["num_frames"], bool) or not isinstance(record["num_frames"], int) or record["num_frames"] < 1:
-    _fail(path, "num_frames", "an integer >= 1", repr(record["num_frames"]))
+    fail(path, "num_frames", "an integer >= 1", repr(record["num_frames"]))
   if isinstance(record["fps"], bool) or not isinstance(record["fps"], (int, float)) or not record["fps"] > 0:
-    _fail(path, "fps", "a positive frame rate", repr(record["fps"]))
+    fail(path, "fps", "a positive frame rate", repr(record["fps"]))
   for key, kinds, expected in (("caption", (str,), "a string"),
                                 ("success", (bool, type(None)), "true, false or null"),
                                 ("seed", (int, type(None)), "an integer or null")):
     if not isinstance(record[key], kinds) or (key == "seed" and isinstance(record[key], bool)):
-      _fail(path, key, expected, repr(record[key]))
+      fail(path, key, expected, repr(record[key]))
   if not isinstance(record["cameras"], dict) or not record["cameras"]:
-    _fail(path, "cameras", "a non-empty object {camera: details}", repr(record["cameras"]))
+    fail(path, "cameras", "a non-empty object {camera: details}", repr(record["cameras"]))
   for name, details in record["cameras"].items():
-    _require_keys(f"{path}: cameras.{name}", details, _CAMERA_KEYS)
+    require_keys(f"{path}: cameras.{name}", details, _CAMERA_KEYS)
   return record
 
 
@@ -592,9 +461,9 @@ def read_episode(root, episode_id: str, *, cameras: Sequence[str] | None = None,
   names = list(info["cameras"]) if cameras is None else list(cameras)
   unknown = [c for c in names if c not in info["cameras"]]
   if unknown:
-    _fail(info_path, "cameras", f"names from the episode's cameras {list(info['cameras'])}", unknown)
+    fail(info_path, "cameras", f"names from the episode's cameras {list(info['cameras'])}", unknown)
   states_path = os.path.join(folder, "states.npz")
-  arrays = _load_npz(states_path, ("qpos", "joint_targets", "ee_pose", "gripper", "ee_action", "ee_names"))
+  arrays = load_npz(states_path, ("qpos", "joint_targets", "ee_pose", "gripper", "ee_action", "ee_names"))
   states = States(qpos=arrays["qpos"], joint_targets=arrays["joint_targets"], ee_pose=arrays["ee_pose"],
                   gripper=arrays["gripper"], ee_names=tuple(str(s) for s in arrays["ee_names"]),
                   ee_action=arrays["ee_action"])
@@ -610,13 +479,13 @@ def _read_camera(folder: str, name: str, details: dict, t: int, fps: float, load
                  ) -> CameraData:
   size, sub = (details["width"], details["height"]), os.path.join(folder, name)
   calibration_path = os.path.join(sub, "calibration.npz")
-  calibration = _load_npz(calibration_path, ("K", "T_CW"))
+  calibration = load_npz(calibration_path, ("K", "T_CW"))
   check_camera(calibration["K"], calibration["T_CW"], name=calibration_path, frames=t)
   tracks_path = os.path.join(sub, "tracks.npz")
   flow = flow_video.load_tracks(tracks_path, layout="native", width=size[0], height=size[1])
   if flow.num_frames != t:
-    _fail(tracks_path, "tracks", f"{t} frames (num_frames in episode.json)", flow.num_frames)
-  queries = _load_npz(tracks_path, ("query_points",), ("query_frames", "query_grid"))
+    fail(tracks_path, "tracks", f"{t} frames (num_frames in episode.json)", flow.num_frames)
+  queries = load_npz(tracks_path, ("query_points",), ("query_frames", "query_grid"))
   _array(tracks_path, "query_points", queries["query_points"], (flow.num_points, 2), "[N, 2]", "f")
   grid = queries.get("query_grid")
   data = CameraData(K=calibration["K"], T_CW=calibration["T_CW"], flow=flow, query_points=queries["query_points"],
@@ -628,27 +497,27 @@ def _read_camera(folder: str, name: str, details: dict, t: int, fps: float, load
     for path in [os.path.join(sub, f) for f in listed] + [os.path.join(sub, "latents", f"{c}.npy")
                                                           for c in details["latents"]]:
       if not os.path.isfile(path):
-        _fail(path, "file", f"the file listed in episode.json cameras.{name}", "no such file")
+        fail(path, "file", f"the file listed in episode.json cameras.{name}", "no such file")
     check_camera_data(data, t, sub)
     return data
   if details["depth"] is not None:
     depth_path = os.path.join(sub, "depth.npz")
-    depth = _load_npz(depth_path, ("depth", "encoding"))
+    depth = load_npz(depth_path, ("depth", "encoding"))
     data.depth_encoding = str(depth["encoding"])
     data.depth = _decode_depth(depth_path, depth["depth"], data.depth_encoding)
     _array(depth_path, "depth", data.depth, (t, size[1], size[0]), "[T, H, W]", "f")
   if details["segmentation"]:
     segmentation_path = os.path.join(sub, "segmentation.npz")
-    data.segmentation = _load_npz(segmentation_path, ("segmentation",))["segmentation"]
+    data.segmentation = load_npz(segmentation_path, ("segmentation",))["segmentation"]
     _array(segmentation_path, "segmentation", data.segmentation, (t, size[1], size[0]), "[T, H, W]", "i32")
   for codec in details["latents"]:
     path = os.path.join(sub, "latents", f"{codec}.npy")
     if not os.path.isfile(path):
-      _fail(path, "file", f"the latents listed in episode.json cameras.{name}.latents", "no such file")
+      fail(path, "file", f"the latents listed in episode.json cameras.{name}.latents", "no such file")
     try:
       data.latents[codec] = np.load(path, allow_pickle=False)
     except (ValueError, OSError, EOFError) as err:
-      _fail(path, "file", "a readable .npy array", f"{type(err).__name__}: {err}")
+      fail(path, "file", "a readable .npy array", f"{type(err).__name__}: {err}")
   check_camera_data(data, t, sub)
   return data
 
@@ -656,8 +525,8 @@ def _read_camera(folder: str, name: str, details: dict, t: int, fps: float, load
 def _read_video_checked(path: str, t: int, size: tuple[int, int], fps: float, decode: bool) -> np.ndarray | None:
   """Decodes (or only probes) an MP4; a missing, corrupt or truncated file raises naming it."""
   if not os.path.isfile(path):
-    _fail(path, "file", "an MP4 file", "no such file")
-  _check_mp4_boxes(path)
+    fail(path, "file", "an MP4 file", "no such file")
+  video_io.check_mp4_complete(path)
   try:
     if decode:
       frames, found_fps = video_io.read_video(path)
@@ -671,35 +540,11 @@ def _read_video_checked(path: str, t: int, size: tuple[int, int], fps: float, de
         if count == 0:  # the header does not say: count the packets (no decoding)
           count = sum(1 for packet in container.demux(stream) if packet.size)
   except (av.FFmpegError, ValueError, OSError, IndexError, EOFError) as err:
-    _fail(path, "video", "a decodable H.264 MP4", f"{type(err).__name__}: {err}")
+    fail(path, "video", "a decodable H.264 MP4", f"{type(err).__name__}: {err}")
   if count != t:
-    _fail(path, "frames", f"{t} frames (num_frames in episode.json)", f"{count} (truncated or mismatched)")
+    fail(path, "frames", f"{t} frames (num_frames in episode.json)", f"{count} (truncated or mismatched)")
   if found_size != size:
-    _fail(path, "size", f"{size[0]}x{size[1]} (episode.json)", f"{found_size[0]}x{found_size[1]}")
+    fail(path, "size", f"{size[0]}x{size[1]} (episode.json)", f"{found_size[0]}x{found_size[1]}")
   if abs(found_fps - fps) > 1e-3 * fps:
-    _fail(path, "fps", f"{fps} (episode.json)", found_fps)
+    fail(path, "fps", f"{fps} (episode.json)", found_fps)
   return frames
-
-
-def _check_mp4_boxes(path: str) -> None:
-  """The top-level MP4 boxes must tile the file exactly and include 'moov'. FFmpeg decodes some
-  truncated files without complaint (a clipped index or last frame), so this catches them first."""
-  total, offset, kinds = os.path.getsize(path), 0, []
-  with open(path, "rb") as handle:
-    while offset < total:
-      handle.seek(offset)
-      header = handle.read(16)
-      if len(header) < 8:
-        _fail(path, "file", "complete MP4 boxes", f"{total - offset} stray bytes at offset {offset} (truncated)")
-      size, kind = int.from_bytes(header[:4], "big"), header[4:8].decode("latin-1")
-      if size == 1 and len(header) == 16:  # 64-bit size follows the type
-        size = int.from_bytes(header[8:16], "big")
-      elif size == 0:  # the box runs to the end of the file
-        size = total - offset
-      if size < 8 or offset + size > total:
-        _fail(path, "file", "complete MP4 boxes",
-             f"box {kind!r} at offset {offset} declaring {size} bytes with {total - offset} left (truncated)")
-      kinds.append(kind)
-      offset += size
-  if "moov" not in kinds:
-    _fail(path, "file", "an MP4 with a 'moov' index box", f"top-level boxes {kinds}")

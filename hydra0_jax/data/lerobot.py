@@ -39,14 +39,14 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from hydra0_jax.data import layout
+from hydra0_jax.data import layout, video_io
+from hydra0_jax.data.files import fail, load_npz, read_json, require_keys
 from hydra0_jax.flow import video as flow_video
 from hydra0_jax.flow.camera import intrinsics_from_fovy
 
 IMAGE_PREFIX = "observation.images."
 # lerobot's default `tolerance_s` when matching parquet timestamps to video frames.
 TOLERANCE_S = 1e-4
-_fail = layout._fail  # one error format for the whole data package: "<file>: <field>: expected ..., got ..."
 
 
 @dataclasses.dataclass(frozen=True)
@@ -96,7 +96,7 @@ def _slug(text: str, fallback: str, *, lower: bool = False) -> str:
 
 def _read_jsonl(path: str) -> list[dict]:
   if not os.path.isfile(path):
-    _fail(path, "file", "a JSON-lines file", "no such file")
+    fail(path, "file", "a JSON-lines file", "no such file")
   records = []
   with open(path) as handle:
     for number, line in enumerate(handle, 1):
@@ -104,33 +104,33 @@ def _read_jsonl(path: str) -> list[dict]:
         try:
           records.append(json.loads(line))
         except json.JSONDecodeError as err:
-          _fail(path, f"line {number}", "one JSON object", f"{type(err).__name__}: {err}")
+          fail(path, f"line {number}", "one JSON object", f"{type(err).__name__}: {err}")
   return records
 
 
 def _read_parquet(path: str, columns: Sequence[str] | None = None, filters=None) -> pa.Table:
   """Reads `columns` of a parquet file; a missing file, column or corrupt file names file and field."""
   if not os.path.isfile(path):
-    _fail(path, "file", "a parquet file", "no such file")
+    fail(path, "file", "a parquet file", "no such file")
   try:
     names = pq.read_schema(path).names
     missing = [c for c in columns or () if c not in names]
     if missing:
-      _fail(path, missing[0], "a parquet column of this name", f"columns {names}")
+      fail(path, missing[0], "a parquet column of this name", f"columns {names}")
     return pq.read_table(path, columns=list(columns) if columns is not None else None, filters=filters)
   except (pa.ArrowException, OSError) as err:
-    _fail(path, "file", "a readable parquet file", f"{type(err).__name__}: {err}")
+    fail(path, "file", "a readable parquet file", f"{type(err).__name__}: {err}")
 
 
 def _to_numpy(table: pa.Table, name: str, path: str) -> np.ndarray:
   """A column as numpy: scalars -> [T], fixed-length lists -> [T, D]."""
   column = table.column(name).combine_chunks()
   if column.null_count:
-    _fail(path, name, "no null values", f"{column.null_count} nulls")
+    fail(path, name, "no null values", f"{column.null_count} nulls")
   if pa.types.is_list(column.type) or pa.types.is_large_list(column.type) or pa.types.is_fixed_size_list(column.type):
     lengths = pc.list_value_length(column).to_numpy(zero_copy_only=False)
     if len(lengths) and (lengths != lengths[0]).any():
-      _fail(path, name, "lists of one length", f"lengths {sorted(set(lengths.tolist()))}")
+      fail(path, name, "lists of one length", f"lengths {sorted(set(lengths.tolist()))}")
     values = column.flatten().to_numpy(zero_copy_only=False)
     return values.reshape(len(column), int(lengths[0]) if len(lengths) else 0)
   return column.to_numpy(zero_copy_only=False)
@@ -140,27 +140,27 @@ def open_dataset(root) -> Source:
   """Reads meta/info.json and the episode and task metadata of a LeRobot v2.x or v3.0 dataset."""
   root = os.fspath(root)
   info_path = os.path.join(root, "meta", "info.json")
-  info = layout._read_json(info_path)
-  layout._require_keys(info_path, info, ("codebase_version", "fps", "features"))
+  info = read_json(info_path)
+  require_keys(info_path, info, ("codebase_version", "fps", "features"))
   version = str(info["codebase_version"])
   if not re.match(r"^v[23]\.", version):
-    _fail(info_path, "codebase_version", "'v2.0', 'v2.1' or 'v3.0'", repr(version))
+    fail(info_path, "codebase_version", "'v2.0', 'v2.1' or 'v3.0'", repr(version))
   version = version[:2]
-  layout._require_keys(info_path, info, ("data_path", "video_path") + (("chunks_size",) if version == "v2" else ()))
+  require_keys(info_path, info, ("data_path", "video_path") + (("chunks_size",) if version == "v2" else ()))
   fps = info["fps"]
   if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not fps > 0:
-    _fail(info_path, "fps", "a positive frame rate", repr(fps))
+    fail(info_path, "fps", "a positive frame rate", repr(fps))
   cameras, sizes = {}, {}
   for key, feature in info["features"].items():
     if isinstance(feature, dict) and feature.get("dtype") == "video":
       name = _slug(key[len(IMAGE_PREFIX):] if key.startswith(IMAGE_PREFIX) else key, f"camera{len(cameras)}")
       shape, names = feature.get("shape"), feature.get("names") or ["height", "width", "channels"]
       if not (isinstance(shape, list) and len(shape) == 3 and 3 in shape):
-        _fail(info_path, f"features.{key}.shape", "[H, W, 3] (or [3, H, W])", repr(shape))
+        fail(info_path, f"features.{key}.shape", "[H, W, 3] (or [3, H, W])", repr(shape))
       height, width = (shape[names.index("height")], shape[names.index("width")]) if "height" in names else shape[:2]
       cameras[name], sizes[name] = key, (int(width), int(height))
   if not cameras:
-    _fail(info_path, "features", "at least one feature of dtype 'video'", sorted(info["features"]))
+    fail(info_path, "features", "at least one feature of dtype 'video'", sorted(info["features"]))
   if version == "v2":
     episodes_path = os.path.join(root, "meta", "episodes.jsonl")
     records = _read_jsonl(episodes_path)
@@ -169,7 +169,7 @@ def open_dataset(root) -> Source:
     episodes_path = os.path.join(root, "meta", "episodes")
     files = sorted(glob.glob(os.path.join(episodes_path, "**", "*.parquet"), recursive=True))
     if not files:
-      _fail(episodes_path, "file", "meta/episodes/chunk-XXX/file-XXX.parquet files", "none")
+      fail(episodes_path, "file", "meta/episodes/chunk-XXX/file-XXX.parquet files", "none")
     records = []
     for path in files:  # the per-episode stats/* columns are not needed
       names = [c for c in pq.read_schema(path).names if not c.startswith("stats/")]
@@ -177,7 +177,7 @@ def open_dataset(root) -> Source:
     tasks = _v3_tasks(os.path.join(root, "meta", "tasks.parquet"))
   episodes = {}
   for record in records:
-    layout._require_keys(episodes_path, record, ("episode_index", "length"))
+    require_keys(episodes_path, record, ("episode_index", "length"))
     episodes[int(record["episode_index"])] = record
   return Source(root=root, version=version, info=info, fps=float(fps), cameras=cameras, sizes=sizes,
                 episodes=episodes, episodes_path=episodes_path, tasks=tasks)
@@ -190,7 +190,7 @@ def _v3_tasks(path: str) -> dict[int, str]:
   table = _read_parquet(path)
   text = next((c for c in ("task", "__index_level_0__") if c in table.column_names), None)
   if text is None or "task_index" not in table.column_names:
-    _fail(path, "task/task_index", "columns task_index and task", f"columns {table.column_names}")
+    fail(path, "task/task_index", "columns task_index and task", f"columns {table.column_names}")
   return {int(i): str(t) for i, t in zip(table.column("task_index").to_pylist(), table.column(text).to_pylist())}
 
 
@@ -199,7 +199,7 @@ def _v3_tasks(path: str) -> dict[int, str]:
 
 def _field(record: dict, key: str, where: str):
   if key not in record or record[key] is None:
-    _fail(where, key, "a field of this name", f"fields {sorted(record)}")
+    fail(where, key, "a field of this name", f"fields {sorted(record)}")
   return record[key]
 
 
@@ -230,7 +230,7 @@ def _episode_files(source: Source, index: int, cameras: Sequence[str]):
 def read_columns(source: Source, index: int, keys: Sequence[str]) -> tuple[dict[str, np.ndarray], str]:
   """The episode's parquet rows of `keys` (plus `timestamp`), in frame order; and the parquet path."""
   if index not in source.episodes:
-    _fail(source.episodes_path, "episode_index", f"one of {sorted(source.episodes)[:20]}", index)
+    fail(source.episodes_path, "episode_index", f"one of {sorted(source.episodes)[:20]}", index)
   path, rows, _ = _episode_files(source, index, ())
   wanted = list(dict.fromkeys([*keys, "timestamp"]))
   if rows is None:
@@ -240,11 +240,11 @@ def read_columns(source: Source, index: int, keys: Sequence[str]) -> tuple[dict[
                           filters=[("index", ">=", rows[0]), ("index", "<", rows[1])]).sort_by("index")
     others = set(table.column("episode_index").to_pylist()) - {index}
     if others:
-      _fail(path, "episode_index", f"{index} in rows [{rows[0]}, {rows[1]})", sorted(others))
+      fail(path, "episode_index", f"{index} in rows [{rows[0]}, {rows[1]})", sorted(others))
   columns = {key: _to_numpy(table, key, path) for key in wanted}
   length = int(source.episodes[index]["length"])
   if table.num_rows != length:
-    _fail(path, "rows", f"{length} rows for episode {index} (length in {source.episodes_path})", table.num_rows)
+    fail(path, "rows", f"{length} rows for episode {index} (length in {source.episodes_path})", table.num_rows)
   return columns, path
 
 
@@ -255,8 +255,8 @@ def read_frames(path: str, times, from_timestamp: float, to_timestamp: float, *,
   longer or shorter than the parquet is an error, as is a corrupt or truncated file."""
   times = from_timestamp + np.asarray(times, np.float64).reshape(-1)  # scalar or [1]-list column
   if not os.path.isfile(path):
-    _fail(path, "file", "an MP4 file", "no such file")
-  layout._check_mp4_boxes(path)
+    fail(path, "file", "an MP4 file", "no such file")
+  video_io.check_mp4_complete(path)
   presented, frames = [], []
   try:
     with av.open(path) as container:
@@ -271,16 +271,16 @@ def read_frames(path: str, times, from_timestamp: float, to_timestamp: float, *,
         presented.append(float(frame.time))
         frames.append(frame.to_ndarray(format="rgb24"))
   except (av.FFmpegError, ValueError, OSError, EOFError) as err:
-    _fail(path, "video", "a decodable MP4", f"{type(err).__name__}: {err}")
+    fail(path, "video", "a decodable MP4", f"{type(err).__name__}: {err}")
   if len(frames) != len(times):
     clip = "the file" if np.isinf(to_timestamp) else f"[{from_timestamp}, {to_timestamp}) s"
-    _fail(path, "frames", f"{len(times)} frames in {clip} (the parquet rows)", len(frames))
+    fail(path, "frames", f"{len(times)} frames in {clip} (the parquet rows)", len(frames))
   presented = np.asarray(presented)
   nearest = np.abs(presented[None, :] - times[:, None]).argmin(1)
   miss = np.abs(presented[nearest] - times)
   if miss.max() > tolerance_s:
     row = int(miss.argmax())
-    _fail(path, "timestamp", f"a frame within {tolerance_s} s of {times[row]:.6f} s (row {row})",
+    fail(path, "timestamp", f"a frame within {tolerance_s} s of {times[row]:.6f} s (row {row})",
           f"nearest at {presented[nearest[row]]:.6f} s")
   return np.stack(frames)[nearest]
 
@@ -303,7 +303,7 @@ def _states(columns: dict, options: Options, path: str) -> layout.States:
   targets = as_2d(options.action_key) if options.action_key else np.zeros((t, 0))
   if options.ee_key is None:
     if options.gripper_key is not None:
-      _fail(path, options.gripper_key, "an end-effector pose column (ee_key) to pair the gripper with", None)
+      fail(path, options.gripper_key, "an end-effector pose column (ee_key) to pair the gripper with", None)
     return layout.States(qpos=qpos, joint_targets=targets, ee_pose=np.zeros((t, 0, 7)), gripper=np.zeros((t, 0)))
   pose = as_2d(options.ee_key)
   if pose.shape[1] == 6:
@@ -311,10 +311,10 @@ def _states(columns: dict, options: Options, path: str) -> layout.States:
   elif pose.shape[1] == 7:
     pose = np.concatenate([pose[:, :3], pose[:, 3:] / np.linalg.norm(pose[:, 3:], axis=-1, keepdims=True)], -1)
   else:
-    _fail(path, options.ee_key, "[T, 7] xyz + quaternion (w, x, y, z) or [T, 6] xyz + Euler xyz", pose.shape)
+    fail(path, options.ee_key, "[T, 7] xyz + quaternion (w, x, y, z) or [T, 6] xyz + Euler xyz", pose.shape)
   gripper = as_2d(options.gripper_key) if options.gripper_key else np.zeros((t, 1))
   if gripper.shape[1] != 1:
-    _fail(path, options.gripper_key, "[T] or [T, 1]", gripper.shape)
+    fail(path, options.gripper_key, "[T] or [T, 1]", gripper.shape)
   return layout.States(qpos=qpos, joint_targets=targets, ee_pose=pose[:, None], gripper=gripper,
                        ee_names=(options.ee_key,))
 
@@ -327,14 +327,14 @@ def _tracks(frames: np.ndarray, options: Options, fields: dict) -> tuple:
   else:
     path = options.tracker.format(**fields)
     if not os.path.isfile(path):
-      _fail(path, "file", f"a tracker output for episode {fields['episode_index']} camera {fields['camera']}",
+      fail(path, "file", f"a tracker output for episode {fields['episode_index']} camera {fields['camera']}",
             "no such file")
     flow, grid = flow_video.load_tracks(path, width=w, height=h), None
     if flow.num_frames != t:
-      _fail(path, "tracks", f"{t} frames (the episode's parquet rows and video frames)", flow.num_frames)
+      fail(path, "tracks", f"{t} frames (the episode's parquet rows and video frames)", flow.num_frames)
   if options.masks is not None:
     path = options.masks.format(**fields)
-    arrays = layout._load_npz(path, (), ("embodiment", "object"))
+    arrays = load_npz(path, (), ("embodiment", "object"))
     try:
       flow = flow_video.label_by_masks(flow, arrays.get("embodiment"), arrays.get("object"))
     except ValueError as err:
@@ -353,7 +353,7 @@ def convert_episode(source: Source, index: int, cameras: Sequence[str], options:
     path, start, stop = videos[camera]
     frames = read_frames(path, columns["timestamp"], start, stop, tolerance_s=options.tolerance_s)
     if (frames.shape[2], frames.shape[1]) != source.sizes[camera]:
-      _fail(path, "size", f"{source.sizes[camera][0]}x{source.sizes[camera][1]} (features in info.json)",
+      fail(path, "size", f"{source.sizes[camera][0]}x{source.sizes[camera][1]} (features in info.json)",
             f"{frames.shape[2]}x{frames.shape[1]}")
     fields = dict(episode_index=index, camera=camera, video_key=source.cameras[camera])
     flow, grid = _tracks(frames, options, fields)
@@ -408,14 +408,14 @@ def convert(src, out, *, cameras: Sequence[str] | None = None, episodes: Sequenc
   cameras = list(source.cameras) if cameras is None else list(cameras)
   unknown = [c for c in cameras if c not in source.cameras]
   if unknown or not cameras:
-    _fail(info_path, "cameras", f"names from the dataset's video features {list(source.cameras)}", unknown or cameras)
+    fail(info_path, "cameras", f"names from the dataset's video features {list(source.cameras)}", unknown or cameras)
   indices = sorted(source.episodes) if episodes is None else [int(e) for e in episodes]
   missing = [e for e in indices if e not in source.episodes]
   if missing:
-    _fail(source.episodes_path, "episode_index", f"episodes of the dataset ({len(source.episodes)} listed)", missing)
+    fail(source.episodes_path, "episode_index", f"episodes of the dataset ({len(source.episodes)} listed)", missing)
   sizes = {tuple(options.size) if options.size else source.sizes[c] for c in cameras}
   if len(sizes) != 1:
-    _fail(info_path, "features shape", "one video size for the chosen cameras (or a size option)",
+    fail(info_path, "features shape", "one video size for the chosen cameras (or a size option)",
           {c: source.sizes[c] for c in cameras})
   embodiment = _embodiment(source, options)
   manifest = layout.Manifest(name=_slug(os.path.basename(source.root.rstrip(os.sep)), "lerobot"), fps=source.fps,
@@ -425,7 +425,7 @@ def convert(src, out, *, cameras: Sequence[str] | None = None, episodes: Sequenc
   if os.path.exists(os.path.join(out, "manifest.json")):  # resume: keep what is there, add ours
     old = layout.read_manifest(out)
     if not np.isclose(old.fps, manifest.fps) or tuple(old.resolution) != manifest.resolution:
-      _fail(os.path.join(out, "manifest.json"), "fps/resolution", f"{manifest.fps} fps {manifest.resolution}",
+      fail(os.path.join(out, "manifest.json"), "fps/resolution", f"{manifest.fps} fps {manifest.resolution}",
             f"{old.fps} fps {tuple(old.resolution)}")
     manifest.embodiments = {**old.embodiments, **manifest.embodiments}
     manifest.cameras = tuple(dict.fromkeys((*old.cameras, *cameras)))

@@ -13,6 +13,8 @@ from fractions import Fraction
 import av
 import numpy as np
 
+from hydra0_jax.data.files import fail
+
 
 def write_mp4(path: str | os.PathLike, frames, fps: float = 16.0, *, lossless: bool = False, crf: int = 18) -> str:
   """Writes frames[T,H,W,3] uint8 as H.264. Lossless uses libx264rgb at qp 0 (bit-exact RGB);
@@ -59,3 +61,27 @@ def read_video(path: str | os.PathLike) -> tuple[np.ndarray, float]:
   if not frames:
     raise ValueError(f"{path}: expected at least one video frame, got none")
   return np.stack(frames), fps
+
+
+def check_mp4_complete(path) -> None:
+  """The top-level MP4 boxes must tile the file exactly and include 'moov'. FFmpeg decodes some
+  truncated files without complaint (a clipped index or last frame), so this catches them first."""
+  total, offset, kinds = os.path.getsize(path), 0, []
+  with open(path, "rb") as handle:
+    while offset < total:
+      handle.seek(offset)
+      header = handle.read(16)
+      if len(header) < 8:
+        fail(path, "file", "complete MP4 boxes", f"{total - offset} stray bytes at offset {offset} (truncated)")
+      size, kind = int.from_bytes(header[:4], "big"), header[4:8].decode("latin-1")
+      if size == 1 and len(header) == 16:  # 64-bit size follows the type
+        size = int.from_bytes(header[8:16], "big")
+      elif size == 0:  # the box runs to the end of the file
+        size = total - offset
+      if size < 8 or offset + size > total:
+        fail(path, "file", "complete MP4 boxes",
+             f"box {kind!r} at offset {offset} declaring {size} bytes with {total - offset} left (truncated)")
+      kinds.append(kind)
+      offset += size
+  if "moov" not in kinds:
+    fail(path, "file", "an MP4 with a 'moov' index box", f"top-level boxes {kinds}")

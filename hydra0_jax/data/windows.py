@@ -37,7 +37,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hydra0_jax.data import layout
+from hydra0_jax.data import actions, layout
 from hydra0_jax.flow import video as flow_video
 from hydra0_jax.flow.camera import scale_intrinsics
 from hydra0_jax.flow.tracks import EMBODIMENT
@@ -125,7 +125,7 @@ def _resample_states(states: layout.States, position: np.ndarray, mode: str) -> 
   else:
     raise ValueError(f"states: expected 'nearest' or 'linear', got {mode!r}")
   e = np.shape(pose)[1]
-  action = layout.relative_ee_action(pose, gripper) if len(position) >= 2 else np.zeros((0, e, 10))
+  action = actions.relative_ee_action(pose, gripper) if len(position) >= 2 else np.zeros((0, e, 10))
   return layout.States(qpos=qpos, joint_targets=targets, ee_pose=pose, gripper=gripper,
                        ee_names=tuple(states.ee_names), ee_action=action)
 

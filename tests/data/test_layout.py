@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from hydra0_jax.data import layout, video_io
+from hydra0_jax.data import actions, layout, video_io
 from hydra0_jax.flow.egomotion import query_grid
 from hydra0_jax.flow.tracks import ActionFlow
 
@@ -87,7 +87,7 @@ def test_round_trip_is_bit_exact(tmp_path):
     np.testing.assert_array_equal(getattr(back.states, field), getattr(episode.states, field))
   assert back.states.ee_names == episode.states.ee_names
   np.testing.assert_array_equal(back.states.ee_action,
-                                layout.relative_ee_action(episode.states.ee_pose, episode.states.gripper))
+                                actions.relative_ee_action(episode.states.ee_pose, episode.states.gripper))
   assert list(back.cameras) == ["front", "wrist"]
   for name, want in episode.cameras.items():
     got = back.cameras[name]
@@ -304,21 +304,21 @@ def _reference_action(pose, gripper):
 def test_relative_ee_action_matches_scipy_and_inverts():
   rng = np.random.default_rng(8)
   states = random_states(rng, 12, ends=3)
-  action = layout.relative_ee_action(states.ee_pose, states.gripper)
+  action = actions.relative_ee_action(states.ee_pose, states.gripper)
   assert action.shape == (11, 3, 10)
   for e in range(3):
     np.testing.assert_allclose(action[:, e], _reference_action(states.ee_pose[:, e], states.gripper[:, e]),
                                atol=1e-12)
-  single = layout.relative_ee_action(states.ee_pose[:, 1], states.gripper[:, 1])
+  single = actions.relative_ee_action(states.ee_pose[:, 1], states.gripper[:, 1])
   np.testing.assert_allclose(single, action[:, 1], atol=1e-12)
-  poses, gripper = layout.integrate_ee_action(states.ee_pose[0], action, states.gripper[0])
+  poses, gripper = actions.integrate_ee_action(states.ee_pose[0], action, states.gripper[0])
   np.testing.assert_allclose(poses[..., :3], states.ee_pose[..., :3], atol=1e-9)
   sign = np.sign(np.sum(poses[..., 3:] * states.ee_pose[..., 3:], -1, keepdims=True))  # q and -q agree
   np.testing.assert_allclose(poses[..., 3:] * sign, states.ee_pose[..., 3:], atol=1e-9)
   assert (poses[..., 3] >= 0).all()
   np.testing.assert_allclose(gripper, states.gripper, atol=0)
   with pytest.raises(ValueError, match="relative_ee_action: expected ee_pose"):
-    layout.relative_ee_action(states.ee_pose[:, :, :6], states.gripper)
+    actions.relative_ee_action(states.ee_pose[:, :, :6], states.gripper)
 
 
 def test_matrix_to_quaternion_near_every_branch():
@@ -326,5 +326,5 @@ def test_matrix_to_quaternion_near_every_branch():
   rng = np.random.default_rng(9)
   vectors = np.concatenate([np.eye(3) * (np.pi - 1e-7), rng.normal(size=(20, 3)), np.zeros((1, 3))])
   want = Rotation.from_rotvec(vectors)
-  got = layout._matrix_to_quat(want.as_matrix())
+  got = actions.matrix_to_quat(want.as_matrix())
   np.testing.assert_allclose(np.abs(np.sum(got[:, [1, 2, 3, 0]] * want.as_quat(), -1)), 1, atol=1e-12)

@@ -11,7 +11,7 @@ import pytest
 from scipy.spatial.transform import Rotation, Slerp
 from test_layout import random_episode, random_quaternions
 
-from hydra0_jax.data import layout, windows
+from hydra0_jax.data import actions, layout, windows
 from hydra0_jax.flow.tracks import ActionFlow
 
 
@@ -92,7 +92,7 @@ def test_resample_episode_nearest_and_downscale():
     np.testing.assert_allclose(got.query_points, source.query_points * 0.5)
     assert got.latents == {}  # latents cannot follow a resampling
   np.testing.assert_array_equal(out.states.qpos, episode.states.qpos[index])
-  np.testing.assert_allclose(out.states.ee_action, layout.relative_ee_action(episode.states.ee_pose[index],
+  np.testing.assert_allclose(out.states.ee_action, actions.relative_ee_action(episode.states.ee_pose[index],
                                                                             episode.states.gripper[index]))
   same = windows.resample_episode(episode)
   np.testing.assert_array_equal(same.cameras["front"].video, episode.cameras["front"].video)
@@ -261,5 +261,5 @@ def test_index_file_windows_and_load_window(tmp_path):
   np.testing.assert_array_equal(window.cameras["front"].video, episodes[0].cameras["front"].video[index[8:16]])
   np.testing.assert_allclose(np.asarray(window.cameras["front"].flow.tracks),
                              np.asarray(episodes[0].cameras["front"].flow.tracks)[index[8:16]])
-  np.testing.assert_allclose(window.states.ee_action, layout.relative_ee_action(
+  np.testing.assert_allclose(window.states.ee_action, actions.relative_ee_action(
       episodes[0].states.ee_pose[index[8:16]], episodes[0].states.gripper[index[8:16]]))

@@ -1,0 +1,82 @@
+"""File helpers shared by the data package: one error format ("<file>: <field>: expected ..., got ..."),
+atomic JSON writes, validated JSON and .npz reads (never unpickling), and fsyncs that make renames durable.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import zipfile
+import zlib
+from typing import Sequence
+
+import numpy as np
+
+
+def fail(where: str, field: str, expected, got):
+  raise ValueError(f"{where}: {field}: expected {expected}, got {got}")
+
+
+def require_keys(where: str, record, keys) -> None:
+  if not isinstance(record, dict):
+    fail(where, "record", "a JSON object", type(record).__name__)
+  for key in keys:
+    if key not in record:
+      fail(where, key, "a field of this name", f"fields {sorted(record)}")
+
+
+def write_json(path: str, record: dict) -> None:
+  """Atomic JSON write: a temporary file in the same folder, fsynced, then renamed over `path`."""
+  fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".json", dir=os.path.dirname(os.path.abspath(path)))
+  try:
+    with os.fdopen(fd, "w") as handle:
+      json.dump(record, handle, indent=1, sort_keys=False, allow_nan=False)
+      handle.flush()
+      os.fsync(handle.fileno())
+    os.replace(tmp, path)
+  except BaseException:
+    if os.path.exists(tmp):
+      os.remove(tmp)
+    raise
+
+
+def read_json(path: str):
+  if not os.path.isfile(path):
+    fail(path, "file", "a JSON file", "no such file")
+  try:
+    with open(path) as handle:
+      return json.load(handle)
+  except (json.JSONDecodeError, UnicodeDecodeError) as err:
+    fail(path, "json", "valid JSON", f"{type(err).__name__}: {err}")
+
+
+def load_npz(path: str, required: Sequence[str], optional: Sequence[str] = ()) -> dict[str, np.ndarray]:
+  """Reads only the named fields of an .npz (never unpickling); missing or corrupt files name the file."""
+  if not os.path.isfile(path):
+    fail(path, "file", "an .npz file", "no such file")
+  try:
+    with np.load(path, allow_pickle=False) as archive:
+      for key in required:
+        if key not in archive.files:
+          fail(path, key, "a field of this name", f"fields {sorted(archive.files)}")
+      return {key: archive[key] for key in (*required, *optional) if key in archive.files}
+  except (OSError, EOFError, zipfile.BadZipFile, zlib.error) as err:
+    fail(path, "file", "a readable .npz archive", f"{type(err).__name__}: {err}")
+
+
+def fsync_tree(folder: str) -> None:
+  """Flushes every file and folder below `folder` so that the rename publishes complete data."""
+  for dirpath, _, files in os.walk(folder):
+    for name in files:
+      with open(os.path.join(dirpath, name), "rb") as handle:
+        os.fsync(handle.fileno())
+    fsync_dir(dirpath)
+
+
+def fsync_dir(folder: str) -> None:
+  fd = os.open(folder, os.O_RDONLY)
+  try:
+    os.fsync(fd)
+  finally:
+    os.close(fd)

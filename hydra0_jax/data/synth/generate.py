@@ -1,0 +1,350 @@
+"""The built-in MuJoCo multi-embodiment corpus: scene assembly, rendering, exact tracks, episodes (paper §3).
+
+One episode = one procedural scene (an embodiment from embodiments.py, a table, 1-3 objects, randomised
+lighting, table / floor / sky colours and external look-at cameras) and one scripted task (tasks.py). Every
+camera is rendered with `mujoco.Renderer` at 16 fps (RGB, z-depth, geom segmentation). Ground-truth
+tracks follow the geometry-aware route of §2.1 applied to every body: query-grid pixels of frame 0 are
+unprojected with the rendered depth and attached to the body the segmentation shows
+(`surface.points_from_depth`; category robot 1, objects 2, scene 0), then moved by recorded-state forward
+kinematics and depth-tested per frame (`kinematic.recorded_flow`, C API, depth buffer).
+
+Episode i of a run with seed S draws everything from `np.random.default_rng([S, i])`, so it is the same
+whatever the worker count or order; `write_episode` is atomic, so a rerun skips finished episodes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from typing import Sequence
+
+import numpy as np
+
+from hydra0_jax.data.synth import embodiments as emb_lib
+from hydra0_jax.data.synth import objects as obj_lib
+from hydra0_jax.data.synth import tasks as task_lib
+from hydra0_jax.data.synth.arm import _look_at_xyaxes
+from hydra0_jax.flow.tracks import OBJECT
+
+FPS = 16.0
+TIMESTEP = 0.0025  # 25 physics steps per video frame
+LICENSE = "CC-BY-4.0 (generated)"
+EXTERNAL_CAMERAS = ("ext0", "ext1", "ext2")
+CAMERAS = EXTERNAL_CAMERAS + (emb_lib.WRIST_CAMERA,)
+
+
+@dataclasses.dataclass(frozen=True)
+class Preset:
+  name: str
+  width: int
+  height: int
+  num_frames: int
+  grid: int  # query grid rows = cols
+  external_cameras: int
+  shadows: bool = True  # shadow maps cost ~35 ms per RGB frame under CPU (software EGL) rendering
+  wrist: bool = True
+  lossless: bool = False
+
+
+PRESETS = {
+    "tiny": Preset("tiny", 64, 64, 17, 16, 1, shadows=False),
+    "small": Preset("small", 224, 128, 81, 64, 2),
+    "paper": Preset("paper", 832, 480, 81, 128, 3),
+}
+
+
+def get_preset(name: str) -> Preset:
+  if name not in PRESETS:
+    raise ValueError(f"preset: expected one of {list(PRESETS)}, got {name!r}")
+  return PRESETS[name]
+
+
+def episode_id(index: int) -> str:
+  return f"ep{index:06d}"
+
+
+def episode_rng(seed: int, index: int) -> np.random.Generator:
+  return np.random.default_rng([int(seed), int(index)])
+
+
+# ------------------------------------------------------------------------------------------ scene
+
+
+def _colour(rng, low, high) -> str:
+  return " ".join(f"{v:.3f}" for v in rng.uniform(low, high, 3))
+
+
+def random_cameras(rng: np.random.Generator, count: int, centre=(0.42, 0.0, 0.05)) -> str:
+  """`count` fixed look-at cameras on random positions around the table (front half, so robots that
+  stand at x = 0 face them), looking at a jittered workspace centre."""
+  cams = []
+  for k in range(count):
+    azimuth = rng.uniform(-1.3, 1.3) + (0.0 if k % 2 == 0 else rng.choice([-0.4, 0.4]))
+    distance, height = rng.uniform(0.75, 1.15), rng.uniform(0.4, 0.85)
+    target = np.asarray(centre) + rng.uniform(-0.05, 0.05, 3)
+    eye = target + np.array([distance * np.cos(azimuth), distance * np.sin(azimuth), height])
+    fovy = rng.uniform(42, 58)
+    cams.append(f'<camera name="{EXTERNAL_CAMERAS[k]}" pos="{eye[0]:.4f} {eye[1]:.4f} {eye[2]:.4f}" '
+                f'xyaxes="{_look_at_xyaxes(eye, target)}" fovy="{fovy:.2f}"/>')
+  return "".join(cams)
+
+
+def scene_xml(emb: emb_lib.Embodiment, specs: Sequence[obj_lib.ObjectSpec], rng: np.random.Generator,
+              external_cameras: int, *, offsize: int = 1024) -> str:
+  """The whole scene: embodiment + table + objects + lights + cameras, with randomised appearance."""
+  obj_assets, obj_bodies = obj_lib.objects_xml(list(specs))
+  key = rng.uniform([-0.6, -0.8, 1.6], [1.2, 0.8, 2.4])
+  fill = rng.uniform([-0.8, -1.0, 1.0], [0.8, 1.0, 1.8])
+  return f"""<mujoco model="synth_{emb.name}">
+  <compiler angle="radian" autolimits="true"/>
+  <option timestep="{TIMESTEP}" integrator="implicitfast"/>
+  <visual><global offwidth="{offsize}" offheight="{offsize}"/><quality shadowsize="1024"/>
+    <headlight ambient="{_colour(rng, 0.05, 0.25)}" diffuse="{_colour(rng, 0.2, 0.5)}"/></visual>
+  <default>{emb.defaults}</default>
+  <asset>
+    <texture name="sky" type="skybox" builtin="gradient" rgb1="{_colour(rng, 0.3, 0.9)}" rgb2="{_colour(rng, 0.0, 0.3)}" width="64" height="64"/>
+    <texture name="table_tex" type="2d" builtin="checker" rgb1="{_colour(rng, 0.3, 0.8)}" rgb2="{_colour(rng, 0.3, 0.8)}" width="128" height="128"/>
+    <material name="table_mat" texture="table_tex" texrepeat="{rng.integers(2, 8)} {rng.integers(2, 8)}"/>
+    <material name="floor_mat" rgba="{_colour(rng, 0.1, 0.6)} 1"/>
+    {emb.assets}{obj_assets}
+  </asset>
+  <worldbody>
+    <light name="key" pos="{key[0]:.3f} {key[1]:.3f} {key[2]:.3f}" dir="{-key[0] + 0.4:.3f} {-key[1]:.3f} {-key[2]:.3f}" diffuse="{_colour(rng, 0.5, 0.9)}"/>
+    <light name="fill" pos="{fill[0]:.3f} {fill[1]:.3f} {fill[2]:.3f}" dir="{-fill[0] + 0.4:.3f} {-fill[1]:.3f} {-fill[2]:.3f}" diffuse="{_colour(rng, 0.1, 0.4)}"/>
+    <geom name="floor" type="plane" size="3 3 0.05" pos="0 0 -0.75" material="floor_mat"/>
+    <geom name="table" type="box" size="0.8 0.7 0.02" pos="0.35 0 -0.02" material="table_mat" contype="1" conaffinity="3"/>
+    {random_cameras(rng, external_cameras)}
+    {emb.body}{obj_bodies}
+  </worldbody>
+  <equality>{emb.equality}</equality>
+  <actuator>{emb.actuators}</actuator>
+</mujoco>
+"""
+
+
+def build(emb: emb_lib.Embodiment, specs, rng, external_cameras: int):
+  """(model, data at the embodiment's home pose, forward-evaluated)."""
+  import mujoco
+
+  model = mujoco.MjModel.from_xml_string(scene_xml(emb, specs, rng, external_cameras))
+  data = mujoco.MjData(model)
+  for joint, value in emb.home_qpos:
+    data.qpos[model.jnt_qposadr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, joint)]] = value
+  for body, pos, quat, joint in emb.mocap_home:
+    mocap = model.body_mocapid[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, body)]
+    data.mocap_pos[mocap], data.mocap_quat[mocap] = pos, quat
+    adr = model.jnt_qposadr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, joint)]
+    data.qpos[adr:adr + 7] = (*pos, *quat)
+  for a in range(model.nu):  # servos start on their joints' home values
+    data.ctrl[a] = data.qpos[model.jnt_qposadr[model.actuator_trnid[a, 0]]]
+  mujoco.mj_forward(model, data)
+  return model, data
+
+
+# --------------------------------------------------------------------------------------- rendering
+
+
+def render_camera(renderer, model, qpos, mocap_pos, mocap_quat, camera: str, *, shadows: bool = True):
+  """(rgb[T, H, W, 3] uint8, depth[T, H, W] float32 m, segmentation[T, H, W] int32 geom ids, -1 none)."""
+  import mujoco
+
+  from hydra0_jax.flow.states import iter_states
+
+  cid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
+  renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = bool(shadows)
+  rgb, depth, seg = [], [], []
+  for _, data in iter_states(model, qpos, mocap_pos, mocap_quat):
+    renderer.update_scene(data, camera=cid)
+    renderer.disable_depth_rendering()
+    renderer.disable_segmentation_rendering()
+    rgb.append(renderer.render().copy())
+    renderer.enable_depth_rendering()
+    depth.append(renderer.render().astype(np.float32))
+    renderer.disable_depth_rendering()
+    renderer.enable_segmentation_rendering()
+    raw = renderer.render()
+    seg.append(np.where(raw[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM), raw[..., 0], -1).astype(np.int32))
+    renderer.disable_segmentation_rendering()
+  return np.stack(rgb), np.stack(depth), np.stack(seg)
+
+
+# ---------------------------------------------------------------------------------------- episodes
+
+
+def choose(rng: np.random.Generator, embodiment: str | None, task: str | None) -> tuple[str, str]:
+  """The episode's embodiment (uniform over all, the held-out one included) and task."""
+  name = embodiment or str(rng.choice(list(emb_lib.EMBODIMENTS)))
+  emb = emb_lib.get(name)
+  return name, task or str(rng.choice(list(emb.tasks)))
+
+
+def episode_scene(preset: Preset | str, seed: int, index: int, *, embodiment: str | None = None,
+                  task: str | None = None):
+  """The scene of episode `index`: (rng after the scene draws, embodiment name, task, Embodiment,
+  object specs, model, data at home). The first draws of the episode's generator; tests rebuild the
+  model with it to interpret stored segmentation (geom ids)."""
+  preset = get_preset(preset) if isinstance(preset, str) else preset
+  rng = episode_rng(seed, index)
+  name, task = choose(rng, embodiment, task)
+  emb = emb_lib.get(name)
+  specs = obj_lib.random_objects(rng, int(rng.integers(1, 4)), emb.workspace)
+  model, data = build(emb, specs, rng, preset.external_cameras)
+  return rng, name, task, emb, specs, model, data
+
+
+def place_effectors(rng: np.random.Generator, controller: task_lib.Controller, data) -> np.ndarray:
+  """Randomised frame-0 pose: each effector near its home xy, at a random height above the objects.
+  Returns the sites' positions [E, 3] reached."""
+  sites = np.array([data.site_xpos[e["site"]] for e in controller.effectors])
+  start = sites + rng.uniform(-0.04, 0.04, sites.shape)
+  start[:, 2] = rng.uniform(0.12, 0.22, len(sites))
+  controller.place_start(data, start)
+  return np.array([data.site_xpos[e["site"]] for e in controller.effectors])
+
+
+def make_episode(preset: Preset | str, seed: int, index: int, *, embodiment: str | None = None,
+                 task: str | None = None, shadows: bool | None = None):
+  """Simulates, renders and tracks episode `index` of seed `seed`; returns a `layout.Episode`.
+  shadows: None takes the preset's."""
+  import mujoco
+
+  from hydra0_jax.data import layout
+  from hydra0_jax.flow import camera as camera_lib
+  from hydra0_jax.flow import egomotion, kinematic, surface
+
+  preset = get_preset(preset) if isinstance(preset, str) else preset
+  shadows = preset.shadows if shadows is None else bool(shadows)
+  rng, name, task, emb, specs, model, data = episode_scene(preset, seed, index, embodiment=embodiment, task=task)
+  controller = task_lib.Controller(model, emb)
+  sites = place_effectors(rng, controller, data)
+  duration = (preset.num_frames - 1) / FPS
+  plan = task_lib.make_plan(task, rng, emb, sites, specs, duration)
+  result = task_lib.simulate(model, data, controller, plan, sites, preset.num_frames, FPS)
+  xpos, _ = kinematic.body_poses_cpu(model, result["qpos"], result["mocap_pos"], result["mocap_quat"])
+  object_ids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, s.name) for s in specs]
+  success = task_lib.evaluate(plan, result, xpos[:, object_ids], specs)
+
+  mocap = (result["mocap_pos"], result["mocap_quat"]) if model.nmocap else (None, None)
+  cameras = list(EXTERNAL_CAMERAS[:preset.external_cameras])
+  if preset.wrist and emb.has_wrist_camera:
+    cameras.append(emb_lib.WRIST_CAMERA)
+  query = egomotion.query_grid(preset.height, preset.width, preset.grid, preset.grid)
+  frame0 = mujoco.MjData(model)
+  frame0.qpos[:] = result["qpos"][0]
+  if model.nmocap:
+    frame0.mocap_pos[:], frame0.mocap_quat[:] = mocap[0][0], mocap[1][0]
+  mujoco.mj_forward(model, frame0)
+  categories = {s.name: int(OBJECT) for s in specs}
+  streams = {}
+  renderer = mujoco.Renderer(model, preset.height, preset.width)
+  try:
+    for cam in cameras:
+      rgb, depth, seg = render_camera(renderer, model, result["qpos"], *mocap, cam, shadows=shadows)
+      points = surface.points_from_depth(model, frame0, cam, preset.width, preset.height, query, depth[0], seg[0],
+                                         roots=list(emb.roots), body_category=categories)
+      flow = kinematic.recorded_flow(model, result["qpos"], points, cam, preset.width, preset.height,
+                                     backend="cpu", depth="render", mocap_pos=mocap[0], mocap_quat=mocap[1])
+      K = camera_lib.intrinsics_from_mujoco(model, cam, preset.width, preset.height)
+      T_CW = camera_lib.extrinsics_sequence(model, cam, result["qpos"], *mocap)
+      moving = cam == emb_lib.WRIST_CAMERA
+      streams[cam] = layout.CameraData(K=K, T_CW=T_CW if moving else T_CW[0], flow=flow, query_points=query,
+                                       video=rgb, query_grid=(preset.grid, preset.grid), depth=depth,
+                                       segmentation=seg)
+  finally:
+    renderer.close()
+  states = layout.States(qpos=result["qpos"], joint_targets=result["ctrl"], ee_pose=result["ee_pose"],
+                         gripper=result["gripper"], ee_names=tuple(e.site for e in emb.effectors))
+  extra = {"preset": preset.name, "generator": "hydra0_jax.data.synth", "shadows": shadows, "index": int(index),
+           "seed_pair": [int(seed), int(index)], "skill": round(plan.skill, 4), "direction": plan.direction,
+           "objects": [dataclasses.asdict(s) for s in specs], "target_object": specs[plan.target].name,
+           "goal": plan.goal.tolist(), "held_out": emb.held_out,
+           "segmentation": "MuJoCo geom ids, -1 background"}
+  if model.nmocap:  # mocap poses are not in qpos; kept so the tracks can be recomputed from the states
+    extra["mocap_pos"] = np.round(result["mocap_pos"], 6).tolist()
+    extra["mocap_quat"] = np.round(result["mocap_quat"], 6).tolist()
+  return layout.Episode(episode_id=episode_id(index), embodiment_id=name, task_id=task, caption=plan.caption,
+                        fps=FPS, states=states, cameras=streams, success=bool(success), seed=int(seed),
+                        extra=extra)
+
+
+# -------------------------------------------------------------------------------------- the corpus
+
+
+def split_of(seed: int, index: int, embodiment: str) -> str:
+  """Held-out embodiments go to test; the rest 80/10/10 train/val/test by a hash of (seed, index)."""
+  if emb_lib.get(embodiment).held_out:
+    return "test"
+  u = np.random.default_rng([int(seed), int(index), 7]).uniform()
+  return "train" if u < 0.8 else ("val" if u < 0.9 else "test")
+
+
+def manifest_for(preset: Preset, seed: int, plan: dict[int, str]):
+  from hydra0_jax.data import layout
+
+  embodiments = {}
+  for name in emb_lib.EMBODIMENTS:
+    emb = emb_lib.get(name)
+    embodiments[name] = ("held_out: " if emb.held_out else "") + emb.description
+  splits = {s: [] for s in layout.SPLITS}
+  for index, name in sorted(plan.items()):
+    splits[split_of(seed, index, name)].append(episode_id(index))
+  held = [n for n in emb_lib.EMBODIMENTS if emb_lib.get(n).held_out]
+  return layout.Manifest(
+      name=f"hydra0_synth_{preset.name}", fps=FPS, resolution=(preset.width, preset.height),
+      embodiments=embodiments, cameras=CAMERAS, splits=splits, license=LICENSE,
+      description=(f"Built-in MuJoCo multi-embodiment corpus, preset {preset.name}, seed {seed}. "
+                   f"held_out embodiments (zero-shot tests only): {', '.join(held)}."))
+
+
+def _work(args) -> str:
+  root, preset, seed, index, embodiment, task, shadows = args
+  from hydra0_jax.data import layout
+
+  layout.write_episode(root, make_episode(preset, seed, index, embodiment=embodiment, task=task, shadows=shadows),
+                       lossless=get_preset(preset).lossless)
+  return episode_id(index)
+
+
+def _init_worker():
+  os.environ.setdefault("MUJOCO_GL", "egl")
+  os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+  os.environ.setdefault("JAX_PLATFORMS", "cpu")
+
+
+def generate(root, preset: str, episodes: int, *, seed: int = 0, workers: int = 1,
+             embodiments: Sequence[str] | None = None, task: str | None = None, shadows: bool | None = None,
+             progress: bool = True) -> list[str]:
+  """Writes episodes 0..episodes-1 under `root` (skipping finished ones) and the manifest; returns the
+  ids written by this call. `embodiments` restricts the mix (episode i then uses embodiments[i % len])."""
+  from hydra0_jax.data import layout
+
+  preset_obj = get_preset(preset)
+  if episodes < 0 or workers < 1:
+    raise ValueError(f"episodes/workers: expected episodes >= 0 and workers >= 1, got {episodes} and {workers}")
+  for name in embodiments or ():
+    emb_lib.get(name)
+  fixed = {i: (embodiments[i % len(embodiments)] if embodiments else None) for i in range(episodes)}
+  # The embodiment of every episode is known up front (its first draw), so the manifest's splits are too.
+  plan = {i: fixed[i] or choose(episode_rng(seed, i), None, None)[0] for i in range(episodes)}
+  layout.write_manifest(root, manifest_for(preset_obj, seed, plan))
+  done = set(layout.list_episodes(root))
+  todo = [(os.fspath(root), preset, seed, i, fixed[i], task, shadows) for i in range(episodes) if episode_id(i) not in done]
+  written = []
+  from tqdm import tqdm
+
+  bar = tqdm(total=episodes, initial=episodes - len(todo), desc=f"synth {preset}", unit="ep", disable=not progress)
+  if workers == 1:
+    _init_worker()
+    for args in todo:
+      written.append(_work(args))
+      bar.update(1)
+  else:
+    import multiprocessing
+
+    # spawn, not fork: each worker gets a fresh EGL context and no inherited JAX threads.
+    with multiprocessing.get_context("spawn").Pool(workers, initializer=_init_worker) as pool:
+      for done_id in pool.imap_unordered(_work, todo):
+        written.append(done_id)
+        bar.update(1)
+  bar.close()
+  return sorted(written)

@@ -22,7 +22,7 @@ GRIPPER_OPEN = 0.04
 HOME_ARM_QPOS = np.array([0.0, 0.2731, 0.0, 2.0062, 0.0, -0.7056, 0.0])
 
 
-def _look_at_xyaxes(eye, target, up=(0.0, 0.0, 1.0)) -> str:
+def look_at_xyaxes(eye, target, up=(0.0, 0.0, 1.0)) -> str:
   """MuJoCo `xyaxes` for a camera at `eye` looking at `target` (camera looks along its -z)."""
   eye, target, up = (np.asarray(v, float) for v in (eye, target, up))
   back = eye - target
@@ -63,8 +63,8 @@ def arm_scene_xml(num_blocks: int = 2, *, timestep: float = 0.0025, cameras: boo
   cams = ""
   if cameras:
     cams = f"""
-    <camera name="front" pos="1.45 -0.65 0.9" xyaxes="{_look_at_xyaxes((1.45, -0.65, 0.9), (0.3, 0.0, 0.25))}" fovy="50"/>
-    <camera name="side" pos="0.35 -1.2 0.55" xyaxes="{_look_at_xyaxes((0.35, -1.2, 0.55), (0.35, 0.0, 0.25))}" fovy="55"/>"""
+    <camera name="front" pos="1.45 -0.65 0.9" xyaxes="{look_at_xyaxes((1.45, -0.65, 0.9), (0.3, 0.0, 0.25))}" fovy="50"/>
+    <camera name="side" pos="0.35 -1.2 0.55" xyaxes="{look_at_xyaxes((0.35, -1.2, 0.55), (0.35, 0.0, 0.25))}" fovy="55"/>"""
   # Link lengths follow the Franka Panda's DH offsets, shortened slightly.
   return f"""<mujoco model="arm_scene">
   <compiler angle="radian" autolimits="true"/>

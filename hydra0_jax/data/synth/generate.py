@@ -23,7 +23,7 @@ import numpy as np
 from hydra0_jax.data.synth import embodiments as emb_lib
 from hydra0_jax.data.synth import objects as obj_lib
 from hydra0_jax.data.synth import tasks as task_lib
-from hydra0_jax.data.synth.arm import _look_at_xyaxes
+from hydra0_jax.data.synth.arm import look_at_xyaxes
 from hydra0_jax.flow.tracks import OBJECT
 
 FPS = 16.0
@@ -85,7 +85,7 @@ def random_cameras(rng: np.random.Generator, count: int, centre=(0.42, 0.0, 0.05
     eye = target + np.array([distance * np.cos(azimuth), distance * np.sin(azimuth), height])
     fovy = rng.uniform(42, 58)
     cams.append(f'<camera name="{EXTERNAL_CAMERAS[k]}" pos="{eye[0]:.4f} {eye[1]:.4f} {eye[2]:.4f}" '
-                f'xyaxes="{_look_at_xyaxes(eye, target)}" fovy="{fovy:.2f}"/>')
+                f'xyaxes="{look_at_xyaxes(eye, target)}" fovy="{fovy:.2f}"/>')
   return "".join(cams)
 
 

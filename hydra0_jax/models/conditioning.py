@@ -37,7 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from hydra0_jax.models import dit
+from hydra0_jax.models import configs, dit
 from hydra0_jax.models.layers import Dense
 
 ADAPTER_KEY = "adapter"  # matched by lora.DEFAULT_TRAINABLE's r"(^|\.)adapters?(\.|_|$)"
@@ -113,7 +113,7 @@ def motion_channels(motion_feature, gate) -> jax.Array:
 class SideInputAdapter(nnx.Module):
   """[M | g] -> patchify (DiT patch) -> zero-initialised Dense -> `side_tokens[B, tokens, D]`."""
 
-  def __init__(self, config: dit.DiTConfig, spec: SideInput, *, rngs: nnx.Rngs):
+  def __init__(self, config: configs.DiTConfig, spec: SideInput, *, rngs: nnx.Rngs):
     self.patch, self.channels = config.patch, spec.channels
     self.proj = Dense(math.prod(config.patch) * spec.in_channels, config.dim, axes=("patch", "embed"),
                       dtype=config.compute_dtype, param_dtype=config.storage_dtype,
@@ -129,7 +129,7 @@ class ActionAdapter(nnx.Module):
 
   fp32 like the rest of the time path (its output is added to the fp32 time embedding e)."""
 
-  def __init__(self, config: dit.DiTConfig, spec: NativeAction, *, rngs: nnx.Rngs):
+  def __init__(self, config: configs.DiTConfig, spec: NativeAction, *, rngs: nnx.Rngs):
     hidden = spec.hidden or 4 * config.dim
     kw = dict(dtype=jnp.float32, param_dtype=config.storage_dtype, rngs=rngs)
     self.action_dim = spec.action_dim
@@ -153,18 +153,18 @@ def _module_class(spec):
 
 
 @functools.lru_cache(maxsize=32)
-def _graphdef(config: dit.DiTConfig, spec):
+def _graphdef(config: configs.DiTConfig, spec):
   cls = _module_class(spec)
   return nnx.graphdef(nnx.eval_shape(lambda: cls(config, spec, rngs=nnx.Rngs(0))))
 
 
 @functools.lru_cache(maxsize=32)
-def _init(config: dit.DiTConfig, spec):
+def _init(config: configs.DiTConfig, spec):
   cls = _module_class(spec)
   return jax.jit(lambda k: nnx.state(cls(config, spec, rngs=nnx.Rngs(params=k))))
 
 
-def init_adapter(config: dit.DiTConfig, spec: SideInput | NativeAction, key: jax.Array) -> nnx.State:
+def init_adapter(config: configs.DiTConfig, spec: SideInput | NativeAction, key: jax.Array) -> nnx.State:
   """Fresh adapter parameters (zero output at init); attach with `with_adapter`."""
   return _init(config, spec)(key)
 
@@ -182,7 +182,7 @@ def split_adapter(params: nnx.State) -> tuple[nnx.State, nnx.State | None]:
   return backbone, params.get(ADAPTER_KEY)
 
 
-def adapter_conditions(config: dit.DiTConfig, spec, adapter_params: nnx.State, latents_shape, *,
+def adapter_conditions(config: configs.DiTConfig, spec, adapter_params: nnx.State, latents_shape, *,
                        motion=None, latent_actions=None) -> dict[str, jax.Array]:
   """The DiT condition hooks an adapter produces: `{"side_tokens": ...}` (SideInput, from
   `motion = (M, g)`) or `{"time_bias": [B, T, D]}` (NativeAction, from `latent_actions[B, T, A]`)."""
@@ -200,7 +200,7 @@ def adapter_conditions(config: dit.DiTConfig, spec, adapter_params: nnx.State, l
   return {"time_bias": module(latent_actions)}
 
 
-def apply(config: dit.DiTConfig, spec, params: nnx.State, latents, timesteps, context, *, motion=None,
+def apply(config: configs.DiTConfig, spec, params: nnx.State, latents, timesteps, context, *, motion=None,
           latent_actions=None, **dit_kwargs):
   """The conditioned DiT as a pure function: `dit.apply` with the adapter's input.
 
@@ -274,20 +274,20 @@ def i2v_input(noisy, condition) -> jax.Array:
   return jnp.concatenate([noisy, jnp.asarray(condition, noisy.dtype)], axis=-1)
 
 
-def i2v_expert_conditions(config: dit.DiTConfig, pristine, motion_feature, gate) -> dict[str, jax.Array]:
+def i2v_expert_conditions(config: configs.DiTConfig, pristine, motion_feature, gate) -> dict[str, jax.Array]:
   """`{high: motion condition, low: pristine condition}` keyed by `config.experts` (paper appendix
   "Wan2.2 Implementation": the pristine condition is restored at the expert switch)."""
-  dit._need_experts(config)
+  configs.need_experts(config)
   high, low = config.experts
   return {high: i2v_motion_condition(pristine, motion_feature, gate), low: i2v_pristine_condition(pristine)}
 
 
-def i2v_condition_for(config: dit.DiTConfig, t, conditions: Mapping[str, jax.Array]) -> jax.Array:
-  """The condition of a concrete timestep's expert (`dit.expert_for`: t >= boundary -> high)."""
-  return conditions[dit.expert_for(config, t)]
+def i2v_condition_for(config: configs.DiTConfig, t, conditions: Mapping[str, jax.Array]) -> jax.Array:
+  """The condition of a concrete timestep's expert (`configs.expert_for`: t >= boundary -> high)."""
+  return conditions[configs.expert_for(config, t)]
 
 
-def i2v_two_expert(config: dit.DiTConfig, params: Mapping[str, nnx.State], context, pristine, motion_feature,
+def i2v_two_expert(config: configs.DiTConfig, params: Mapping[str, nnx.State], context, pristine, motion_feature,
                    gate, **dit_kwargs):
   """A `diffusion.samplers.TwoExpert` for Wan2.2 I2V-A14B: each expert's velocity_fn(x, t) runs
   `dit.apply(config, params[expert], i2v_input(x, its condition), t, context)`."""
@@ -330,7 +330,7 @@ def _widen_rows(value: jax.Array, patch_size: int, old: int, extra: int) -> jax.
   return jnp.concatenate([grouped, zeros], axis=-2).reshape(*lead, patch_size * (old + extra), n)
 
 
-def widen_patch_embedding(config: dit.DiTConfig, params, extra_channels: int):
+def widen_patch_embedding(config: configs.DiTConfig, params, extra_channels: int):
   """(config with in_channels + extra, params whose patch embedding takes the extra input channels
   (appended after the old ones) through zero rows): the output is unchanged for any extra input.
 
@@ -358,7 +358,7 @@ def widen_patch_embedding(config: dit.DiTConfig, params, extra_channels: int):
   return new_config, nnx.from_flat_state(list(flat.items()))
 
 
-def widen_for_side_concat(config: dit.DiTConfig, params, spec: SideConcat = SideConcat()):
+def widen_for_side_concat(config: configs.DiTConfig, params, spec: SideConcat = SideConcat()):
   """`widen_patch_embedding` by the side input's C + 1 channels (TI2V-5B: 48 -> 97)."""
   _check_positive(spec, "channels")
   return widen_patch_embedding(config, params, spec.in_channels)

@@ -19,9 +19,9 @@ from flax import nnx
 
 from hydra0_jax.data.actions import relative_ee_action
 from hydra0_jax.models import conditioning as cond
-from hydra0_jax.models import dit, lora
+from hydra0_jax.models import configs, dit, lora
 
-CONFIG = dit.CONFIGS["tiny"]  # 4 latent channels, dim 24, text_dim 16
+CONFIG = configs.CONFIGS["tiny"]  # 4 latent channels, dim 24, text_dim 16
 B, T, H, W = 2, 3, 4, 6
 _dit_apply = jax.jit(dit.apply, static_argnums=0)
 

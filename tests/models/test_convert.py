@@ -15,7 +15,7 @@ import pytest
 from flax import nnx
 
 from hydra0_jax.convert import diffusers_wan, load_pretrained
-from hydra0_jax.models import dit
+from hydra0_jax.models import configs, dit
 
 torch = pytest.importorskip("torch")
 diffusers = pytest.importorskip("diffusers")
@@ -145,7 +145,7 @@ def test_two_expert_pipeline_dir(saved, tmp_path):
   high, low = _flat(params["high"]), _flat(params["low"])
   assert not np.array_equal(high["head.proj.kernel"], low["head.proj.kernel"])
   np.testing.assert_array_equal(high["head.proj.kernel"], _flat(load_pretrained(path)[1])["head.proj.kernel"])
-  assert dit.expert_for(config, 950) == "high"
+  assert configs.expert_for(config, 950) == "high"
   with pytest.raises(ValueError, match="two-expert"):
     dit.apply(config, params, np.zeros((1, 1, 2, 2, 4)), np.zeros((1,)), np.zeros((1, 1, 16)))
 

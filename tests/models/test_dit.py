@@ -18,7 +18,7 @@ from flax import nnx
 
 from hydra0_jax.convert import load_pretrained
 from hydra0_jax.convert.diffusers_wan import num_parameters
-from hydra0_jax.models import attention, dit
+from hydra0_jax.models import attention, configs, dit
 
 torch = pytest.importorskip("torch")
 diffusers = pytest.importorskip("diffusers")
@@ -191,17 +191,17 @@ def test_bad_inputs_name_the_field(converted):
 
 def test_config_validation_and_experts():
   with pytest.raises(ValueError, match="remat"):
-    dataclasses.replace(dit.CONFIGS["tiny"], remat="sometimes")
+    dataclasses.replace(configs.CONFIGS["tiny"], remat="sometimes")
   with pytest.raises(ValueError, match="dim"):
-    dataclasses.replace(dit.CONFIGS["tiny"], dim=25)
-  a14b = dit.CONFIGS["wan2.2-i2v-a14b"]
-  assert [dit.expert_for(a14b, t) for t in (999, 900, 899.5, 113)] == ["high", "high", "low", "low"]
-  np.testing.assert_array_equal(np.asarray(dit.expert_index(a14b, jnp.array([950.0, 892.0]))), [0, 1])
+    dataclasses.replace(configs.CONFIGS["tiny"], dim=25)
+  a14b = configs.CONFIGS["wan2.2-i2v-a14b"]
+  assert [configs.expert_for(a14b, t) for t in (999, 900, 899.5, 113)] == ["high", "high", "low", "low"]
+  np.testing.assert_array_equal(np.asarray(configs.expert_index(a14b, jnp.array([950.0, 892.0]))), [0, 1])
   with pytest.raises(ValueError, match="experts"):
-    dit.expert_for(dit.CONFIGS["wan2.1-1.3b"], 500)
+    configs.expert_for(configs.CONFIGS["wan2.1-1.3b"], 500)
 
 
-def _count(cfg: dit.DiTConfig) -> int:
+def _count(cfg: configs.DiTConfig) -> int:
   """Closed form (notes motion_conditioning.md §3.1, plus biases, norms and embeddings)."""
   d, f, p = cfg.dim, cfg.ffn_dim, 4
   attn = 4 * (d * d + d) + 2 * d  # q, k, v, o with bias + RMSNorm of q and k (cross: k, v read the
@@ -216,7 +216,7 @@ def _count(cfg: dit.DiTConfig) -> int:
 @pytest.mark.parametrize("name,low,high", [("wan2.1-1.3b", 1.3e9, 1.5e9), ("wan2.2-ti2v-5b", 4.9e9, 5.1e9),
                                            ("wan2.2-i2v-a14b", 14.0e9, 14.5e9), ("cosmos2.5-2b", 1.8e9, 2.1e9)])
 def test_parameter_counts(name, low, high):
-  cfg = dit.CONFIGS[name]
+  cfg = configs.CONFIGS[name]
   abstract = dit.abstract_params(cfg)  # jax.eval_shape under nnx: no memory
   n = num_parameters(abstract)
   assert n == _count(cfg) and low < n < high
@@ -227,7 +227,7 @@ def test_parameter_counts(name, low, high):
 
 def test_logical_axes_metadata():
   names = {None, "embed", "mlp", "heads", "kv", "text_embed", "layers", "patch"}
-  for path, var in nnx.to_flat_state(dit.abstract_params(dit.CONFIGS["wan2.2-ti2v-5b"])):
+  for path, var in nnx.to_flat_state(dit.abstract_params(configs.CONFIGS["wan2.2-ti2v-5b"])):
     axes = var.get_metadata()["out_sharding"]
     assert len(axes) == len(var.shape) and set(axes) <= names, (path, axes)
     assert (path[0] == "blocks") == (axes[0] == "layers"), (path, axes)

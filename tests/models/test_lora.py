@@ -10,10 +10,10 @@ import optax
 import pytest
 from flax import nnx
 
-from hydra0_jax.models import dit, lora
+from hydra0_jax.models import configs, dit, lora
 from hydra0_jax.models.layers import Dense
 
-CONFIG = dit.CONFIGS["tiny"]
+CONFIG = configs.CONFIGS["tiny"]
 _apply = jax.jit(dit.apply, static_argnums=0)
 
 

@@ -33,7 +33,8 @@ import ml_dtypes
 import numpy as np
 from flax import nnx
 
-from hydra0_jax.models.dit import DiTConfig, abstract_params
+from hydra0_jax.models.configs import DiTConfig
+from hydra0_jax.models.dit import abstract_params
 
 Transform = Callable[[np.ndarray], np.ndarray]
 INDEX_FILE = "diffusion_pytorch_model.safetensors.index.json"

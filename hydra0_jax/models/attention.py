@@ -1,4 +1,4 @@
-"""Attention of the video DiT: 3D RoPE, masks, backends, the chunk KV cache and the attention modules.
+"""Attention of the video DiT: 3D RoPE, attention backends and the self-/cross-attention modules.
 
 Wan-style attention (paper appendix "Wan2.2 Implementation"; DESIGN §1.4, §1.6):
 - **3D RoPE**: head_dim d splits into t/h/w parts of d - 4(d//6), 2(d//6), 2(d//6) real dims (128 ->
@@ -6,39 +6,30 @@ Wan-style attention (paper appendix "Wan2.2 Implementation"; DESIGN §1.4, §1.6
   (frame, row, col) order. Angles are computed in fp32 (Wan uses float64): cos/sin differ by about
   1e-6 + 2^-24 * angle (2.6e-5 at frame 1000, far below bf16 resolution; tested), and chunk offsets
   may be traced values.
-- **Masks** (appendix "Autoregressive Conversion Details", notes/causal_dmd.md §1.1): full;
-  block-causal over chunks of latent frames; the teacher-forcing two-stream mask over `[clean ; noisy]`;
-  all optionally capped to `max_frames` visible frames as sink (the first chunk) + most recent window,
-  which is exactly what the KV-cache rollout sees. Masks are frozen descriptions whose `allowed(q, k)`
-  is pure integer arithmetic, so one rule serves numpy (tests), XLA (built in-graph from iotas) and
-  the splash kernel (evaluated inside the kernel).
+- **Masks** (`models/masks.py`): static descriptions (full, block-causal, teacher-forcing two-stream, all
+  optionally capped to the cache's sink + window view) that the backends below evaluate.
 - **Backends**: `jax.nn.dot_product_attention` with "xla" (CPU, reference) or "cudnn" (GPU, bf16/fp16),
   and Pallas splash attention on TPU ("splash"; exercised on CPU only in Pallas interpret mode).
-- **KV cache** (DESIGN §1.6: 7-latent chunks, 24-latent cap): per layer, a fixed buffer of
-  `max_frames` frame slots: the sink (chunk 0) and a ring of `max_frames - chunk_frames` frames. Chunk c
-  writes its frames into the slots of their absolute frame indices, so repeated calls for one chunk
-  (denoising steps, then the clean recache pass) overwrite the same slots. Chunks must be written in
-  order (each any number of times); then the ring holds exactly the most recent window.
+- **KV cache** (`models/kv_cache.py`): `SelfAttention` writes a chunk's K/V at its absolute chunk offset
+  and attends to the sink + window + itself.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from flax import nnx, struct
+from flax import nnx
 
+from hydra0_jax.models.kv_cache import KVCache, visible_keys, write_chunk
 from hydra0_jax.models.layers import Dense, RMSNorm
+from hydra0_jax.models.masks import BlockCausalMask, FullMask, TeacherForcingMask
 
 IMPLEMENTATIONS = ("xla", "cudnn", "splash", "auto")
 SPLASH_BLOCK = 512  # splash tile size for long sequences; 128-aligned short ones use 128
-# Logical axis names of the cache leaves (a DiT stacks them with a leading "layers" axis).
-CACHE_AXES = {"k": ("batch", "tokens", "heads", "kv"), "v": ("batch", "tokens", "heads", "kv"),
-              "frame_pos": ("frames",)}
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -95,97 +86,6 @@ def apply_rope(x: jax.Array, cos: jax.Array, sin: jax.Array) -> jax.Array:
   s = sin[..., None, :] if sin.ndim == 3 else sin[None, :, None, :]
   out = jnp.stack([x1 * c - x2 * s, x1 * s + x2 * c], axis=-1)
   return out.reshape(x.shape).astype(x.dtype)
-
-
-# ---------------------------------------------------------------------------------------------------
-# Masks: static descriptions with an integer-arithmetic rule `allowed(q_ids, k_ids) -> bool`.
-
-
-def _windowed(key_frame, end, max_frames, sink_frames):
-  """Cap to sink frames + the most recent (max_frames - sink) frames before `end` (the cache view)."""
-  if max_frames is None:
-    return key_frame < end
-  return (key_frame < end) & ((key_frame < sink_frames) | (key_frame >= end - (max_frames - sink_frames)))
-
-
-@dataclasses.dataclass(frozen=True)
-class FullMask:
-  """Every query sees every key."""
-
-  def allowed(self, q_ids, k_ids):
-    return (q_ids >= 0) | (k_ids >= 0)
-
-
-@dataclasses.dataclass(frozen=True)
-class _ChunkedMask:
-  frames: int
-  tokens_per_frame: int
-  chunk_frames: int = 7
-  max_frames: int | None = None  # attention cap in latent frames (sink = first chunk); None: no cap
-
-  def __post_init__(self):
-    for name in ("frames", "tokens_per_frame", "chunk_frames"):
-      if getattr(self, name) < 1:
-        raise ValueError(f"{type(self).__name__}.{name}: expected >= 1, got {getattr(self, name)}")
-    if self.max_frames is not None and self.max_frames < 2 * self.chunk_frames:
-      raise ValueError(f"{type(self).__name__}.max_frames: expected >= 2*chunk_frames = "
-                       f"{2 * self.chunk_frames} (sink + own chunk), got {self.max_frames}")
-
-  @property
-  def stream_tokens(self) -> int:
-    return self.frames * self.tokens_per_frame
-
-  def build(self) -> np.ndarray:
-    """The dense boolean `[Lq, Lk]` mask (numpy)."""
-    lq, lk = self.shape
-    return np.asarray(self.allowed(np.arange(lq)[:, None], np.arange(lk)[None, :]))
-
-
-@dataclasses.dataclass(frozen=True)
-class BlockCausalMask(_ChunkedMask):
-  """A token of frame f sees key frames < (chunk(f) + 1) * chunk_frames (full attention in a chunk)."""
-
-  @property
-  def shape(self) -> tuple[int, int]:
-    return self.stream_tokens, self.stream_tokens
-
-  def allowed(self, q_ids, k_ids):
-    end = (q_ids // self.tokens_per_frame // self.chunk_frames + 1) * self.chunk_frames
-    return _windowed(k_ids // self.tokens_per_frame, end, self.max_frames, self.chunk_frames)
-
-
-@dataclasses.dataclass(frozen=True)
-class TeacherForcingMask(_ChunkedMask):
-  """Two streams `[clean ; noisy]` of `frames` frames each (LongLive-2.0 teacher forcing).
-
-  Clean queries: block-causal among clean keys. Noisy queries of chunk i: noisy keys of chunk i and
-  clean keys of chunks < i. Nothing sees noisy keys of another chunk; clean never sees noisy.
-  """
-
-  @property
-  def shape(self) -> tuple[int, int]:
-    return 2 * self.stream_tokens, 2 * self.stream_tokens
-
-  def allowed(self, q_ids, k_ids):
-    n, tpf, c = self.stream_tokens, self.tokens_per_frame, self.chunk_frames
-    q_noisy, k_noisy = q_ids >= n, k_ids >= n
-    q_chunk = (q_ids % n) // tpf // c
-    k_frame = (k_ids % n) // tpf
-    end = (q_chunk + 1) * c
-    clean_rule = _windowed(k_frame, end, self.max_frames, c)  # the rollout's recache pass
-    # The chunk being denoised: cached clean history (same window as its recache) before its start.
-    noisy_history = clean_rule & (k_frame < end - c)
-    same_chunk = k_frame // c == q_chunk
-    return ((~q_noisy & ~k_noisy & clean_rule) | (q_noisy & ~k_noisy & noisy_history)
-            | (q_noisy & k_noisy & same_chunk))
-
-
-MaskSpec = FullMask | BlockCausalMask | TeacherForcingMask
-
-
-def key_padding_mask(lengths: jax.Array, num_keys: int) -> jax.Array:
-  """`[B, 1, 1, Lk]` boolean: key j of sample b is valid iff j < lengths[b]."""
-  return (jnp.arange(num_keys)[None, :] < jnp.asarray(lengths)[:, None])[:, None, None, :]
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -331,83 +231,6 @@ def _splash_spec_mask(spec, padded_shape: tuple[int, int]):
                        mask_function=lambda q_ids, k_ids: (q_ids >= lq) | spec.allowed(q_ids, k_ids))
   head_mask.spec_key = (spec, padded_shape)
   return head_mask
-
-
-# ---------------------------------------------------------------------------------------------------
-# KV cache: sink (chunk 0) + a ring of the most recent frames, `max_frames` frame slots in all.
-
-
-@struct.dataclass
-class KVCache:
-  """One layer's cache. A DiT stacks these with a leading layers axis (every leaf gets it)."""
-  k: jax.Array  # [B, S, H, Dh], S = max_frames * tokens_per_frame; keys RoPE'd at absolute positions
-  v: jax.Array  # [B, S, H, Dh]
-  frame_pos: jax.Array  # [max_frames] int32: absolute latent frame held by each frame slot, -1 empty
-  tokens_per_frame: int = struct.field(pytree_node=False)
-  chunk_frames: int = struct.field(pytree_node=False)
-  max_frames: int = struct.field(pytree_node=False)
-
-  @property
-  def chunk_tokens(self) -> int:
-    return self.chunk_frames * self.tokens_per_frame
-
-  @property
-  def ring_frames(self) -> int:
-    return self.max_frames - self.chunk_frames  # the sink is the first chunk
-
-
-def init_cache(batch: int, num_heads: int, head_dim: int, *, tokens_per_frame: int,
-               chunk_frames: int = 7, max_frames: int = 24, dtype: Any = jnp.float32,
-               layers: int | None = None) -> KVCache:
-  """An empty cache (zeros, every slot at position -1); `layers` adds a leading stacked-layer axis."""
-  if max_frames < 2 * chunk_frames:
-    raise ValueError(f"max_frames: expected >= 2*chunk_frames = {2 * chunk_frames} (sink + own chunk), "
-                     f"got {max_frames}")
-  lead = () if layers is None else (layers,)
-  shape = lead + (batch, max_frames * tokens_per_frame, num_heads, head_dim)
-  return KVCache(k=jnp.zeros(shape, dtype), v=jnp.zeros(shape, dtype),
-                 frame_pos=jnp.full(lead + (max_frames,), -1, jnp.int32),
-                 tokens_per_frame=tokens_per_frame, chunk_frames=chunk_frames, max_frames=max_frames)
-
-
-def frame_slot(cache: KVCache, frame) -> jax.Array:
-  """Slot of an absolute latent frame: itself in the sink, else its place in the ring."""
-  frame = jnp.asarray(frame, jnp.int32)
-  sink = cache.chunk_frames
-  return jnp.where(frame < sink, frame, sink + (frame - sink) % cache.ring_frames)
-
-
-def write_chunk(cache: KVCache, k_chunk: jax.Array, v_chunk: jax.Array, chunk_index) -> KVCache:
-  """Write chunk `chunk_index`'s K/V `[B, chunk_tokens, H, Dh]` into the slots of its frames.
-
-  One `dynamic_update_slice` per frame (a chunk may wrap around the ring end); writing the same chunk
-  again overwrites the same slots.
-  """
-  if k_chunk.shape[1] != cache.chunk_tokens or k_chunk.shape != v_chunk.shape:
-    raise ValueError(f"k_chunk, v_chunk: expected [B, {cache.chunk_tokens}, H, Dh] (chunk_frames * "
-                     f"tokens_per_frame), got {k_chunk.shape}, {v_chunk.shape}")
-  tpf = cache.tokens_per_frame
-  k, v, pos = cache.k, cache.v, cache.frame_pos
-  first = jnp.asarray(chunk_index, jnp.int32) * cache.chunk_frames
-  zero = jnp.zeros((), jnp.int32)
-  for j in range(cache.chunk_frames):
-    slot = frame_slot(cache, first + j)
-    start = (zero, slot * tpf, zero, zero)
-    k = jax.lax.dynamic_update_slice(k, k_chunk[:, j * tpf:(j + 1) * tpf].astype(k.dtype), start)
-    v = jax.lax.dynamic_update_slice(v, v_chunk[:, j * tpf:(j + 1) * tpf].astype(v.dtype), start)
-    pos = jax.lax.dynamic_update_slice(pos, (first + j)[None], (slot,))
-  return cache.replace(k=k, v=v, frame_pos=pos)
-
-
-def visible_keys(cache: KVCache, chunk_index) -> jax.Array:
-  """`[S]` boolean: the keys chunk `chunk_index` attends to (sink + window + itself, filled slots).
-
-  The same rule as `BlockCausalMask(max_frames=...)`; with in-order writes it keeps every filled slot.
-  """
-  end = (jnp.asarray(chunk_index, jnp.int32) + 1) * cache.chunk_frames
-  pos = cache.frame_pos
-  frames = (pos >= 0) & _windowed(pos, end, cache.max_frames, cache.chunk_frames)
-  return jnp.repeat(frames, cache.tokens_per_frame, total_repeat_length=cache.k.shape[1])
 
 
 # ---------------------------------------------------------------------------------------------------

@@ -36,7 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from hydra0_jax.models import attention
+from hydra0_jax.models import attention, kv_cache
 from hydra0_jax.models.configs import REMAT_POLICIES, DiTConfig
 from hydra0_jax.models.layers import Dense, LayerNorm, make_param, modulate
 
@@ -371,7 +371,7 @@ def apply(config: DiTConfig, params: nnx.State, latents, timesteps, context, *, 
     "final": tokens before the head}`, each `[B, T', h', w', D]` in the compute dtype.
   rope: `(cos, sin)` tables for the tokens (default: `rope_frequencies` at `frame_offset`; the
     teacher-forcing stage passes `attention.repeat_rope` tables for `[clean ; noisy]`).
-  mask: an attention mask spec (`attention.BlockCausalMask`, `TeacherForcingMask`) or array.
+  mask: an attention mask spec (`masks.BlockCausalMask`, `masks.TeacherForcingMask`) or array.
   cache, cache_write: a stacked `KVCache` (`init_cache`) and the absolute chunk index of these
     latents; frame positions then default to `cache_write * chunk_frames`.
   conditions: adapter hooks, all optional: `side_tokens[B, tokens, D]` added to the patch tokens
@@ -387,8 +387,8 @@ def apply(config: DiTConfig, params: nnx.State, latents, timesteps, context, *, 
 
 
 def init_cache(config: DiTConfig, batch: int, *, tokens_per_frame: int, chunk_frames: int = 7,
-               max_frames: int = 24) -> attention.KVCache:
-  """An empty stacked KV cache: every leaf of `attention.init_cache` with a leading layers axis."""
-  one = attention.init_cache(batch, config.num_heads, config.head_dim, tokens_per_frame=tokens_per_frame,
+               max_frames: int = 24) -> kv_cache.KVCache:
+  """An empty stacked KV cache: every leaf of `kv_cache.init_cache` with a leading layers axis."""
+  one = kv_cache.init_cache(batch, config.num_heads, config.head_dim, tokens_per_frame=tokens_per_frame,
                              chunk_frames=chunk_frames, max_frames=max_frames, dtype=config.compute_dtype)
   return jax.tree.map(lambda a: jnp.broadcast_to(a, (config.num_layers,) + a.shape), one)

@@ -15,6 +15,7 @@ import pytest
 from flax import nnx
 
 from hydra0_jax.models import attention as attn
+from hydra0_jax.models import kv_cache, masks
 
 
 def _rand(seed, shape):
@@ -132,14 +133,14 @@ def _teacher_forcing_loop(frames, tpf, chunk_frames, max_frames):
 @pytest.mark.parametrize("max_frames", [None, 8])
 def test_masks_match_frame_rule_loops(max_frames):
   frames, tpf, chunk = 14, 3, 3  # 14 frames: the last chunk is partial
-  bc = attn.BlockCausalMask(frames, tpf, chunk, max_frames=max_frames)
+  bc = masks.BlockCausalMask(frames, tpf, chunk, max_frames=max_frames)
   assert bc.shape == (frames * tpf,) * 2
   np.testing.assert_array_equal(bc.build(), _block_causal_loop(frames, tpf, chunk, max_frames))
-  tf = attn.TeacherForcingMask(frames, tpf, chunk, max_frames=max_frames)
+  tf = masks.TeacherForcingMask(frames, tpf, chunk, max_frames=max_frames)
   assert tf.shape == (2 * frames * tpf,) * 2
   np.testing.assert_array_equal(tf.build(), _teacher_forcing_loop(frames, tpf, chunk, max_frames))
   with pytest.raises(ValueError, match="max_frames"):
-    attn.BlockCausalMask(frames, tpf, chunk, max_frames=5)
+    masks.BlockCausalMask(frames, tpf, chunk, max_frames=5)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -163,10 +164,10 @@ def _qkv(seed, b, lq, lk, h=2, d=8):
 
 def test_dot_product_attention_masks_and_key_padding_vs_numpy():
   frames, tpf, chunk = 6, 4, 2
-  spec_bc = attn.BlockCausalMask(frames, tpf, chunk)
-  spec_tf = attn.TeacherForcingMask(frames // 2, tpf, chunk)
+  spec_bc = masks.BlockCausalMask(frames, tpf, chunk)
+  spec_tf = masks.TeacherForcingMask(frames // 2, tpf, chunk)
   q, k, v = _qkv(0, 2, 24, 24)
-  for mask, dense in [(None, None), (attn.FullMask(), None), (spec_bc, spec_bc.build()),
+  for mask, dense in [(None, None), (masks.FullMask(), None), (spec_bc, spec_bc.build()),
                       (spec_tf, spec_tf.build()), (spec_bc.build()[None, None], spec_bc.build())]:
     got = attn.dot_product_attention(jnp.asarray(q), jnp.asarray(k), jnp.asarray(v), mask=mask)
     np.testing.assert_allclose(np.asarray(got), _attention_numpy(q, k, v, dense), atol=2e-6)
@@ -177,7 +178,7 @@ def test_dot_product_attention_masks_and_key_padding_vs_numpy():
   got = attn.dot_product_attention(jnp.asarray(q), jnp.asarray(k), jnp.asarray(v),
                                    key_lengths=jnp.asarray(lengths), scale=0.3)
   np.testing.assert_allclose(np.asarray(got), _attention_numpy(q, k, v, pad, scale=0.3), atol=2e-6)
-  np.testing.assert_array_equal(np.asarray(attn.key_padding_mask(lengths, 9)), pad)
+  np.testing.assert_array_equal(np.asarray(masks.key_padding_mask(lengths, 9)), pad)
   with pytest.raises(ValueError, match="describes"):
     attn.dot_product_attention(jnp.asarray(q), jnp.asarray(k), jnp.asarray(v), mask=spec_bc)
 
@@ -200,7 +201,7 @@ def test_splash_path_in_interpret_mode_vs_numpy():
   """The TPU wrapper (padding, segment ids, in-kernel spec masks) run by the Pallas interpreter."""
   frames, tpf, chunk, cap = 10, 5, 2, 6  # 50 and 100 tokens: padded to the 128 tile
   q, k, v = _qkv(10, 2, 50, 50, d=16)
-  bc = attn.BlockCausalMask(frames, tpf, chunk, max_frames=cap)
+  bc = masks.BlockCausalMask(frames, tpf, chunk, max_frames=cap)
   lengths = np.array([50, 33])
   pad = np.arange(50)[None, None, None, :] < lengths[:, None, None, None]
   got = attn.splash_attention(jnp.asarray(q), jnp.asarray(k), jnp.asarray(v), mask=bc,
@@ -214,7 +215,7 @@ def test_splash_path_in_interpret_mode_vs_numpy():
   want_grad = jax.grad(lambda q: loss(attn.dot_product_attention, q))(jnp.asarray(q))
   got_grad = jax.grad(lambda q: loss(splash, q))(jnp.asarray(q))
   np.testing.assert_allclose(np.asarray(got_grad), np.asarray(want_grad), atol=1e-4)
-  tf = attn.TeacherForcingMask(frames, tpf, chunk, max_frames=cap)
+  tf = masks.TeacherForcingMask(frames, tpf, chunk, max_frames=cap)
   q, k, v = _qkv(20, 1, 100, 100, d=16)
   got = attn.splash_attention(jnp.asarray(q), jnp.asarray(k), jnp.asarray(v), mask=tf, interpret=True)
   np.testing.assert_allclose(np.asarray(got), _attention_numpy(q, k, v, tf.build()), atol=1e-5)
@@ -325,7 +326,7 @@ def _rollout(model, clean_chunks, first_inputs):
         outs.append(out)
       return cache, jnp.stack(outs)
 
-    cache = attn.init_cache(batch, HEADS, DIM // HEADS, tokens_per_frame=TPF, chunk_frames=CHUNK,
+    cache = kv_cache.init_cache(batch, HEADS, DIM // HEADS, tokens_per_frame=TPF, chunk_frames=CHUNK,
                             max_frames=CAP)
     n = clean_chunks.shape[0]
     return jax.lax.scan(step, cache, (jnp.arange(n, dtype=jnp.int32), clean_chunks, first_inputs))
@@ -342,10 +343,10 @@ def test_cached_rollout_equals_windowed_block_causal_forward():
   cache, outs = _rollout(model, _chunks(x, n), noise)
   cached = jnp.concatenate(list(outs[:, -1]), axis=1)
   rope = attn.rope_frequencies(frames, HEIGHT, WIDTH, DIM // HEADS)
-  full = model(x, rope=rope, mask=attn.BlockCausalMask(frames, TPF, CHUNK, max_frames=CAP))
+  full = model(x, rope=rope, mask=masks.BlockCausalMask(frames, TPF, CHUNK, max_frames=CAP))
   np.testing.assert_allclose(np.asarray(cached), np.asarray(full), atol=2e-5, rtol=1e-5)
   # the window really rolled: an uncapped block-causal forward differs on the last chunks
-  uncapped = model(x, rope=rope, mask=attn.BlockCausalMask(frames, TPF, CHUNK))
+  uncapped = model(x, rope=rope, mask=masks.BlockCausalMask(frames, TPF, CHUNK))
   assert np.abs(np.asarray(uncapped - full)[:, -CHUNK * TPF:]).max() > 1e-3
   # sink frames 0-2, then the last 5 frames (10..14) in their ring slots
   np.testing.assert_array_equal(np.asarray(cache.frame_pos), [0, 1, 2, 13, 14, 10, 11, 12])
@@ -362,7 +363,7 @@ def test_teacher_forcing_equals_cached_rollout_on_clean_context():
   rollout_noisy = jnp.concatenate(list(outs[:, 0]), axis=1)
   rollout_clean = jnp.concatenate(list(outs[:, 1]), axis=1)
   rope = attn.repeat_rope(attn.rope_frequencies(frames, HEIGHT, WIDTH, DIM // HEADS))
-  mask = attn.TeacherForcingMask(frames, TPF, CHUNK, max_frames=CAP)
+  mask = masks.TeacherForcingMask(frames, TPF, CHUNK, max_frames=CAP)
   tf = model(jnp.concatenate([clean, noisy], axis=1), rope=rope, mask=mask)
   np.testing.assert_allclose(np.asarray(tf[:, frames * TPF:]), np.asarray(rollout_noisy),
                              atol=2e-5, rtol=1e-5)
@@ -371,13 +372,13 @@ def test_teacher_forcing_equals_cached_rollout_on_clean_context():
 
 
 def test_stacked_cache_scans_over_layers():
-  layers = attn.init_cache(2, HEADS, DIM // HEADS, tokens_per_frame=TPF, chunk_frames=CHUNK,
+  layers = kv_cache.init_cache(2, HEADS, DIM // HEADS, tokens_per_frame=TPF, chunk_frames=CHUNK,
                            max_frames=CAP, layers=3)
   assert layers.k.shape == (3, 2, CAP * TPF, HEADS, DIM // HEADS) and layers.frame_pos.shape == (3, CAP)
   k_chunk = jnp.ones((2, CHUNK * TPF, HEADS, DIM // HEADS))
 
   def body(_, cache):
-    cache = attn.write_chunk(cache, k_chunk, k_chunk, 4)
+    cache = kv_cache.write_chunk(cache, k_chunk, k_chunk, 4)
     return None, cache
 
   _, layers = jax.lax.scan(body, None, layers)
@@ -388,7 +389,7 @@ def test_stacked_cache_scans_over_layers():
 
 def test_cache_argument_errors():
   model = _model()
-  cache = attn.init_cache(1, HEADS, DIM // HEADS, tokens_per_frame=TPF, chunk_frames=CHUNK,
+  cache = kv_cache.init_cache(1, HEADS, DIM // HEADS, tokens_per_frame=TPF, chunk_frames=CHUNK,
                           max_frames=CAP)
   rope = attn.rope_frequencies(CHUNK, HEIGHT, WIDTH, DIM // HEADS)
   x = jnp.zeros((1, CHUNK * TPF, DIM))
@@ -397,4 +398,4 @@ def test_cache_argument_errors():
   with pytest.raises(ValueError, match="chunk_frames"):
     model(x[:, :-1], rope=None, cache=cache, cache_write=0)
   with pytest.raises(ValueError, match="max_frames"):
-    attn.init_cache(1, HEADS, DIM // HEADS, tokens_per_frame=TPF, chunk_frames=CHUNK, max_frames=5)
+    kv_cache.init_cache(1, HEADS, DIM // HEADS, tokens_per_frame=TPF, chunk_frames=CHUNK, max_frames=5)

@@ -18,7 +18,7 @@ from flax import nnx
 
 from hydra0_jax.convert import load_pretrained
 from hydra0_jax.convert.diffusers_wan import num_parameters
-from hydra0_jax.models import attention, configs, dit
+from hydra0_jax.models import attention, configs, dit, kv_cache, masks
 
 torch = pytest.importorskip("torch")
 diffusers = pytest.importorskip("diffusers")
@@ -137,7 +137,7 @@ def test_kv_cache_chunks_equal_block_causal_forward(converted):
   latents, context = _inputs(4)
   latents = latents[:, :2]  # two chunks of one latent frame
   t = np.array([400.0, 40.0], np.float32)
-  mask = attention.BlockCausalMask(frames=2, tokens_per_frame=TOKENS_PER_FRAME, chunk_frames=1)
+  mask = masks.BlockCausalMask(frames=2, tokens_per_frame=TOKENS_PER_FRAME, chunk_frames=1)
   full = dit.apply(config, params, latents, t, context, mask=mask)
   cache = dit.init_cache(config, B, tokens_per_frame=TOKENS_PER_FRAME, chunk_frames=1, max_frames=2)
   assert cache.k.shape == (config.num_layers, B, 2 * TOKENS_PER_FRAME, config.num_heads, config.head_dim)

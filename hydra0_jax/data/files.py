@@ -26,12 +26,12 @@ def require_keys(where: str, record, keys) -> None:
       fail(where, key, "a field of this name", f"fields {sorted(record)}")
 
 
-def write_json(path: str, record: dict) -> None:
-  """Atomic JSON write: a temporary file in the same folder, fsynced, then renamed over `path`."""
-  fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".json", dir=os.path.dirname(os.path.abspath(path)))
+def write_text(path: str, text: str) -> None:
+  """Atomic text write: a temporary file in the same folder, fsynced, then renamed over `path`."""
+  fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=os.path.splitext(path)[1], dir=os.path.dirname(os.path.abspath(path)))
   try:
     with os.fdopen(fd, "w") as handle:
-      json.dump(record, handle, indent=1, sort_keys=False, allow_nan=False)
+      handle.write(text)
       handle.flush()
       os.fsync(handle.fileno())
     os.replace(tmp, path)
@@ -39,6 +39,11 @@ def write_json(path: str, record: dict) -> None:
     if os.path.exists(tmp):
       os.remove(tmp)
     raise
+
+
+def write_json(path: str, record: dict) -> None:
+  """Atomic JSON write (`write_text`); NaN and inf are refused."""
+  write_text(path, json.dumps(record, indent=1, sort_keys=False, allow_nan=False))
 
 
 def read_json(path: str):

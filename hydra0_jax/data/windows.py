@@ -38,6 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from hydra0_jax.data import actions, layout
+from hydra0_jax.data.files import write_text
 from hydra0_jax.flow import video as flow_video
 from hydra0_jax.flow.camera import scale_intrinsics
 from hydra0_jax.flow.tracks import EMBODIMENT
@@ -298,8 +299,8 @@ def build_index(root, *, window: int = 81, fps: float = 16.0, size=None, cameras
                 filters=list(filters), floor_px=floor_px, reference_short_side=reference_short_side,
                 percentile=percentile, caption_patterns=list(caption_patterns), states=states,
                 windows=len(records), kept=sum(r["keep"] for r in records))
-    _write_text(os.path.join(os.fspath(root), f"{index}.jsonl"), "".join(json.dumps(r) + "\n" for r in records))
-    _write_text(os.path.join(os.fspath(root), f"{index}.meta.json"), json.dumps(meta, indent=1) + "\n")
+    write_text(os.path.join(os.fspath(root), f"{index}.jsonl"), "".join(json.dumps(r) + "\n" for r in records))
+    write_text(os.path.join(os.fspath(root), f"{index}.meta.json"), json.dumps(meta, indent=1) + "\n")
   return records
 
 
@@ -324,17 +325,3 @@ def load_window(root, record: dict, *, load_video: bool = True, load_extras: boo
                                 load_extras=load_extras)
   return resample_episode(episode, fps=record["fps"], size=(record["width"], record["height"]),
                           states=record["states"], start=record["start"], length=record["length"])
-
-
-def _write_text(path: str, text: str) -> None:
-  tmp = f"{path}.tmp-{os.getpid()}"
-  try:
-    with open(tmp, "w") as handle:
-      handle.write(text)
-      handle.flush()
-      os.fsync(handle.fileno())
-    os.replace(tmp, path)
-  except BaseException:
-    if os.path.exists(tmp):
-      os.remove(tmp)
-    raise

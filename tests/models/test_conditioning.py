@@ -20,19 +20,11 @@ from flax import nnx
 from hydra0_jax.data.actions import relative_ee_action
 from hydra0_jax.models import conditioning as cond
 from hydra0_jax.models import configs, dit, lora
+from model_helpers import randomise
 
 CONFIG = configs.CONFIGS["tiny"]  # 4 latent channels, dim 24, text_dim 16
 B, T, H, W = 2, 3, 4, 6
 _dit_apply = jax.jit(dit.apply, static_argnums=0)
-
-
-def _randomise(state, filt, seed, scale=0.2):
-  """Random values added to the leaves an nnx filter selects (the zero head, zero adapter layers)."""
-  chosen, rest = nnx.split_state(state, filt, ...)
-  leaves, treedef = jax.tree.flatten(chosen)
-  keys = jax.random.split(jax.random.key(seed), len(leaves))
-  leaves = [a + scale * jax.random.normal(k, a.shape, a.dtype) for a, k in zip(leaves, keys)]
-  return nnx.merge_state(jax.tree.unflatten(treedef, leaves), rest)
 
 
 def _path_filter(*parts):
@@ -41,7 +33,7 @@ def _path_filter(*parts):
 
 def _backbone(config=CONFIG, seed=0):
   # Wan zero-initialises the head; a random head makes the output depend on every input.
-  return _randomise(dit.init_params(config, jax.random.key(seed)), _path_filter("head", "proj"), seed + 1)
+  return randomise(dit.init_params(config, jax.random.key(seed)), _path_filter("head", "proj"), seed + 1)
 
 
 def _inputs(channels=4, seed=0):
@@ -80,7 +72,7 @@ def test_side_input_identity_at_init_then_active():
   at_init = conditioned(cond.with_adapter(params, adapter), latents, t, ctx, motion=(motion, gate))
   np.testing.assert_array_equal(np.asarray(at_init), np.asarray(plain))
 
-  trained = _randomise(adapter, nnx.Param, 6)
+  trained = randomise(adapter, nnx.Param, 6)
   out = conditioned(cond.with_adapter(params, trained), latents, t, ctx, motion=(motion, gate))
   assert _max_diff(out, plain) > 1e-3
   # The side tokens are the patchified [M | g] through the projection, in float64.
@@ -108,7 +100,7 @@ def test_native_action_identity_at_init_then_active(per_frame):
   at_init = conditioned(cond.with_adapter(params, adapter), latents, t, ctx, latent_actions=actions)
   np.testing.assert_allclose(np.asarray(at_init), np.asarray(plain), rtol=0, atol=1e-6)
 
-  trained = _randomise(adapter, nnx.Param, 8)
+  trained = randomise(adapter, nnx.Param, 8)
   out = conditioned(cond.with_adapter(params, trained), latents, t, ctx, latent_actions=actions)
   assert _max_diff(out, plain) > 1e-3
   bias = cond.adapter_conditions(CONFIG, spec, trained, latents.shape, latent_actions=actions)["time_bias"]
@@ -185,7 +177,7 @@ def test_i2v_condition_layout_and_two_expert_routing():
   conditions = cond.i2v_expert_conditions(I2V_CONFIG, pristine, motion, gate)
   assert cond.i2v_condition_for(I2V_CONFIG, 950.0, conditions) is conditions["high"]
   assert cond.i2v_condition_for(I2V_CONFIG, 500.0, conditions) is conditions["low"]
-  params = {name: _randomise(p, _path_filter("head", "proj"), seed) for seed, (name, p) in
+  params = {name: randomise(p, _path_filter("head", "proj"), seed) for seed, (name, p) in
             enumerate(dit.init_params(I2V_CONFIG, jax.random.key(2)).items())}
   experts = cond.i2v_two_expert(I2V_CONFIG, params, ctx, pristine, motion, gate)
   assert experts.boundary == 900.0

@@ -12,6 +12,7 @@ from flax import nnx
 
 from hydra0_jax.models import configs, dit, lora
 from hydra0_jax.models.layers import Dense
+from model_helpers import randomise
 
 CONFIG = configs.CONFIGS["tiny"]
 _apply = jax.jit(dit.apply, static_argnums=0)
@@ -23,18 +24,9 @@ def _inputs():
           rng.standard_normal((2, 5, 16)).astype(np.float32))
 
 
-def _randomise(state, filt, seed, scale=0.2):
-  """Random values for the leaves selected by an nnx filter (e.g. the zero head, LoRA B)."""
-  chosen, rest = nnx.split_state(state, filt, ...)
-  leaves, treedef = jax.tree.flatten(chosen)
-  keys = jax.random.split(jax.random.key(seed), len(leaves))
-  leaves = [a + scale * jax.random.normal(k, a.shape, a.dtype) for a, k in zip(leaves, keys)]
-  return nnx.merge_state(jax.tree.unflatten(treedef, leaves), rest)
-
-
 def _model_with_lora(targets=lora.BACKBONE_TARGETS, rank=4):
   model = dit.DiT(CONFIG, rngs=nnx.Rngs(0))
-  base = _randomise(nnx.state(model), nnx.Param, 1)  # a non-zero head, so outputs are informative
+  base = randomise(nnx.state(model), nnx.Param, 1)  # a non-zero head, so outputs are informative
   nnx.update(model, base)
   paths = lora.apply_lora(model, rank=rank, alpha=2.0 * rank, targets=targets, rngs=nnx.Rngs(3))
   return model, base, paths
@@ -83,7 +75,7 @@ def test_presets_and_no_match():
 def test_merged_equals_unmerged():
   latents, t, ctx = _inputs()
   model, _, _ = _model_with_lora()
-  params = _randomise(nnx.state(model), nnx.LoRAParam, 4, scale=0.5)  # B != 0 now
+  params = randomise(nnx.state(model), nnx.LoRAParam, 4, scale=0.5)  # B != 0 now
   unmerged = _apply(CONFIG, params, latents, t, ctx)
   merged_params = lora.merge_lora(params)
   merged = _apply(CONFIG, merged_params, latents, t, ctx)
@@ -105,7 +97,7 @@ def test_merged_equals_unmerged():
 def test_training_step_updates_only_trainable_leaves():
   latents, t, ctx = _inputs()
   model, _, _ = _model_with_lora()
-  params = _randomise(nnx.state(model), nnx.LoRAParam, 5)  # B != 0, so A gets gradients too
+  params = randomise(nnx.state(model), nnx.LoRAParam, 5)  # B != 0, so A gets gradients too
   filt = lora.trainable_filter()
   opt, opt_state = lora.make_optimizer(params, optax.adam(1e-2), filt)
   trainable, frozen = opt.split(params)

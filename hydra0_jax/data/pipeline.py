@@ -24,7 +24,8 @@ Batch (B = batch_size, T frames, N = max_tracks, K = 1 + (T - 1) / 4 latent fram
   video uint8 [B, T, H, W, 3] (include_video; model input is video / 127.5 - 1), latents float32
   [B, K, h, w, C] (codec or precomputed_latents), tracks float32 [B, T, N, 2] pixels of the output video,
   tracks_norm [B, T, N, 2], visible bool [B, T, N], latent_tracks [B, K, N, 2], latent_visible [B, K, N],
-  category int8 [B, N], mode / num_tracks int32 [B], and for logging and error reports caption,
+  category int8 [B, N], mode / num_tracks int32 [B], actions float32 [B, T, action_dim] (with action_dim),
+  and for logging and error reports caption,
   episode_id, camera (str [B]), dataset, window_index int32 [B], record, epoch int64 [B].
 """
 
@@ -46,6 +47,7 @@ from hydra0_jax.flow import sampling
 from hydra0_jax.flow.motion import pool_to_latent
 from hydra0_jax.flow.tracks import PADDING, to_normalized
 from hydra0_jax.models.codec import num_latent_frames
+from hydra0_jax.models.conditioning import frame_actions
 
 
 @dataclasses.dataclass(frozen=True)
@@ -65,7 +67,9 @@ class DatasetSpec:
 class PipelineConfig:
   """`resolution` (W, H) of the model input, None: the index's. `codec` encodes the video into latents;
   `precomputed_latents` names the codec whose stored latents are read instead (not both). Shards default
-  to `jax.process_index()` of `jax.process_count()`. `num_epochs` None repeats forever."""
+  to `jax.process_index()` of `jax.process_count()`. `num_epochs` None repeats forever. `action_dim` adds
+the per-frame native actions (`models.conditioning.frame_actions`, 10 per end effector) zero-padded to
+that width, for the native-action baseline."""
   batch_size: int = 8
   seed: int = 0
   max_tracks: int = 1024
@@ -75,6 +79,7 @@ class PipelineConfig:
   codec: Any = None
   precomputed_latents: str | None = None
   include_video: bool = True
+  action_dim: int | None = None
   num_epochs: int | None = None
   shuffle: bool = True
   drop_remainder: bool = True
@@ -107,6 +112,8 @@ def check_config(config: PipelineConfig) -> tuple[int, int]:
   _check_int("PipelineConfig.prefetch", config.prefetch, 1)
   if config.num_epochs is not None:
     _check_int("PipelineConfig.num_epochs", config.num_epochs, 1)
+  if config.action_dim is not None:
+    _check_int("PipelineConfig.action_dim", config.action_dim, 1)
   if not isinstance(config.sampling, sampling.SamplingConfig):
     raise ValueError(f"PipelineConfig.sampling: expected a SamplingConfig, got {type(config.sampling).__name__}")
   most = max(config.sampling.part_range[1], config.sampling.all_range[1])
@@ -237,9 +244,21 @@ def load_sample(spec: DatasetSpec, name: str, dataset: int, line: int, record: d
       sample["video"] = np.asarray(video, np.uint8)
     if config.precomputed_latents is not None:
       sample["latents"] = _precomputed(spec, record, config.precomputed_latents)
+    if config.action_dim is not None:
+      sample["actions"] = _padded_actions(window.states, config.action_dim)
     return sample
   except ValueError as err:
     raise ValueError(f"{where}: {err}") from err
+
+
+def _padded_actions(states: layout.States, width: int) -> np.ndarray:
+  """Per-frame native actions `[T, width]`: `frame_actions` of the window's end effectors, zero-padded
+  (an embodiment with fewer end effectors than the widest of the mixture)."""
+  actions = frame_actions(states.ee_pose, states.gripper)
+  if actions.shape[1] > width:
+    raise ValueError(f"actions: expected at most action_dim = {width} (10 per end effector), got "
+                     f"{actions.shape[1]} for {np.shape(states.ee_pose)[1]} end effectors")
+  return np.pad(actions, ((0, 0), (0, width - actions.shape[1])))
 
 
 # ------------------------------------------------------------------------------------------ batching
@@ -290,6 +309,8 @@ def collate(samples: Sequence[dict], config: PipelineConfig, encode=None) -> dic
       batch["video"] = video
   if "latents" in samples[0]:
     batch["latents"] = _stack_same(samples, "latents")
+  if "actions" in samples[0]:
+    batch["actions"] = _stack_same(samples, "actions")
   return batch
 
 

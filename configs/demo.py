@@ -1,0 +1,38 @@
+"""The main job on CPU (README's first command): the built-in `tiny` corpus, a small DiT trained from
+scratch with the additive side-input adapter, under 10 minutes on 2 cores.
+
+Full training (no pretrained backbone on CPU, so no LoRA: Wan's zero-initialised head would make LoRA
+gradients zero; paper §2.2 LoRA-tunes pretrained backbones, see configs/small_flow.py).
+"""
+
+from hydra0_jax.train.config import base_config
+
+
+def get_config():
+  c = base_config()
+  c.workdir = "runs/demo"
+  c.data.roots = ("runs/data/tiny",)
+  c.data.generate_preset = "tiny"
+  c.data.generate_episodes = 32
+  c.data.window = 17
+  c.data.floor_px = 10.0  # the paper's 50 px floor is for 81-frame windows; these are 17 frames (16/80)
+  # The static filter (p90 over *all* tracks) rejects nearly every fixed-camera window of the built-in
+  # corpus: its scene is static and the robot covers < 10% of the image. The frozen-gripper filter
+  # (embodiment tracks only) keeps the intent: drop windows in which the robot does not move.
+  c.data.filters = ("frozen_gripper", "caption")
+  c.data.batch_size = 8
+  c.model.backbone = "custom"
+  c.model.dim, c.model.ffn_dim, c.model.num_heads, c.model.num_layers = 96, 256, 4, 3
+  c.model.text_dim, c.model.text_len = 32, 16
+  c.model.codec_stride = 4  # 64 x 64 frames -> 16 x 16 latents (8 x 8 tokens), 192 channels
+  c.model.condition = "side_input"
+  c.model.trainable = (".*",)
+  c.optim.learning_rate = 3e-4
+  c.optim.warmup_steps = 20
+  c.train.steps = 300
+  c.train.log_every = 10
+  c.train.checkpoint_every = 100
+  c.train.sample_every = 0
+  c.eval.num_windows = 4
+  c.eval.num_steps = 20
+  return c.lock()

@@ -1,0 +1,205 @@
+"""The action-flow world model: backbone + condition adapter + LoRA, as one spec and pure functions.
+
+Paper §2.2 ("Action-Flow-Conditioned Video Prediction"): a pretrained video DiT predicts the velocity of
+the noisy video latents given the text, the first frame and the motion condition C_motion = (M, g),
+which the tracks build from first-frame latent features (appendix "Motion-Feature Aggregation"; DESIGN
+§1.3-1.5). `WorldModel` names the pieces (the DiT config, which of the adapters of
+`models/conditioning.py` carries the condition, the LoRA, the splat settings); the functions here are
+what training, sampling and the rollout share:
+
+- `init_params(model, key, backbone=None)`: one `nnx.State` = backbone (fresh or pretrained, widened
+  for side concat) + LoRA + adapter parameters; at init the model equals the backbone (B = 0 LoRA,
+  zero-initialised adapters).
+- `motion(model, first_latent, latent_tracks, latent_visible)`: C_motion for a batch (the splat of
+  `flow/motion.py`, vmapped).
+- `velocity(model, params, noisy, timesteps, context, cond)`: the conditioned DiT.
+- `frame_timesteps(model, sigma)`: the per-latent-frame timesteps with the first frame as clean context.
+
+First frame. For the "none", "side_input", "side_concat" and "native_action" conditions the first latent
+frame is the observed image, kept clean in the input with timestep 0 (Wan2.2 TI2V-5B's and Cosmos'
+image conditioning): the loss skips it and the sampler pins it (`pins_first_frame`). The "i2v" condition
+(Wan2.2 I2V-A14B) instead feeds the image through its 20 extra channels and denoises every frame.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from hydra0_jax.flow import motion as motion_lib
+from hydra0_jax.models import conditioning, configs, dit, lora
+
+CONDITIONS = ("none", "side_input", "side_concat", "i2v", "native_action")
+
+
+@dataclasses.dataclass(frozen=True)
+class WorldModel:
+  """Static description of a world model (hashable, so it can be a static jit argument).
+
+  backbone: the DiT as pretrained (in_channels = latent channels, or latent + 20 for i2v).
+  condition: one of `CONDITIONS` (the paper's adapters and the native-action baseline).
+  latent_channels: C of the codec's latents (M has C channels).
+  lora_spec: None for full fine-tuning of the `trainable` set (or of everything, `trainable=(".*",)`).
+  trainable: regexes of trained non-LoRA parameters (default: patch embedding and adapters, §2.2).
+  action_dim: width of the native action (10 per end effector; padded to the widest embodiment).
+  beta, top_k, splat_impl: the splat (appendix "Motion-Feature Aggregation"; DESIGN §1.3).
+  """
+  backbone: configs.DiTConfig
+  condition: str = "side_input"
+  latent_channels: int = 16
+  lora_spec: lora.LoRASpec | None = lora.BACKBONE
+  trainable: tuple[str, ...] = lora.DEFAULT_TRAINABLE
+  action_dim: int = 2 * conditioning.ACTION_DIM
+  beta: float = 220.0
+  top_k: int = 2
+  splat_impl: str = "scatter"
+  temporal_stride: int = 4
+
+  def __post_init__(self):
+    if self.condition not in CONDITIONS:
+      raise ValueError(f"WorldModel.condition: expected one of {CONDITIONS}, got {self.condition!r}")
+    object.__setattr__(self, "trainable", tuple(self.trainable))
+    want = self.latent_channels + (conditioning.I2V_MASK_CHANNELS + self.latent_channels
+                                   if self.condition == "i2v" else 0)
+    if self.backbone.in_channels != want:
+      raise ValueError(f"WorldModel.backbone.in_channels: expected {want} for condition {self.condition!r} "
+                       f"with latent_channels={self.latent_channels}, got {self.backbone.in_channels}")
+    if self.backbone.out_channels != self.latent_channels:
+      raise ValueError(f"WorldModel.backbone.out_channels: expected latent_channels={self.latent_channels}, "
+                       f"got {self.backbone.out_channels}")
+    if self.backbone.experts:
+      raise ValueError("WorldModel.backbone: two-expert configs train one expert at a time; pass that "
+                       "expert's single-expert config")
+
+  @property
+  def adapter(self):
+    """The adapter spec of `models/conditioning.py` (None for "none" and "i2v")."""
+    return {"side_input": conditioning.SideInput(self.latent_channels),
+            "side_concat": conditioning.SideConcat(self.latent_channels),
+            "native_action": conditioning.NativeAction(self.action_dim)}.get(self.condition)
+
+  @property
+  def dit_config(self) -> configs.DiTConfig:
+    """The config `dit.apply` runs: the backbone's, widened by C + 1 input channels for side concat."""
+    if self.condition != "side_concat":
+      return self.backbone
+    return dataclasses.replace(self.backbone, in_channels=self.backbone.in_channels + self.latent_channels + 1)
+
+  @property
+  def pins_first_frame(self) -> bool:
+    return self.condition != "i2v"
+
+  @property
+  def uses_motion(self) -> bool:
+    return self.condition in ("side_input", "side_concat", "i2v")
+
+
+def init_params(model: WorldModel, key: jax.Array, backbone: nnx.State | None = None) -> nnx.State:
+  """Backbone (fresh from `key`, or the given pretrained state) + LoRA + adapter, in one state.
+
+  Traceable, so `jax.jit(..., out_shardings=...)` creates the parameters straight into their shardings.
+  """
+  k_backbone, k_lora, k_adapter = jax.random.split(key, 3)
+  params = dit.init_params(model.backbone, k_backbone) if backbone is None else backbone
+  if model.condition == "side_concat":
+    _, params = conditioning.widen_for_side_concat(model.backbone, params, model.adapter)
+  if model.lora_spec is not None:
+    graphdef = nnx.graphdef(nnx.eval_shape(lambda: dit.DiT(model.dit_config, rngs=nnx.Rngs(0))))
+    module = nnx.merge(graphdef, params)
+    spec = model.lora_spec
+    lora.apply_lora(module, rank=spec.rank, alpha=spec.alpha, targets=spec.targets,
+                    rngs=nnx.Rngs(params=k_lora))
+    params = nnx.state(module)
+  if model.adapter is not None and model.condition != "side_concat":
+    params = conditioning.with_adapter(params, conditioning.init_adapter(model.dit_config, model.adapter,
+                                                                         k_adapter))
+  return params
+
+
+def abstract_params(model: WorldModel) -> nnx.State:
+  """`init_params`' result as ShapeDtypeStructs with the logical-axis metadata (no memory)."""
+  return jax.eval_shape(lambda k: init_params(model, k), jax.random.key(0))
+
+
+def trainable_filter(model: WorldModel):
+  """The nnx filter of the trained parameters: LoRA factors + `model.trainable` paths."""
+  return lora.trainable_filter(model.trainable)
+
+
+def motion(model: WorldModel, first_latent, latent_tracks, latent_visible):
+  """C_motion = (M[B, K, h, w, C], g[B, K, h, w]) from the clean first latent frame `[B, h, w, C]` and
+  latent-frame tracks `[B, K, N, 2]` (normalised, `pool_to_latent`) with `latent_visible[B, K, N]`."""
+  fn = lambda z, x, v: motion_lib.propagate(z, x, v, beta=model.beta, top_k=model.top_k,  # noqa: E731
+                                             impl=model.splat_impl)
+  m, g = jax.vmap(fn)(jnp.asarray(first_latent, jnp.float32), latent_tracks, latent_visible)
+  return m, g
+
+
+def frame_timesteps(model: WorldModel, t) -> jax.Array:
+  """Per-frame timesteps `t[B, K]` with frame 0 set to 0 when the model pins it (the first latent frame
+  is then clean context, seen at timestep 0)."""
+  t = jnp.asarray(t, jnp.float32)
+  if not model.pins_first_frame:
+    return t
+  return t.at[:, 0].set(0.0)
+
+
+def pristine_condition(first_latent, num_frames: int) -> jax.Array:
+  """The I2V pristine latent `[B, K, h, w, C]`: the first frame's latent, zeros after it. Exact for the
+  pixel-shuffle codec (a zero video encodes to zeros); with a VAE pass the encoding of [image, zeros]."""
+  first = jnp.asarray(first_latent, jnp.float32)[:, None]
+  return jnp.concatenate([first, jnp.zeros((first.shape[0], num_frames - 1) + first.shape[2:], first.dtype)],
+                         axis=1)
+
+
+def velocity(model: WorldModel, params: nnx.State, noisy, timesteps, context, cond: Mapping[str, jax.Array],
+             **dit_kwargs) -> jax.Array:
+  """The conditioned DiT: `v[B, K, h, w, C]` for `noisy[B, K, h, w, C]` at `timesteps[B]` or `[B, K]`.
+
+  cond: "motion" (M, g) for the motion conditions ((0, 0) means no tracks: mode "none"), "pristine"
+  `[B, K, h, w, C]` for i2v, "latent_actions" `[B, K, action_dim]` for the native-action baseline.
+  """
+  c = model.condition
+  if c == "none":
+    return dit.apply(model.dit_config, params, noisy, timesteps, context, **dit_kwargs)
+  if c == "native_action":
+    return conditioning.apply(model.dit_config, model.adapter, params, noisy, timesteps, context,
+                              latent_actions=_need(cond, "latent_actions", c), **dit_kwargs)
+  m, g = _need(cond, "motion", c)
+  if c == "i2v":
+    condition = conditioning.i2v_motion_condition(_need(cond, "pristine", c), m, g)
+    return dit.apply(model.dit_config, params, conditioning.i2v_input(noisy, condition), timesteps, context,
+                     **dit_kwargs)
+  return conditioning.apply(model.dit_config, model.adapter, params, noisy, timesteps, context,
+                            motion=(m, g), **dit_kwargs)
+
+
+def _need(cond: Mapping[str, jax.Array], name: str, condition: str):
+  if name not in cond or cond[name] is None:
+    raise ValueError(f"cond: the {condition!r} condition needs {name!r}, got keys {sorted(cond)}")
+  return cond[name]
+
+
+def conditions(model: WorldModel, x0, batch: Mapping[str, jax.Array]) -> dict[str, jax.Array]:
+  """The `cond` of `velocity` from clean latents `x0[B, K, h, w, C]` and a batch's `latent_tracks`,
+  `latent_visible` (motion conditions) or `actions[B, T, A]` (native action, pooled to latent frames)."""
+  cond = {}
+  if model.uses_motion:
+    cond["motion"] = motion(model, x0[:, 0], batch["latent_tracks"], batch["latent_visible"])
+  if model.condition == "i2v":
+    cond["pristine"] = pristine_condition(x0[:, 0], x0.shape[1])
+  if model.condition == "native_action":
+    actions = jnp.asarray(batch["actions"], jnp.float32)
+    if actions.shape[-1] != model.action_dim:
+      raise ValueError(f"actions: expected [B, T, action_dim={model.action_dim}], got {actions.shape}")
+    cond["latent_actions"] = conditioning.pool_actions(actions, model.temporal_stride)
+  return cond
+
+
+def count_params(params) -> int:
+  return int(sum(np.prod(np.shape(x)) for x in jax.tree.leaves(params)))

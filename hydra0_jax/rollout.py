@@ -1,0 +1,129 @@
+"""Forward prediction: first frame + action flow (+ text) -> predicted video, as jitted pure functions.
+
+Paper §2.2 (forward mode: "predict what a candidate command will do") and DESIGN §1.3-1.4. The
+bidirectional world model denoises the whole window at once:
+
+  1. the first frame is encoded alone (a causal codec gives the same first latent as inside a video);
+  2. the pixel tracks of the window are normalised (DESIGN §3), pooled into latent frames and splatted
+     from the first latent frame into C_motion = (M, g) (`models/world.py`, `flow/motion.py`), once;
+  3. the latents start from noise with the first latent frame pinned as clean context (t = 0), except
+     for the i2v condition whose 20 extra channels carry the image; a UniPC (default, Wan's solver) or
+     Euler sampler integrates the flow ODE, optionally with classifier-free guidance on the text;
+  4. the codec decodes the latents to frames in [-1, 1].
+
+`rollout(...)` is one pure function of (params, first frame, tracks, visible, context, key); jit it with
+the static configuration (`jax.jit(functools.partial(rollout, model, codec, settings))`, or use
+`make_rollout`). The command route composes it with `flow.command.make_command_to_flow` in
+`hydra0_jax.generate`. The causal (chunk-by-chunk, KV-cache) rollout of §2.3 builds on the same pieces.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+
+from hydra0_jax.diffusion import samplers, schedule
+from hydra0_jax.flow.motion import pool_to_latent
+from hydra0_jax.flow.tracks import to_normalized
+from hydra0_jax.models import world
+
+
+@dataclasses.dataclass(frozen=True)
+class SampleSettings:
+  """num_steps / shift / grid: the inference schedule (Wan: 50 steps, shift 5); sampler "unipc" or
+  "euler"; guidance: classifier-free guidance scale on the text (0 or 1: no unconditional pass)."""
+  num_steps: int = 50
+  shift: float = schedule.DEFAULT_SHIFT
+  sampler: str = "unipc"
+  guidance: float = 0.0
+  grid: str = "wan"
+
+  def __post_init__(self):
+    if self.sampler not in ("unipc", "euler"):
+      raise ValueError(f"SampleSettings.sampler: expected 'unipc' or 'euler', got {self.sampler!r}")
+    if isinstance(self.num_steps, bool) or not isinstance(self.num_steps, int) or self.num_steps < 1:
+      raise ValueError(f"SampleSettings.num_steps: expected an integer >= 1, got {self.num_steps!r}")
+
+
+def sample_latents(model: world.WorldModel, settings: SampleSettings, params, first_latent, cond, context, key,
+                   *, num_frames: int) -> jax.Array:
+  """Latents `[B, K, h, w, C]` (float32) for the clean first latent `[B, h, w, C]` and a `cond` of
+  `world.velocity` (K = num_frames latent frames)."""
+  first = jnp.asarray(first_latent, jnp.float32)
+  b = first.shape[0]
+  noise = jax.random.normal(key, (b, num_frames) + first.shape[1:], jnp.float32)
+  dtype = model.dit_config.compute_dtype
+  ctx = jnp.asarray(context).astype(dtype)
+
+  def cond_fn(x, t):
+    return world.velocity(model, params, x.astype(dtype), t, ctx, cond)
+
+  velocity_fn = cond_fn
+  if settings.guidance not in (0.0, 1.0):
+    uncond = lambda x, t: world.velocity(model, params, x.astype(dtype), t, jnp.zeros_like(ctx), cond)  # noqa: E731
+    velocity_fn = samplers.guided(cond_fn, uncond, settings.guidance)
+  grid = schedule.inference_schedule(settings.num_steps, settings.shift, grid=settings.grid)
+  sampler = samplers.unipc if settings.sampler == "unipc" else samplers.euler
+  if model.pins_first_frame:
+    x_T = noise.at[:, 0].set(first)
+    frame_mask = jnp.arange(num_frames) >= 1
+    return sampler(velocity_fn, x_T, grid, per_frame=True, frame_mask=frame_mask)
+  return sampler(velocity_fn, noise, grid)
+
+
+def latent_condition(model: world.WorldModel, first_latent, tracks_px, visible, *, width: int, height: int,
+                     actions=None, num_frames: int):
+  """The `cond` of `world.velocity` from pixel tracks `[B, T, N, 2]` of a width x height video (or
+  per-frame native `actions[B, T, A]`)."""
+  batch = {}
+  if model.uses_motion:
+    tracks_norm = to_normalized(jnp.asarray(tracks_px, jnp.float32), int(width), int(height))
+    pooled = jax.vmap(lambda x, v: pool_to_latent(x, v, model.temporal_stride))(tracks_norm, visible)
+    batch["latent_tracks"], batch["latent_visible"] = pooled
+  if model.condition == "native_action":
+    if actions is None:
+      raise ValueError("actions: the native_action condition needs per-frame actions [B, T, action_dim]")
+    batch["actions"] = actions
+  first = jnp.asarray(first_latent, jnp.float32)
+  x0_like = jnp.broadcast_to(first[:, None], (first.shape[0], num_frames) + first.shape[1:])
+  return world.conditions(model, x0_like, batch)
+
+
+def rollout(model: world.WorldModel, codec, settings: SampleSettings, params, first_frame, tracks_px, visible,
+            context, key, actions=None):
+  """Predicted video `[B, T, H, W, 3]` in [-1, 1] (float32; frame 0 reproduces `first_frame`).
+
+  first_frame: `[B, H, W, 3]` uint8 or float in [-1, 1]; tracks_px `[B, T, N, 2]` pixels of that image
+  size with `visible[B, T, N]` (padding rows invisible), T = 1 + 4 (K - 1); context `[B, L, text_dim]`;
+  key: a typed key; actions: `[B, T, A]` for the native-action baseline.
+  """
+  frame = jnp.asarray(first_frame)
+  if frame.ndim != 4 or frame.shape[-1] != 3:
+    raise ValueError(f"first_frame: expected [B, H, W, 3], got {frame.shape}")
+  if frame.dtype == jnp.uint8:
+    frame = frame.astype(jnp.float32) / 127.5 - 1.0
+  t = jnp.shape(tracks_px)[1]
+  if jnp.ndim(tracks_px) != 4 or (t - 1) % codec.temporal_stride:
+    raise ValueError(f"tracks_px: expected [B, T, N, 2] with T = 1 + {codec.temporal_stride} (K - 1), got "
+                     f"{jnp.shape(tracks_px)}")
+  num_frames = 1 + (t - 1) // codec.temporal_stride
+  first_latent = codec.encode(frame[:, None])[:, 0]
+  height, width = frame.shape[1:3]
+  cond = latent_condition(model, first_latent, tracks_px, visible, width=width, height=height, actions=actions,
+                          num_frames=num_frames)
+  latents = sample_latents(model, settings, params, first_latent, cond, context, key, num_frames=num_frames)
+  return jnp.clip(codec.decode(latents), -1.0, 1.0)
+
+
+def make_rollout(model: world.WorldModel, codec, settings: SampleSettings = SampleSettings()):
+  """`jax.jit` of `rollout` with the static configuration bound: f(params, first_frame, tracks_px,
+  visible, context, key, actions=None) -> video."""
+  return jax.jit(functools.partial(rollout, model, codec, settings))
+
+
+def to_uint8(video) -> jax.Array:
+  """[-1, 1] floats -> uint8 frames (round to nearest)."""
+  return jnp.clip(jnp.round((jnp.asarray(video, jnp.float32) + 1.0) * 127.5), 0, 255).astype(jnp.uint8)

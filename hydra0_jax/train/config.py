@@ -1,0 +1,204 @@
+"""The training configuration: every key with its default, and the typed objects built from it.
+
+Experiment files in `configs/` (DESIGN §2, §4 "Configs") start from `base_config()`, override what they
+change and return `config.lock()`-ed dicts, so `--config.model.dimm=...` (a misspelt key) is an error.
+Sections: workdir/seed/resume (checkpoint.py's resume order), mesh (parallel.py), data (the corpus,
+windows and the grain pipeline), model (backbone, condition adapter, LoRA, codec, text), objective,
+optim, train (loop cadence), eval (held-out sampling and metrics).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import ml_collections
+
+from hydra0_jax.data import pipeline
+from hydra0_jax.flow import sampling
+from hydra0_jax.models import codec as codec_lib
+from hydra0_jax.models import configs as dit_configs
+from hydra0_jax.models import lora, text, world
+from hydra0_jax.rollout import SampleSettings
+from hydra0_jax.train.objective import Objective
+from hydra0_jax.train.step import OptimConfig
+
+LORA_TARGETS = {"backbone": lora.BACKBONE_TARGETS, "self_attn": lora.SELF_ATTN_TARGETS}
+
+
+def base_config() -> ml_collections.ConfigDict:
+  c = ml_collections.ConfigDict()
+  c.workdir = "runs/train"
+  c.seed = 0
+  c.resume = ""  # another run's checkpoint directory (or a step inside it): start from its state
+  c.distributed = "auto"  # parallel.initialize_distributed mode: auto | none | slurm | tpu | explicit
+
+  c.mesh = ml_collections.ConfigDict()
+  c.mesh.data, c.mesh.fsdp, c.mesh.tensor, c.mesh.context = -1, 1, 1, 1
+  c.mesh.preset = "dp"  # parallel.PRESETS: dp | fsdp | fsdp_tp | fsdp_cp
+
+  c.data = ml_collections.ConfigDict()
+  c.data.roots = ("runs/data/tiny",)  # one or more corpora (docs/data_format.md)
+  c.data.weights = (1.0,)  # multi-embodiment mixture weights, one per root
+  c.data.generate_preset = "tiny"  # generate the built-in corpus at roots[0] if missing ("" : never)
+  c.data.generate_episodes = 32
+  c.data.generate_workers = 2
+  c.data.window = 17  # frames per window (81 for the paper's windows)
+  c.data.fps = 16.0
+  c.data.filters = ("static", "frozen_gripper", "caption")  # data/windows.py FILTERS that decide `keep`
+  c.data.floor_px = 50.0  # static / frozen-gripper floor at 480p, for 81-frame windows (paper §3)
+  c.data.resolution = ()  # (W, H) of the model input; () the stored one
+  c.data.cameras = ()  # () every camera
+  c.data.batch_size = 8  # global batch
+  c.data.max_tracks = 1024
+  c.data.probs = sampling.DEFAULT_PROBS  # flow modes none / embodiment / object / all (DESIGN §1.2)
+  c.data.num_threads = 2
+  c.data.prefetch = 4
+  c.data.eval_splits = ("val", "test")  # held-out windows of the training embodiments
+  c.data.heldout_splits = ("train", "val", "test")  # windows of held-out embodiments (zero-shot), any split
+  c.data.eval_keep_only = False  # also evaluate windows the filters dropped from training
+
+  c.model = ml_collections.ConfigDict()
+  c.model.backbone = "custom"  # a models.configs.CONFIGS name, or "custom" (the sizes below)
+  c.model.dim, c.model.ffn_dim, c.model.num_heads, c.model.num_layers = 128, 512, 4, 4
+  c.model.text_dim, c.model.text_len = 64, 32
+  c.model.dtype = "float32"
+  c.model.param_dtype = "float32"
+  c.model.frozen_dtype = ""  # store the frozen base in this dtype (e.g. "bfloat16"); "" keeps param_dtype
+  c.model.remat = "none"
+  c.model.attention = "auto"
+  c.model.condition = "side_input"  # models.world.CONDITIONS
+  c.model.pretrained = ""  # a diffusers WanTransformer3DModel directory (convert.load_pretrained)
+  c.model.lora_rank = 0  # 0: no LoRA (train the `trainable` set fully)
+  c.model.lora_alpha = 0.0  # 0: = rank
+  c.model.lora_targets = "backbone"  # backbone (q, k, v, o, FFN) | self_attn
+  c.model.trainable = lora.DEFAULT_TRAINABLE  # regexes of trained non-LoRA params; (".*",) = everything
+  c.model.splat_impl = "scatter"
+  c.model.beta, c.model.top_k = 220.0, 2
+  c.model.action_dim = 20  # native action: 10 per end effector, two end effectors at most
+  c.model.codec = "pixel_shuffle"
+  c.model.codec_stride = 4
+  c.model.text_encoder = "hashed"  # hashed | stored
+  c.model.text_embeddings = ""  # .npz for "stored"
+
+  c.objective = ml_collections.ConfigDict()
+  c.objective.timestep_method = "shifted"
+  c.objective.shift = 5.0
+  c.objective.chunk_frames = 0  # 0: one noise level per sample
+  c.objective.text_dropout = 0.0
+  c.objective.t_min, c.objective.t_max = 0.0, 1000.0  # timestep range (A14B high-noise expert: 900, 1000)
+
+  c.optim = ml_collections.ConfigDict(dataclasses.asdict(OptimConfig()))
+  c.optim.clip_norm = 1.0
+  c.optim.ema_decay = 0.0  # 0: no EMA
+
+  c.train = ml_collections.ConfigDict()
+  c.train.steps = 1000
+  c.train.log_every = 10
+  c.train.checkpoint_every = 200
+  c.train.keep_checkpoints = 3
+  c.train.async_checkpoint = True
+  c.train.sample_every = 500  # 0: only at the end
+  c.train.progress = True
+
+  c.eval = ml_collections.ConfigDict()
+  c.eval.num_windows = 4  # held-out windows sampled for videos and PSNR / SSIM
+  c.eval.num_steps = 20
+  c.eval.shift = 5.0
+  c.eval.sampler = "unipc"
+  c.eval.guidance = 0.0
+  c.eval.use_ema = True
+  c.eval.flow_epe = True  # track generated videos from the GT frame-0 points (gripper / object EPE)
+  return c
+
+
+def dit_config(c: ml_collections.ConfigDict, latent_channels: int) -> dit_configs.DiTConfig:
+  m = c.model
+  extra = dict(dtype=m.dtype, param_dtype=m.param_dtype, remat=m.remat, attention=m.attention)
+  channels = latent_channels + (4 + latent_channels if m.condition == "i2v" else 0)
+  if m.backbone == "custom":
+    return dit_configs.DiTConfig(in_channels=channels, out_channels=latent_channels, dim=m.dim, ffn_dim=m.ffn_dim,
+                                 num_heads=m.num_heads, num_layers=m.num_layers, text_dim=m.text_dim,
+                                 text_len=m.text_len, **extra)
+  if m.backbone not in dit_configs.CONFIGS:
+    raise ValueError(f"model.backbone: expected 'custom' or one of {sorted(dit_configs.CONFIGS)}, got {m.backbone!r}")
+  named = dit_configs.CONFIGS[m.backbone]
+  return dataclasses.replace(named, experts=(), boundary=None, **extra)
+
+
+# Latent channels and strides of the codecs a config may name (the Wan VAEs: Wan2.1 4x8x8 / 16 channels,
+# Wan2.2 4x16x16 / 48 channels; notes motion_conditioning.md §3.1).
+VAE_CODECS = {"wan2.1-vae": (16, 8), "wan2.2-vae": (48, 16)}
+
+
+def codec_channels(c: ml_collections.ConfigDict) -> int:
+  """Latent channels of `model.codec` without building it (abstract, paper-scale configs)."""
+  if c.model.codec == "pixel_shuffle":
+    return 4 * 3 * int(c.model.codec_stride) ** 2
+  if c.model.codec in VAE_CODECS:
+    return VAE_CODECS[c.model.codec][0]
+  raise ValueError(f"model.codec: expected 'pixel_shuffle' or one of {sorted(VAE_CODECS)}, got {c.model.codec!r}")
+
+
+def make_codec(c: ml_collections.ConfigDict):
+  if c.model.codec == "pixel_shuffle":
+    return codec_lib.PixelShuffleCodec(spatial_stride=c.model.codec_stride)
+  codec_channels(c)  # validates the name
+  raise ValueError(f"model.codec: {c.model.codec!r} is a Wan VAE; this build has only 'pixel_shuffle' (the JAX "
+                   f"Wan VAEs are issue 6); precompute latents or use --abstract for memory reports")
+
+
+def make_world_model(c: ml_collections.ConfigDict) -> world.WorldModel:
+  m = c.model
+  if m.lora_targets not in LORA_TARGETS:
+    raise ValueError(f"model.lora_targets: expected one of {sorted(LORA_TARGETS)}, got {m.lora_targets!r}")
+  spec = None
+  if m.lora_rank:
+    spec = lora.LoRASpec(rank=int(m.lora_rank), alpha=float(m.lora_alpha or m.lora_rank),
+                         targets=LORA_TARGETS[m.lora_targets])
+  channels = codec_channels(c)
+  return world.WorldModel(dit_config(c, channels), condition=m.condition, latent_channels=channels,
+                          lora_spec=spec, trainable=tuple(m.trainable), action_dim=int(m.action_dim),
+                          beta=float(m.beta), top_k=int(m.top_k), splat_impl=m.splat_impl)
+
+
+def make_text_encoder(c: ml_collections.ConfigDict, model: world.WorldModel):
+  m = c.model
+  if m.text_encoder == "hashed":
+    return text.HashedTextEncoder(dim=model.backbone.text_dim, length=model.backbone.text_len)
+  if m.text_encoder == "stored":
+    encoder = text.StoredTextEmbeddings(m.text_embeddings)
+    if encoder.dim != model.backbone.text_dim:
+      raise ValueError(f"model.text_embeddings: expected width text_dim = {model.backbone.text_dim}, got "
+                       f"{encoder.dim} in {m.text_embeddings}")
+    return encoder
+  raise ValueError(f"model.text_encoder: expected 'hashed' or 'stored', got {m.text_encoder!r}")
+
+
+def make_objective(c: ml_collections.ConfigDict) -> Objective:
+  o = c.objective
+  t_range = None if (float(o.t_min), float(o.t_max)) == (0.0, 1000.0) else (float(o.t_min), float(o.t_max))
+  return Objective(timestep_method=o.timestep_method, shift=float(o.shift), chunk_frames=int(o.chunk_frames) or None,
+                   text_dropout=float(o.text_dropout), t_range=t_range)
+
+
+def make_optim(c: ml_collections.ConfigDict) -> OptimConfig:
+  values = dict(c.optim)
+  values["clip_norm"] = float(values["clip_norm"]) or None
+  values["ema_decay"] = float(values["ema_decay"]) or None
+  return OptimConfig(**values)
+
+
+def make_pipeline_config(c: ml_collections.ConfigDict, codec, model: world.WorldModel, *, batch_size: int,
+                         split_seed: int = 0, **overrides) -> pipeline.PipelineConfig:
+  d = c.data
+  return pipeline.PipelineConfig(
+      batch_size=batch_size, seed=int(c.seed) + split_seed, max_tracks=int(d.max_tracks),
+      resolution=tuple(d.resolution) or None, sampling=sampling.SamplingConfig(probs=tuple(d.probs)),
+      temporal_stride=codec.temporal_stride, codec=codec, include_video=False,
+      action_dim=model.action_dim if model.condition == "native_action" else None,
+      num_threads=int(d.num_threads), prefetch=int(d.prefetch), **overrides)
+
+
+def make_sample_settings(c: ml_collections.ConfigDict) -> SampleSettings:
+  e = c.eval
+  return SampleSettings(num_steps=int(e.num_steps), shift=float(e.shift), sampler=e.sampler, guidance=float(e.guidance))

@@ -1,0 +1,98 @@
+"""The training data: the corpus on disk (generated if missing), its window index, and device batches.
+
+Paper §3 (the corpora and their windows) through the layout and pipeline of `hydra0_jax.data`:
+`ensure_corpus` generates the built-in MuJoCo corpus at the first root when it has no manifest
+(`data.generate_preset`, process 0 only, then every process waits for it) and builds the window index
+of every root when missing or built with other settings; `train_iterator` is the weighted mixture of the
+training splits; `model_inputs` turns a host batch into the arrays the jitted step takes (the text
+encoded on the host, strings kept aside for logs and error reports).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping
+
+import jax
+import numpy as np
+
+from hydra0_jax.data import layout, pipeline, windows
+from hydra0_jax.data.files import read_json
+
+# Arrays of a pipeline batch that the step consumes (the rest is host-side bookkeeping).
+DEVICE_FIELDS = ("latents", "latent_tracks", "latent_visible", "actions", "mode", "dataset")
+HOST_FIELDS = ("episode_id", "camera", "caption", "window_index", "record", "epoch")
+
+
+def _index_settings(d) -> dict:
+  return dict(window=int(d.window), fps=float(d.fps), filters=tuple(d.filters), floor_px=float(d.floor_px))
+
+
+def _index_matches(root: str, settings: dict) -> bool:
+  meta_path = os.path.join(root, windows.INDEX + ".meta.json")
+  if not os.path.exists(os.path.join(root, windows.INDEX + ".jsonl")) or not os.path.exists(meta_path):
+    return False
+  meta = read_json(meta_path)
+  return (meta.get("window") == settings["window"] and float(meta.get("fps", -1)) == settings["fps"]
+          and meta.get("size") is None and tuple(meta.get("filters", ())) == settings["filters"]
+          and float(meta.get("floor_px", -1)) == settings["floor_px"])
+
+
+def ensure_corpus(c, *, log=print) -> None:
+  """Generates (or completes) the built-in corpus at `data.roots[0]` when `data.generate_preset` is set,
+  and (re)builds the window index of every root whose index is missing or was cut differently."""
+  d = c.data
+  roots = list(d.roots)
+  if not roots:
+    raise ValueError("data.roots: expected at least one dataset root, got ()")
+  if len(tuple(d.weights)) != len(roots):
+    raise ValueError(f"data.weights: expected one weight per root ({len(roots)}), got {tuple(d.weights)}")
+  if jax.process_index() == 0:
+    written = []
+    if d.generate_preset:
+      have = len(layout.list_episodes(roots[0])) if os.path.isdir(roots[0]) else 0
+      if have < int(d.generate_episodes):
+        from hydra0_jax.data.synth import generate  # noqa: PLC0415
+
+        log(f"generating the built-in '{d.generate_preset}' corpus at {roots[0]}: {d.generate_episodes} "
+            f"episodes ({have} there)")
+        written = generate.generate(roots[0], d.generate_preset, int(d.generate_episodes), seed=int(c.seed),
+                                    workers=int(d.generate_workers), progress=bool(c.train.progress))
+    for i, root in enumerate(roots):
+      if not os.path.exists(os.path.join(root, "manifest.json")):
+        raise ValueError(f"data.roots[{i}]: {root}: expected a dataset directory with manifest.json, found "
+                         f"none (set data.generate_preset to generate the built-in corpus)")
+      settings = _index_settings(d)
+      if (i == 0 and written) or not _index_matches(root, settings):
+        log(f"building the window index of {root} ({d.window}-frame windows at {d.fps} fps)")
+        records = windows.build_index(root, **settings)
+        log(f"  {sum(r['keep'] for r in records)} of {len(records)} windows pass the filters {settings['filters']}")
+  _barrier("ensure_corpus")
+
+
+def _barrier(name: str) -> None:
+  if jax.process_count() > 1:
+    from jax.experimental import multihost_utils  # noqa: PLC0415
+
+    multihost_utils.sync_global_devices(name)
+
+
+def specs(c, split: str | None) -> list[pipeline.DatasetSpec]:
+  cameras = tuple(c.data.cameras) or None
+  return [pipeline.DatasetSpec(root=r, weight=float(w), split=split, cameras=cameras)
+          for r, w in zip(c.data.roots, c.data.weights)]
+
+
+def model_inputs(batch: Mapping[str, np.ndarray], text_encoder) -> tuple[dict, dict]:
+  """(device arrays of the step, host info) from a pipeline batch; the caption becomes `context`."""
+  arrays = {k: np.asarray(batch[k]) for k in DEVICE_FIELDS if k in batch}
+  arrays["context"] = text_encoder.encode([str(s) for s in batch["caption"]])
+  info = {k: np.asarray(batch[k]) for k in HOST_FIELDS if k in batch}
+  return arrays, info
+
+
+def local_batch_size(global_batch: int) -> int:
+  count = jax.process_count()
+  if global_batch % count:
+    raise ValueError(f"data.batch_size: expected a multiple of the process count {count}, got {global_batch}")
+  return global_batch // count

@@ -1,0 +1,134 @@
+"""Held-out evaluation during and after training: sample videos, PSNR / SSIM, gripper and object EPE.
+
+Paper §4 (metrics; the qualitative figures' layout: action-flow overlay, generated, ground truth) and
+DESIGN §1.9. Two fixed sets of windows, the first `eval.num_windows` of each in index order, always
+the same ones: "val" (windows of the `data.eval_splits` of the training embodiments) and "heldout"
+(windows of the embodiments the manifest marks as held out: zero-shot; never in the training split of
+the built-in corpus). `data.eval_keep_only` restricts both to windows that pass the filters. Each
+window is conditioned as at deployment: the robot's own action flow (flow mode "embodiment": the robot is
+the only thing whose
+motion a command determines), or the native actions for the baseline. The rollout (rollout.py) starts
+from the window's first frame; frames 1.. are scored:
+
+- PSNR and SSIM (eval/metrics.py) of the generated against the ground-truth frames;
+- at the end (`final`), the paper's gripper / object EPE: the generated video is tracked from the
+  ground-truth frame-0 positions with the fallback tracker and compared with the exact ground-truth
+  tracks of the corpus (every embodiment and object track of the window, not just the condition's);
+  the same tracker on the ground-truth video gives the floor (eval/tracking.py).
+
+Sample panels go to `<workdir>/samples/<split>_step<step>.mp4`. Every process runs the (sharded)
+rollout; process 0 writes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+
+import jax
+import numpy as np
+from jax.sharding import NamedSharding, PartitionSpec
+
+from hydra0_jax import rollout as rollout_lib
+from hydra0_jax.data import layout, pipeline, windows
+from hydra0_jax.data.video_io import write_mp4
+from hydra0_jax.eval import metrics, panels, tracking
+from hydra0_jax.flow import sampling
+from hydra0_jax.train import config as config_lib
+from hydra0_jax.train import step as step_lib
+
+EMBODIMENT_ONLY = (0.0, 1.0, 0.0, 0.0)  # flow-mode probabilities: the robot's flow only
+
+
+def _replicated(mesh, tree):
+  sharding = NamedSharding(mesh, PartitionSpec())
+  return jax.tree.map(lambda x: jax.make_array_from_process_local_data(sharding, np.asarray(x)), tree)
+
+
+def held_out_embodiments(root: str) -> set[str]:
+  """Embodiments the manifest marks as held out (description "held_out: ..."; data/synth's convention)."""
+  manifest = layout.read_manifest(root)
+  return {name for name, text in manifest.embodiments.items() if str(text).startswith("held_out")}
+
+
+class Evaluator:
+  """`run(state, frozen, step, final) -> {metric: value}` over the fixed evaluation windows."""
+
+  def __init__(self, job, workdir: str):
+    self.job, self.config = job, job.config
+    self.sample_dir = os.path.join(workdir, "samples")
+    self.settings = config_lib.make_sample_settings(self.config)
+    self._windows = None
+    self._rollout = rollout_lib.make_rollout(job.model, job.codec, self.settings)
+
+  def _load(self) -> dict[str, dict]:
+    """split -> {"batch": collated pipeline batch, "flows": the windows' full ground-truth flows}."""
+    if self._windows is not None:
+      return self._windows
+    c, job = self.config, self.job
+    pcfg = config_lib.make_pipeline_config(c, job.codec, job.model, batch_size=1, shuffle=False)
+    pcfg = dataclasses.replace(pcfg, include_video=True, sampling=sampling.SamplingConfig(probs=EMBODIMENT_ONLY))
+    out = {}
+    for tag, splits, held_out in (("val", tuple(c.data.eval_splits), False),
+                                  ("heldout", tuple(c.data.heldout_splits), True)):
+      samples, flows = [], []
+      for dataset, root in enumerate(c.data.roots):
+        spec = pipeline.DatasetSpec(root=root, split=None, keep_only=bool(c.data.eval_keep_only))
+        name = os.path.basename(os.path.normpath(root))
+        held = held_out_embodiments(root)
+        for line, record in pipeline.load_records(spec):
+          if len(samples) == int(c.eval.num_windows):
+            break
+          if record["split"] not in splits or (record["embodiment_id"] in held) != held_out:
+            continue
+          samples.append(pipeline.load_sample(spec, name, dataset, line, record, 0, pcfg))
+          flows.append(windows.load_window(root, record, load_video=False, load_extras=False)
+                       .cameras[record["camera"]].flow)
+      if samples:
+        out[tag] = {"batch": pipeline.collate(samples, pcfg, encode=jax.jit(job.codec.encode)), "flows": flows}
+    self._windows = out
+    return out
+
+  def run(self, state, frozen, step: int, *, final: bool) -> dict:
+    c, job = self.config, self.job
+    params = step_lib.eval_params(state, frozen, use_ema=bool(c.eval.use_ema))
+    results = {}
+    for split, item in self._load().items():
+      batch, flows = item["batch"], item["flows"]
+      video = batch["video"]
+      context = job.text_encoder.encode([str(s) for s in batch["caption"]])
+      inputs = dict(first_frame=video[:, 0], tracks_px=batch["tracks"], visible=batch["visible"], context=context,
+                    actions=batch.get("actions"))
+      inputs = _replicated(job.mesh, {k: v for k, v in inputs.items() if v is not None})
+      key = jax.random.fold_in(jax.random.key(int(c.seed) + 1), step)
+      generated = np.asarray(jax.device_get(rollout_lib.to_uint8(self._rollout(params, key=key, **inputs))))
+      gt = np.asarray(video, np.uint8)
+      psnr = metrics.psnr(generated[:, 1:], gt[:, 1:], data_range=255.0).mean
+      ssim = metrics.ssim(generated[:, 1:], gt[:, 1:], data_range=255.0).mean
+      results[f"{split}/psnr"] = float(np.mean(psnr))
+      results[f"{split}/ssim"] = float(np.mean(ssim))
+      results[f"{split}/windows"] = int(len(gt))
+      if final and c.eval.flow_epe:
+        results.update(_flow_epe(split, generated, gt, flows))
+      if jax.process_index() == 0:
+        os.makedirs(self.sample_dir, exist_ok=True)
+        rows = [panels.panel(gt[i], generated[i], batch["tracks"][i], batch["visible"][i], batch["category"][i],
+                             labels=("action flow", "generated", "ground truth")) for i in range(len(gt))]
+        path = os.path.join(self.sample_dir, f"{split}_step{step:06d}.mp4")
+        write_mp4(path, panels.grid(rows, gap=2), float(c.data.fps))
+        results[f"{split}/video"] = path
+    return results
+
+
+def _flow_epe(split: str, generated: np.ndarray, gt: np.ndarray, flows) -> dict:
+  """Mean gripper (embodiment) and object EPE over the windows, and the tracker's floor on the GT video."""
+  sums: dict[str, list[float]] = {}
+  for i, flow in enumerate(flows):
+    tracks, visible, category = (np.asarray(flow.tracks), np.asarray(flow.visible), np.asarray(flow.category))
+    for tag, video in (("", generated[i]), ("floor_", gt[i])):
+      result = tracking.flow_epe(video, tracks, visible, category)
+      for pool, score in result.scores.items():
+        if int(score.count):
+          sums.setdefault(f"{split}/{tag}epe_{pool}", []).append(float(score.epe))
+          sums.setdefault(f"{split}/{tag}epe480_{pool}", []).append(float(score.epe_480p))
+  return {k: float(np.mean(v)) for k, v in sums.items()}

@@ -1,0 +1,267 @@
+"""`run(config)`: the training job in phases (issue 5; paper §2.2 training, DESIGN §4).
+
+  1. mesh       distributed init (parallel.py), the device mesh and the logical-axis rules
+  2. data       the corpus (generated if missing), window index, the grain mixture iterator
+  3. model      the world model (backbone + adapter + LoRA), codec, text encoder, optimizer
+  4. shardings  abstract state by `jax.eval_shape` -> shardings; parameters are created or restored
+                straight into them
+  5. step       `jax.jit(train_step)` with in/out shardings, the state donated
+  6. restore    checkpoint.py's resume order: own workdir -> `resume` -> `model.pretrained` -> scratch
+  7. loop       steps, logs (progress bar, JSONL, TensorBoard), async checkpoints, periodic samples
+  8. eval       samples + PSNR / SSIM / flow EPE on held-out windows and the held-out embodiment;
+                `summary.json`
+
+Each process feeds its own shard of the global batch (`global_batch_from_local`). A kill at any point
+loses at most the steps since the last checkpoint: the iterator state is saved with it, so a restarted
+run sees the same later batches and, the step being deterministic, the same losses.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from hydra0_jax import checkpoint, parallel
+from hydra0_jax.data import pipeline
+from hydra0_jax.data.files import write_json
+from hydra0_jax.models import world
+from hydra0_jax.train import config as config_lib
+from hydra0_jax.train import data as data_lib
+from hydra0_jax.train import evaluate, logs
+from hydra0_jax.train import step as step_lib
+
+
+class NonFiniteLoss(RuntimeError):
+  """The loss or gradient norm of a step was NaN/inf (the state was left at the previous step)."""
+
+
+@dataclasses.dataclass
+class Job:
+  """What the phases build; `evaluate` and the notebook reuse it."""
+  config: object
+  mesh: jax.sharding.Mesh
+  rules: object
+  codec: object
+  model: world.WorldModel
+  text_encoder: object
+  tx: object
+  optim: step_lib.OptimConfig
+  state_shardings: object = None
+  frozen_shardings: object = None
+
+
+def _log0(*args):
+  if jax.process_index() == 0:
+    print(*args, flush=True)
+
+
+def build_job(c) -> Job:
+  """Phases 1 and 3: mesh, model, optimizer (no data, no parameters yet)."""
+  mesh_shape = {a: int(c.mesh[a]) for a in ("data", "fsdp", "tensor", "context")}
+  mesh = parallel.make_mesh(mesh_shape)
+  rules = parallel.resolve_rules(c.mesh.preset)
+  codec = config_lib.make_codec(c)
+  model = config_lib.make_world_model(c)
+  optim = config_lib.make_optim(c)
+  return Job(c, mesh, rules, codec, model, config_lib.make_text_encoder(c, model), step_lib.make_tx(optim), optim)
+
+
+def _init_fn(job: Job):
+  """key, backbone -> (train state, frozen): the one initialiser behind `_abstract` and `_fresh`."""
+  model, tx, ema = job.model, job.tx, job.optim.ema_decay is not None
+  frozen_dtype = job.config.model.frozen_dtype or None
+
+  def init_all(key, backbone=None):
+    trainable, frozen = step_lib.split_params(model, world.init_params(model, key, backbone))
+    if frozen_dtype:  # e.g. a bf16 base under fp32 LoRA factors (DESIGN §4 "Numerics")
+      frozen = jax.tree.map(lambda x: x.astype(frozen_dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x, frozen)
+    return step_lib.init_state(trainable, tx, key, ema=ema), frozen
+
+  return init_all
+
+
+def _abstract(job: Job):
+  """(abstract state, abstract frozen) as ShapeDtypeStructs with shardings (phase 4); no memory."""
+  (state, frozen), (state_sh, frozen_sh) = parallel.abstract_with_shardings(
+      _init_fn(job), jax.random.key(0), mesh=job.mesh, rules=job.rules)
+  job.state_shardings, job.frozen_shardings = state_sh, frozen_sh
+  return state, frozen
+
+
+def _fresh(job: Job, key, backbone=None):
+  """Parameters and state created straight into their shardings (from `backbone` when pretrained)."""
+  return jax.jit(_init_fn(job), out_shardings=(job.state_shardings, job.frozen_shardings))(key, backbone)
+
+
+def _load_backbone(job: Job, path: str):
+  from hydra0_jax.convert import load_pretrained  # noqa: PLC0415
+
+  config, params = load_pretrained(path)
+  want = job.model.backbone
+  if (config.dim, config.num_layers, config.in_channels, config.out_channels) != (
+      want.dim, want.num_layers, want.in_channels, want.out_channels):
+    raise ValueError(f"model.pretrained: {path}: expected a backbone with dim {want.dim}, {want.num_layers} "
+                     f"layers, {want.in_channels} -> {want.out_channels} channels (model.backbone), got dim "
+                     f"{config.dim}, {config.num_layers} layers, {config.in_channels} -> {config.out_channels}")
+  return params
+
+
+def restore_or_init(job: Job, workdir: str):
+  """Phase 6: (state, frozen, data_state, source) by the resume order of checkpoint.resume_plan."""
+  c = job.config
+  abstract_state, abstract_frozen = _abstract(job)
+  plan = checkpoint.resume_plan(workdir, resume=c.resume or None, pretrained=c.model.pretrained or None)
+  key = jax.random.key(int(c.seed))
+  if plan.format == "orbax":
+    with checkpoint.Checkpointer(plan.path, read_only=True) as reader:
+      restored = reader.restore(abstract_state, plan.step)
+    frozen = abstract_frozen  # an empty state when everything is trained
+    if jax.tree.leaves(abstract_frozen):
+      expect = (restored.metadata or {}).get("frozen_fingerprint")  # refuses another backbone's weights
+      frozen = checkpoint.restore_frozen(plan.frozen or checkpoint.frozen_dir(workdir), abstract_frozen,
+                                         expect=expect)
+    _log0(f"restored step {restored.step} from {plan.path} ({plan.source})")
+    return restored.state, frozen, restored.data_state, plan
+  if plan.format == "frozen":
+    backbone = checkpoint.restore_frozen(plan.path, abstract_frozen)
+    state, _ = _fresh(job, key)
+    return state, backbone, None, plan
+  if plan.format == "diffusers":
+    state, frozen = _fresh(job, key, _load_backbone(job, plan.path))
+    return state, frozen, None, plan
+  if job.model.lora_spec is not None:
+    raise ValueError("model.lora_rank: LoRA on a freshly initialised backbone trains nothing (Wan's "
+                     "zero-initialised head makes every gradient zero); set model.pretrained or "
+                     "model.lora_rank = 0 with model.trainable = ('.*',)")
+  state, frozen = _fresh(job, key)
+  return state, frozen, None, plan
+
+
+def _metadata(job: Job, frozen_fingerprint: dict | None) -> dict:
+  return {"config": json.loads(job.config.to_json_best_effort()), "model": repr(job.model),
+          "devices": jax.device_count(), "processes": jax.process_count(),
+          "frozen_fingerprint": frozen_fingerprint}
+
+
+def _interval_scalars(history: list[dict], elapsed: float, batch_size: int) -> dict:
+  """Means over the log interval (losses per flow mode and per dataset weighted by their counts)."""
+  fetched = jax.device_get(history)
+  out = {"loss": float(np.mean([m["loss"] for m in fetched])),
+         "grad_norm": float(np.mean([m["grad_norm"] for m in fetched])),
+         "learning_rate": float(fetched[-1]["learning_rate"]),
+         "steps_per_s": len(fetched) / max(elapsed, 1e-9), "samples_per_s": len(fetched) * batch_size / max(elapsed, 1e-9)}
+  from hydra0_jax.train.objective import MODE_NAMES  # noqa: PLC0415
+
+  mode_sum = np.sum([m["mode_loss_sum"] for m in fetched], axis=0)
+  mode_count = np.sum([m["mode_count"] for m in fetched], axis=0)
+  for i, name in enumerate(MODE_NAMES):
+    if mode_count[i]:
+      out[f"loss_mode_{name}"] = float(mode_sum[i] / mode_count[i])
+  data_sum = np.sum([m["dataset_loss_sum"] for m in fetched], axis=0)
+  data_count = np.sum([m["dataset_count"] for m in fetched], axis=0)
+  if len(data_sum) > 1:
+    for i in range(len(data_sum)):
+      if data_count[i]:
+        out[f"loss_dataset_{i}"] = float(data_sum[i] / data_count[i])
+  return out
+
+
+def _check_finite(history: list[dict], infos: list[dict], first_step: int) -> None:
+  finite = jax.device_get([m["finite"] for m in history])
+  for i, ok in enumerate(finite):
+    if not bool(ok):
+      info = infos[i]
+      ids = [f"{e}/{cam}#{w}" for e, cam, w in zip(info["episode_id"], info["camera"], info["window_index"])]
+      raise NonFiniteLoss(f"step {first_step + i + 1}: the loss or gradient norm is not finite; the batch's "
+                          f"episodes (episode/camera#window): {', '.join(ids)}")
+
+
+def run(c) -> dict:
+  """Trains by config `c` (a `base_config()`-shaped ConfigDict); returns the summary it writes."""
+  started = time.time()
+  workdir = os.path.abspath(c.workdir)
+  # 1. mesh
+  distributed = parallel.initialize_distributed(c.distributed)
+  job = build_job(c)
+  _log0(f"devices: {jax.device_count()} ({jax.devices()[0].platform}), processes: {jax.process_count()}, mesh "
+        f"{dict(job.mesh.shape)}, preset {c.mesh.preset}")
+  # 2. data
+  data_lib.ensure_corpus(c, log=_log0)
+  local_batch = data_lib.local_batch_size(int(c.data.batch_size))
+  pcfg = config_lib.make_pipeline_config(c, job.codec, job.model, batch_size=local_batch)
+  # 4 + 6. shardings, then restore or init straight into them
+  state, frozen, data_state, plan = restore_or_init(job, workdir)
+  iterator = pipeline.make_iterator(data_lib.specs(c, "train"), pcfg, data_state)
+  start_step = int(jax.device_get(state["step"]))
+  _log0(f"start: {plan.source} at step {start_step}; trainable {world.count_params(state['params']):,} "
+        f"frozen {world.count_params(frozen):,} parameters")
+  _log0(parallel.describe(job.mesh, job.state_shardings["params"], state["params"]))
+  fingerprint = None
+  if jax.tree.leaves(frozen):  # written once; every checkpoint refers to it by its fingerprint
+    fingerprint = checkpoint.save_frozen(checkpoint.frozen_dir(workdir), frozen)
+  # 5. step
+  train_step = step_lib.make_train_step(job.model, config_lib.make_objective(c), job.tx, job.optim,
+                                        num_datasets=len(c.data.roots))
+  with parallel.use_rules(job.mesh, job.rules):
+    jitted = jax.jit(train_step, in_shardings=(job.state_shardings, job.frozen_shardings, None),
+                     out_shardings=(job.state_shardings, None), donate_argnums=(0,))
+  # 7. loop
+  total = int(c.train.steps)
+  log = logs.TrainLog(workdir, total_steps=total, start_step=start_step, enabled=jax.process_index() == 0,
+                      progress=bool(c.train.progress))
+  history, infos, interval_start, step = [], [], time.time(), start_step
+  sampler = evaluate.Evaluator(job, workdir)
+  ckpt = checkpoint.Checkpointer(checkpoint.checkpoint_dir(workdir), keep=int(c.train.keep_checkpoints),
+                                 interval=int(c.train.checkpoint_every), async_save=bool(c.train.async_checkpoint))
+  try:
+    while step < total:
+      arrays, info = data_lib.model_inputs(next(iterator), job.text_encoder)
+      batch = parallel.global_batch_from_local(arrays, job.mesh, job.rules)
+      with parallel.use_rules(job.mesh, job.rules):
+        state, metrics = jitted(state, frozen, batch)
+      step += 1
+      history.append(metrics)
+      infos.append(info)
+      log.advance()
+      if step % int(c.train.log_every) == 0 or step == total:
+        _check_finite(history, infos, step - len(history))
+        log.log(step, _interval_scalars(history, time.time() - interval_start, int(c.data.batch_size)))
+        history, infos, interval_start = [], [], time.time()
+      if step % int(c.train.checkpoint_every) == 0 or step == total:
+        ckpt.save(step, state, data_state=iterator.get_state(), metadata=_metadata(job, fingerprint), force=step == total
+                  and step % int(c.train.checkpoint_every) != 0)
+      if c.train.sample_every and step % int(c.train.sample_every) == 0 and step != total:
+        log.log_eval(step, sampler.run(state, frozen, step, final=False))
+    # 8. eval
+    final = sampler.run(state, frozen, step, final=True)
+    log.log_eval(step, final)
+  finally:
+    ckpt.close()
+    log.close()
+  summary = {"workdir": workdir, "steps": step, "start": plan.source, "start_step": start_step,
+             "wall_s": time.time() - started, "distributed": distributed, "eval": final,
+             "checkpoints": checkpoint.checkpoint_dir(workdir), "metrics": log.path,
+             "samples": sampler.sample_dir}
+  if jax.process_index() == 0:
+    write_json(os.path.join(workdir, "summary.json"), summary)
+  return summary
+
+
+def latest_loss(workdir: str) -> float | None:
+  """The last logged training loss of a run (for tests and reports)."""
+  path = os.path.join(workdir, "metrics.jsonl")
+  loss = None
+  with open(path) as f:
+    for line in f:
+      record = json.loads(line)
+      if "loss" in record and record["loss"] is not None:
+        loss = record["loss"]
+  return loss
+
+

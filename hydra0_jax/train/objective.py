@@ -1,0 +1,97 @@
+"""The flow-matching objective of the action-flow world model (paper §2.2, Eq. flow_matching_objective).
+
+    L = E_{t, eps} || v_theta(Z_t, t, c, C_motion) - (eps - Z_0) ||^2,   Z_t = (1 - sigma_t) Z_0 + sigma_t eps
+
+over the latent frames the model predicts. The motion condition of each sample was drawn by the data
+pipeline with the four modes none / embodiment / object / all (DESIGN §1.2), and the splat is computed
+here from the *clean* first latent frame (appendix "Motion-Feature Aggregation"), so it is identical at
+training and sampling time. The native-action baseline replaces it with pooled relative end-effector
+actions (`models/world.py`).
+
+Noise levels: `sample_sigmas` (diffusion/schedule.py) per sample, or per chunk of latent frames for the
+block-causal stages (`chunk_frames`); with a pinned first frame (every condition but i2v) latent frame 0
+gets sigma = 0 and t = 0 and is left out of the loss. Metrics come per sample, so the loop can report the
+loss per flow mode and per dataset without host work in the step.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+
+import jax
+import jax.numpy as jnp
+
+from hydra0_jax.diffusion import schedule
+from hydra0_jax.models import world
+
+MODE_NAMES = ("none", "embodiment", "object", "all")  # flow/sampling.py's mode ids 0..3
+
+
+@dataclasses.dataclass(frozen=True)
+class Objective:
+  """timestep_method / shift / logit_mean / logit_std: the training noise distribution (`sample_sigmas`;
+  default Wan's: uniform on the shift-5 grid). chunk_frames: one sigma per chunk of latent frames (None:
+  per sample). text_dropout: probability of an empty caption (classifier-free guidance training).
+  t_range: (t_lo, t_hi) truncation of the timesteps, e.g. (900, 1000) for A14B's high-noise expert."""
+  timestep_method: str = "shifted"
+  shift: float = schedule.DEFAULT_SHIFT
+  logit_mean: float = 0.0
+  logit_std: float = 1.0
+  chunk_frames: int | None = None
+  text_dropout: float = 0.0
+  t_range: tuple[float, float] | None = None
+
+  def __post_init__(self):
+    if self.timestep_method not in schedule.METHODS:
+      raise ValueError(f"Objective.timestep_method: expected one of {schedule.METHODS}, got "
+                       f"{self.timestep_method!r}")
+    if not 0.0 <= float(self.text_dropout) < 1.0:
+      raise ValueError(f"Objective.text_dropout: expected a probability in [0, 1), got {self.text_dropout!r}")
+
+
+def training_sigmas(objective: Objective, key, batch_size: int, num_frames: int) -> jax.Array:
+  """sigma `[B, K]`: per sample (repeated over frames) or per chunk of `chunk_frames` latent frames."""
+  kw = dict(method=objective.timestep_method, shift=objective.shift, mean=objective.logit_mean,
+            std=objective.logit_std, t_range=objective.t_range)
+  if objective.chunk_frames is None:
+    sigma = schedule.sample_sigmas(key, batch_size, **kw)
+    return jnp.broadcast_to(sigma[:, None], (batch_size, num_frames))
+  return schedule.sample_sigmas(key, batch_size, num_frames=num_frames, chunk_size=objective.chunk_frames, **kw)
+
+
+def loss_terms(model: world.WorldModel, objective: Objective, params, batch: Mapping[str, jax.Array], key):
+  """(mean loss, per-sample metrics) of one batch.
+
+  batch: `latents[B, K, h, w, C]` (clean Z_0), `context[B, L, D]`, and what the condition needs
+  (`latent_tracks`, `latent_visible`; or `actions`). Per-sample metrics: `loss[B]`, `sigma[B]` (of the
+  first predicted frame).
+  """
+  x0 = jnp.asarray(batch["latents"], jnp.float32)
+  b, k = x0.shape[:2]
+  k_sigma, k_eps, k_text = jax.random.split(key, 3)
+  sigma = training_sigmas(objective, k_sigma, b, k)
+  if model.pins_first_frame:
+    sigma = sigma.at[:, 0].set(0.0)
+  eps = jax.random.normal(k_eps, x0.shape, jnp.float32)
+  noisy = schedule.add_noise(x0, eps, sigma)
+  context = jnp.asarray(batch["context"])
+  if objective.text_dropout > 0:
+    keep = jax.random.bernoulli(k_text, 1.0 - objective.text_dropout, (b,))
+    context = jnp.where(keep[:, None, None], context, jnp.zeros_like(context))
+  cond = world.conditions(model, x0, batch)
+  dtype = model.dit_config.compute_dtype
+  v = world.velocity(model, params, noisy.astype(dtype), schedule.sigma_to_t(sigma), context.astype(dtype), cond)
+
+  predicted = jnp.arange(k) >= (1 if model.pins_first_frame else 0)  # [K]
+  err = jnp.square(v.astype(jnp.float32) - schedule.velocity_target(x0, eps))
+  per_frame = jnp.mean(err, axis=(2, 3, 4))  # [B, K]
+  per_sample = jnp.sum(per_frame * predicted, axis=1) / jnp.sum(predicted)
+  first = 1 if model.pins_first_frame else 0
+  return jnp.mean(per_sample), {"loss": per_sample, "sigma": sigma[:, first]}
+
+
+def by_group(values, groups, num_groups: int):
+  """(sum, count) of `values[B]` per integer group id in [0, num_groups) (e.g. the flow mode), traceable."""
+  onehot = jax.nn.one_hot(groups, num_groups, dtype=jnp.float32)
+  return jnp.einsum("b,bg->g", values, onehot), jnp.sum(onehot, axis=0)

@@ -1,0 +1,251 @@
+"""The training system: train step (trainable/frozen split, NaN guard, per-mode metrics), the CLI end to
+end with a SIGKILL mid-run and a resume that continues exactly, config errors, and the abstract memory
+plan of the paper-scale configs against an independent parameter count."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+
+from hydra0_jax.models import configs as dit_configs
+from hydra0_jax.models import world
+from hydra0_jax.train import objective as objective_lib
+from hydra0_jax.train import step as step_lib
+from hydra0_jax.train.loop import NonFiniteLoss, _check_finite
+
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+TINY = dit_configs.DiTConfig(in_channels=12, out_channels=12, dim=32, ffn_dim=64, num_heads=4, num_layers=2,
+                             text_dim=16, text_len=8, dtype="float32", attention="xla")
+
+
+def _batch(key, b=4, k=3, n=6, action_dim=20):
+  keys = jax.random.split(key, 3)
+  return dict(latents=jax.random.normal(keys[0], (b, k, 4, 4, 12)),
+              context=jax.random.normal(keys[1], (b, 5, 16)),
+              latent_tracks=jax.random.uniform(keys[2], (b, k, n, 2), minval=-1, maxval=1),
+              latent_visible=jnp.ones((b, k, n), bool), actions=jnp.zeros((b, 1 + 4 * (k - 1), action_dim)),
+              mode=jnp.arange(b) % 4, dataset=jnp.zeros((b,), jnp.int32))
+
+
+def _setup(condition="side_input", lora_rank=None, trainable=(".*",), ema=None, backbone=TINY):
+  spec = None if lora_rank is None else world.lora.LoRASpec(rank=lora_rank, alpha=lora_rank,
+                                                            targets=world.lora.BACKBONE_TARGETS)
+  model = world.WorldModel(backbone, condition=condition, latent_channels=12, lora_spec=spec, trainable=trainable)
+  optim = step_lib.OptimConfig(learning_rate=1e-2, warmup_steps=0, ema_decay=ema)
+  tx = step_lib.make_tx(optim)
+  trainable_state, frozen = step_lib.split_params(model, world.init_params(model, jax.random.key(0)))
+  state = step_lib.init_state(trainable_state, tx, jax.random.key(1), ema=ema is not None)
+  step = jax.jit(step_lib.make_train_step(model, objective_lib.Objective(), tx, optim))
+  return model, state, frozen, step
+
+
+def test_frozen_part_and_optimizer_state_follow_the_filter():
+  # A pretrained-like backbone: a non-zero head, so LoRA gets gradients (Wan's zero head gives none).
+  model, state, frozen, step = _setup(lora_rank=4, trainable=world.lora.DEFAULT_TRAINABLE, ema=0.5)
+  frozen = nnx.from_flat_state([
+      (p, v.replace(v.get_value() + 0.05 * jax.random.normal(jax.random.key(3), v.shape)) if isinstance(v, nnx.Param)
+       else v) for p, v in nnx.to_flat_state(frozen)])
+  paths = {".".join(map(str, p)) for p, _ in nnx.to_flat_state(state["params"])}
+  assert paths and all("lora" in p or p.startswith(("patch_embedding", "adapter")) for p in paths), paths
+  assert not any(isinstance(v, nnx.LoRAParam) for _, v in nnx.to_flat_state(frozen))
+  opt_leaves = sum(x.size for x in jax.tree.leaves(state["opt_state"]) if x.ndim)
+  assert opt_leaves == 2 * world.count_params(state["params"])  # Adam's mu and nu over the trainable part only
+  before = jax.tree.map(np.asarray, state["params"])
+  batch = _batch(jax.random.key(4))
+  for _ in range(3):
+    state, metrics = step(state, frozen, batch)
+  assert int(state["step"]) == 3 and bool(metrics["finite"])
+  changed = [not np.allclose(a, np.asarray(b)) for a, b in zip(jax.tree.leaves(before), jax.tree.leaves(state["params"]))]
+  assert any(changed)
+  lora_b = [np.asarray(v) for p, v in nnx.to_flat_state(state["params"]) if str(p[-1]) == "b"]
+  assert any(np.abs(b).max() > 0 for b in lora_b)  # B left zero-init: LoRA learns
+  ema = jax.tree.leaves(state["ema"])
+  assert all(e.shape == p.shape for e, p in zip(ema, jax.tree.leaves(state["params"])))
+
+
+@pytest.fixture(scope="module")
+def default_setup():
+  """One compiled step shared by the tests below (a compile costs ~10 s on 2 CPU cores)."""
+  return _setup()
+
+
+def test_loss_decreases_when_overfitting_one_batch(default_setup):
+  _, state, frozen, step = default_setup
+  batch = _batch(jax.random.key(5))
+  # Latents a smooth function of a per-sample code: learnable, unlike white noise.
+  code = jnp.linspace(-1, 1, 4)[:, None, None, None, None]
+  batch["latents"] = jnp.broadcast_to(code * jnp.linspace(-1, 1, 12), batch["latents"].shape)
+  losses = []
+  for _ in range(40):
+    state, metrics = step(state, frozen, batch)
+    losses.append(float(metrics["loss"]))
+  assert np.mean(losses[-5:]) < 0.8 * np.mean(losses[:5]), losses
+
+
+def test_per_mode_sums_match_the_per_sample_losses(default_setup):
+  _, state, frozen, step = default_setup
+  batch = _batch(jax.random.key(6))
+  batch["mode"] = jnp.array([2, 0, 2, 3])
+  _, m = step(state, frozen, batch)
+  per, mode = np.asarray(m["loss_per"]), np.asarray(batch["mode"])
+  for g in range(4):
+    np.testing.assert_allclose(m["mode_loss_sum"][g], per[mode == g].sum(), rtol=1e-6)
+    assert m["mode_count"][g] == (mode == g).sum()
+  np.testing.assert_allclose(m["loss"], per.mean(), rtol=1e-6)
+
+
+def test_non_finite_batch_leaves_the_state_and_names_the_episodes(default_setup):
+  _, state, frozen, step = default_setup
+  batch = _batch(jax.random.key(7))
+  batch["latents"] = batch["latents"].at[1, 2].set(jnp.nan)
+  before = jax.tree.map(np.asarray, state["params"])
+  new, metrics = step(state, frozen, batch)
+  assert not bool(metrics["finite"])
+  for a, b in zip(jax.tree.leaves(before), jax.tree.leaves(new["params"])):
+    np.testing.assert_array_equal(a, np.asarray(b))
+  info = {"episode_id": np.array(["ep1", "ep2", "ep3", "ep4"]), "camera": np.array(["ext0"] * 4),
+          "window_index": np.arange(4)}
+  with pytest.raises(NonFiniteLoss, match=r"step 11: .*ep1/ext0#0, ep2/ext0#1"):
+    _check_finite([metrics], [info], 10)
+
+
+@pytest.mark.parametrize("condition", ["none", "side_concat", "i2v", "native_action"])
+def test_every_condition_trains(condition):
+  channels = TINY.in_channels + (16 if condition == "i2v" else 0)
+  backbone = dit_configs.DiTConfig(**{**TINY.__dict__, "in_channels": channels})
+  _, state, frozen, step = _setup(condition, backbone=backbone)
+  batch = _batch(jax.random.key(8))
+  losses = []
+  for _ in range(8):
+    state, metrics = step(state, frozen, batch)
+    losses.append(float(metrics["loss"]))
+  assert bool(metrics["finite"]) and losses[-1] < losses[0]
+
+
+# ------------------------------------------------------------------------------------------ the CLI
+
+CONFIG = """
+from hydra0_jax.train.config import base_config
+
+def get_config():
+  c = base_config()
+  c.workdir = {workdir!r}
+  c.data.roots = ({root!r},)
+  c.data.generate_preset = "tiny"
+  c.data.generate_episodes = 8
+  c.data.generate_workers = 1
+  c.data.batch_size = 2
+  c.data.max_tracks = 1024
+  c.data.num_threads = 1
+  c.model.dim, c.model.ffn_dim, c.model.num_heads, c.model.num_layers = 32, 64, 2, 1
+  c.model.text_dim, c.model.text_len = 16, 8
+  c.model.codec_stride = 8
+  c.model.trainable = (".*",)
+  c.model.splat_impl = "dense"
+  c.optim.warmup_steps = 2
+  c.optim.learning_rate = 1e-3
+  c.train.steps = 10
+  c.train.log_every = 1
+  c.train.checkpoint_every = 4
+  c.train.progress = False
+  c.eval.num_windows = 1
+  c.eval.num_steps = 2
+  c.eval.flow_epe = False
+  return c.lock()
+"""
+
+
+def _write_config(tmp_path, workdir, root) -> str:
+  path = tmp_path / f"config_{os.path.basename(workdir)}.py"
+  path.write_text(textwrap.dedent(CONFIG.format(workdir=str(workdir), root=str(root))))
+  return str(path)
+
+
+def _env():
+  env = dict(os.environ, JAX_PLATFORMS="cpu", MUJOCO_GL="egl", PYTHONUNBUFFERED="1")
+  env.pop("XLA_FLAGS", None)
+  return env
+
+
+def _train(config, *extra, check=True):
+  cmd = [sys.executable, "-m", "hydra0_jax.train", f"--config={config}", *extra]
+  return subprocess.run(cmd, cwd=ROOT, env=_env(), capture_output=True, text=True, check=False, timeout=600)
+
+
+def _losses(workdir) -> dict[int, float]:
+  with open(os.path.join(workdir, "metrics.jsonl")) as f:
+    records = [json.loads(line) for line in f]
+  return {r["step"]: r["loss"] for r in records if "loss" in r}
+
+
+@pytest.mark.slow
+def test_cli_kill_and_resume_continue_like_an_uninterrupted_run(tmp_path):
+  root = tmp_path / "data"
+  straight, killed = tmp_path / "straight", tmp_path / "killed"
+  run = _train(_write_config(tmp_path, straight, root))
+  assert run.returncode == 0, run.stderr[-3000:]
+  summary = json.loads((straight / "summary.json").read_text())
+  assert summary["steps"] == 10
+  videos = [v for k, v in summary["eval"].items() if k.endswith("/video")]
+  assert videos and all(os.path.getsize(v) > 0 for v in videos), summary["eval"]
+  assert all(np.isfinite(v) for k, v in summary["eval"].items() if k.endswith(("/psnr", "/ssim")))
+  reference = _losses(straight)
+  assert sorted(reference) == list(range(1, 11))
+
+  config = _write_config(tmp_path, killed, root)
+  proc = subprocess.Popen([sys.executable, "-m", "hydra0_jax.train", f"--config={config}"], cwd=ROOT, env=_env(),
+                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+  deadline = time.time() + 300
+  while time.time() < deadline and not (killed / "checkpoints" / "4").exists():
+    time.sleep(0.05)
+  # Past the first committed checkpoint, before the end: kill the whole process group at once.
+  os.killpg(proc.pid, signal.SIGKILL)
+  proc.wait()
+  assert (killed / "checkpoints" / "4").exists()
+  assert not (killed / "summary.json").exists()
+  resumed = _train(config)
+  assert resumed.returncode == 0, resumed.stderr[-3000:]
+  assert "restored step" in resumed.stdout
+  got = _losses(killed)
+  assert sorted(got) == list(range(1, 11))  # lines after the restored step were rewritten, none missing
+  for s in range(1, 11):
+    np.testing.assert_allclose(got[s], reference[s], rtol=1e-5, err_msg=f"step {s}")
+
+
+def test_misspelt_config_key_is_an_error(tmp_path):
+  run = _train(os.path.join(ROOT, "configs", "demo.py"), "--config.model.dimm=3")
+  assert run.returncode != 0
+  assert "dimm" in run.stderr
+
+
+def _lora_count(cfg: dit_configs.DiTConfig, rank: int) -> int:
+  """Independent count: rank x (in + out) for q, k, v, o of both attentions and the two FFN layers."""
+  d, f = cfg.dim, cfg.ffn_dim
+  per_layer = 8 * rank * (d + d) + rank * (d + f) + rank * (f + d)
+  return cfg.num_layers * per_layer
+
+
+@pytest.mark.parametrize("name, devices", [("wan22_ti2v_5b", 8), ("wan22_i2v_a14b", 32)])
+def test_paper_configs_build_abstractly(name, devices):
+  run = _train(os.path.join(ROOT, "configs", f"{name}.py"), f"--abstract={devices}")
+  assert run.returncode == 0, run.stderr[-3000:]
+  report = json.loads(run.stdout)
+  cfg = dit_configs.CONFIGS[report["backbone"]]
+  in_channels = cfg.in_channels + (cfg.in_channels + 1 if report["condition"] == "side_concat" else 0)
+  patch = 4 * in_channels * cfg.dim + cfg.dim
+  assert report["trainable"]["parameters"] == _lora_count(cfg, 64) + patch
+  frozen = report["frozen"]
+  assert frozen["total_gib"] == pytest.approx(frozen["parameters"] * 2 / 2**30)  # the bf16 base
+  assert frozen["per_device_gib"] < 1.5 * frozen["total_gib"] / devices  # fsdp shards the base
+  assert report["mesh"]["fsdp"] == devices

@@ -36,6 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from hydra0_jax import parallel
 from hydra0_jax.models import attention, kv_cache
 from hydra0_jax.models.configs import REMAT_POLICIES, DiTConfig
 from hydra0_jax.models.layers import Dense, LayerNorm, make_param, modulate
@@ -231,6 +232,7 @@ class DiT(nnx.Module):
     """All blocks over the stacked state: one scan (or an unrolled loop), optional remat."""
     cfg = self.config
     graphdef, state = nnx.split(self.blocks)
+    x = parallel.constrain(x, parallel.TOKEN_AXES)  # no-op without parallel.use_rules
 
     def block_fn(layer_state, x, e0, ctx, rope, layer_cache):
       block = nnx.merge(graphdef, layer_state)
@@ -249,6 +251,7 @@ class DiT(nnx.Module):
       x, feats = carry
       layer_state, layer_cache, slot = xs
       x, layer_cache = block_fn(layer_state, x, e0, ctx, rope, layer_cache)
+      x = parallel.constrain(x, parallel.TOKEN_AXES)  # the carry keeps the entry sharding
       if feats is not None:  # write this layer's output into its slot, or rewrite the slot unchanged
         s = jnp.maximum(slot, 0)
         feats = jax.lax.dynamic_update_index_in_dim(feats, jnp.where(slot >= 0, x, feats[s]), s, 0)

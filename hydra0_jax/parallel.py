@@ -1,0 +1,453 @@
+"""Mesh, logical-axis rules, sharding helpers and the one `jax.distributed` initialisation.
+
+DESIGN §4 "Sharding is configuration, not model code": parameters carry logical axis names as
+`out_sharding` metadata (models/layers.py, lora.py), activations are constrained by logical names
+(`constrain`, used in models/dit.py); one rules table per preset maps the names onto the mesh axes
+`("data", "fsdp", "tensor", "context")`. The training stage of the paper (§2.2, §4.1: LoRA tuning of
+Wan2.2 / Cosmos backbones) runs data-parallel, FSDP (ZeRO-3), FSDP + Megatron tensor parallelism or
+FSDP + context (sequence) parallelism by choosing a preset:
+
+  dp       batch over (data, fsdp); parameters replicated.
+  fsdp     + parameters sharded over fsdp on their model-width axis (embed; text_embed for the text MLP).
+  fsdp_tp  + heads and mlp over tensor: q/k/v/fc1 kernels `[embed, heads|mlp]` are column-parallel and
+           o/fc2 `[heads|mlp, embed]` row-parallel, which follows from the names alone.
+  fsdp_cp  + tokens (and latent frames) over context: the token activations of the blocks are split
+           along the sequence and XLA's SPMD partitioner gathers K/V for attention.
+
+Flow: `make_mesh` -> `abstract_with_shardings(init_fn, ...)` (`jax.eval_shape`, no memory) ->
+`init_sharded` (parameters created straight into their shardings by `jax.jit(out_shardings=...)`) or
+an Orbax restore into the abstract tree -> a `jax.jit` train step with `in_shardings`/`out_shardings`
+from `shardings_for` and donation -> `global_batch_from_local` feeds every host's own batch shard.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import contextvars
+import math
+import os
+from collections.abc import Mapping, Sequence
+from typing import Any, Callable
+
+import jax
+import numpy as np
+from flax import nnx
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+MESH_AXES = ("data", "fsdp", "tensor", "context")
+# Every logical name the model uses (layers.py, attention.py, dit.py, lora.py, conditioning.py,
+# kv_cache.py); every preset has a rule for each of them.
+LOGICAL_AXES = ("batch", "frames", "tokens", "embed", "heads", "kv", "mlp", "layers", "patch",
+                "text_embed")
+# Token activations `[B, L, D]` of the DiT blocks (constrained on entering / inside the block scan).
+TOKEN_AXES = ("batch", "tokens", "embed")
+
+Rules = tuple[tuple[str, Any], ...]
+
+_BATCH = ("data", "fsdp")
+
+
+def _preset(**sharded) -> Rules:
+  """A full table over LOGICAL_AXES: a name not listed is replicated."""
+  return tuple((name, sharded.get(name)) for name in LOGICAL_AXES)
+
+
+PRESETS: dict[str, Rules] = {
+    "dp": _preset(batch=_BATCH),
+    "fsdp": _preset(batch=_BATCH, embed="fsdp", text_embed="fsdp"),
+    "fsdp_tp": _preset(batch=_BATCH, embed="fsdp", text_embed="fsdp", heads="tensor", mlp="tensor"),
+    "fsdp_cp": _preset(batch=_BATCH, embed="fsdp", text_embed="fsdp", tokens="context", frames="context"),
+}
+
+
+# ---------------------------------------------------------------------------------------------------
+# Mesh
+
+
+def make_mesh(shape: Mapping[str, int], devices: Sequence[Any] | None = None) -> Mesh:
+  """A mesh with the axes `("data", "fsdp", "tensor", "context")` in this order (absent axes: 1).
+
+  shape: axis -> size; at most one size may be -1, resolved from the device count. The product must
+    divide the device count; a smaller mesh takes the first devices (single-process only: on several
+    processes every device must be in the mesh, or the other hosts' devices would sit idle).
+  devices: default `jax.devices()` (all processes' devices).
+  Axes are `AxisType.Auto` (GSPMD-style: shardings from `jax.jit` and `with_sharding_constraint`), set
+  explicitly because `jax.make_mesh` defaults to Explicit axes in jax >= 0.7.
+  """
+  if not hasattr(shape, "items"):  # a Mapping or an ml_collections ConfigDict
+    raise ValueError(f"mesh shape: expected a mapping axis -> size, got {type(shape).__name__}")
+  shape = dict(shape.items())
+  unknown = sorted(set(shape) - set(MESH_AXES))
+  if unknown:
+    raise ValueError(f"mesh shape: expected axes among {MESH_AXES}, got unknown {unknown}")
+  devices = list(jax.devices() if devices is None else devices)
+  sizes = {}
+  for axis in MESH_AXES:
+    size = shape.get(axis, 1)
+    if isinstance(size, bool) or not isinstance(size, (int, np.integer)) or not (size >= 1 or size == -1):
+      raise ValueError(f"mesh shape.{axis}: expected a positive integer or -1, got {size!r}")
+    sizes[axis] = int(size)
+  free = [a for a, s in sizes.items() if s == -1]
+  if len(free) > 1:
+    raise ValueError(f"mesh shape: expected at most one axis of size -1, got {free}")
+  known = math.prod(s for s in sizes.values() if s != -1)
+  if free and len(devices) % known:
+    raise ValueError(f"mesh shape.{free[0]}: -1 cannot be resolved: the other axes' product {known} "
+                     f"does not divide the device count {len(devices)}")
+  sizes.update({a: len(devices) // known for a in free})
+  total = math.prod(sizes.values())
+  if len(devices) % total or (total < len(devices) and jax.process_count() > 1):
+    raise ValueError(f"mesh shape: expected a product of sizes dividing the device count {len(devices)} "
+                     f"(equal to it on several processes), got {sizes} (product {total})")
+  return jax.make_mesh(tuple(sizes.values()), MESH_AXES, axis_types=(jax.sharding.AxisType.Auto,) * 4,
+                       devices=devices[:total])
+
+
+# ---------------------------------------------------------------------------------------------------
+# Rules
+
+
+def _axes_tuple(axes) -> tuple[str, ...]:
+  return () if axes is None else (axes,) if isinstance(axes, str) else tuple(axes)
+
+
+def resolve_rules(rules: str | Rules) -> Rules:
+  """A preset name or a rules table -> a validated table (each name once, mesh axes known)."""
+  if isinstance(rules, str):
+    if rules not in PRESETS:
+      raise ValueError(f"rules: expected a preset among {tuple(PRESETS)} or a table, got {rules!r}")
+    return PRESETS[rules]
+  table, seen = [], set()
+  for entry in rules:
+    if not (isinstance(entry, tuple) and len(entry) == 2 and isinstance(entry[0], str)):
+      raise ValueError(f"rules: expected (logical name, mesh axes) pairs, got {entry!r}")
+    name, axes = entry
+    if name in seen:
+      raise ValueError(f"rules: logical name {name!r} has two rules")
+    valid = isinstance(axes, (str, tuple, list, type(None)))
+    if not valid or any(a not in MESH_AXES for a in _axes_tuple(axes)):
+      raise ValueError(f"rules.{name}: expected mesh axes among {MESH_AXES} or None, got {axes!r}")
+    seen.add(name)
+    table.append((name, axes if axes is None or isinstance(axes, str) else tuple(axes)))
+  return tuple(table)
+
+
+def logical_to_spec(names: Sequence[str | None], rules: str | Rules) -> PartitionSpec:
+  """PartitionSpec of an array whose dimensions have these logical names (None: replicated).
+
+  Raises when a name has no rule or when two dimensions would be split over the same mesh axis.
+  """
+  table = dict(resolve_rules(rules))
+  spec, used = [], {}
+  for dim, name in enumerate(names):
+    if name is None:
+      spec.append(None)
+      continue
+    if name not in table:
+      raise ValueError(f"logical axis {name!r} (dimension {dim} of {tuple(names)}): expected a name "
+                       f"with a rule, one of {tuple(table)}")
+    axes = table[name]
+    for axis in _axes_tuple(axes):
+      if axis in used:
+        raise ValueError(f"logical axes {tuple(names)}: mesh axis {axis!r} is used by both "
+                         f"{used[axis]!r} and {name!r}")
+      used[axis] = name
+    spec.append(axes)
+  return PartitionSpec(*spec)
+
+
+def spec_for_shape(names: Sequence[str | None] | None, shape: Sequence[int], mesh: Mesh,
+                   rules: str | Rules) -> PartitionSpec:
+  """`logical_to_spec` for a concrete shape: a dimension whose size the product of its mesh axes does
+  not divide is replicated instead. `jax.jit` refuses uneven in/out shardings, and what stays whole
+  this way is small (tiny test models, a short batch or sequence, odd sizes such as the 6*D modulation
+  on an odd mesh); the large axes (embed, heads*head_dim, mlp) divide on real meshes."""
+  if names is None:
+    return PartitionSpec()
+  if len(names) != len(shape):
+    raise ValueError(f"logical axes {tuple(names)}: expected {len(shape)} names, one per dimension of "
+                     f"shape {tuple(shape)}, got {len(names)}")
+  out = []
+  for size, axes in zip(shape, logical_to_spec(names, rules)):
+    absent = [a for a in _axes_tuple(axes) if a not in mesh.shape]
+    if absent:
+      raise ValueError(f"mesh: expected the axes {MESH_AXES} (see make_mesh), got {tuple(mesh.axis_names)}")
+    split = math.prod(mesh.shape[a] for a in _axes_tuple(axes))
+    out.append(axes if axes is not None and size % split == 0 else None)
+  return PartitionSpec(*out)
+
+
+def _activation_rules(rules: str | Rules) -> Rules:
+  """The rules for activations: fsdp splits the batch only. FSDP (ZeRO-3) shards parameters and
+  optimizer state by their width and all-gathers them for compute; an activation's features are never
+  split over fsdp (its batch is), so `("batch", "tokens", "embed")` is valid under every preset."""
+  return tuple((name, axes if name == "batch" else
+                (tuple(a for a in _axes_tuple(axes) if a != "fsdp") or None))
+               for name, axes in resolve_rules(rules))
+
+
+# ---------------------------------------------------------------------------------------------------
+# Shardings of pytrees
+
+
+def _is_variable(x) -> bool:
+  return isinstance(x, nnx.Variable)
+
+
+def shardings_for(tree, mesh: Mesh, rules: str | Rules):
+  """`NamedSharding`s for a pytree, in the same structure.
+
+  nnx Variables (params `nnx.State`; optax states over an `nnx.State`, whose mu/nu mirror it and keep
+  the Variables' metadata) are sharded by their `out_sharding` logical names and come back as the same
+  Variables holding a `NamedSharding`, so the result is a valid `jax.jit` in/out sharding tree. Plain
+  arrays / ShapeDtypeStructs / scalars (optax counts, keys) are replicated.
+  """
+  rules = resolve_rules(rules)
+  replicated = NamedSharding(mesh, PartitionSpec())
+
+  def one(path, leaf):
+    if not _is_variable(leaf):
+      return replicated
+    names = leaf.get_metadata().get("out_sharding")
+    try:
+      spec = spec_for_shape(names, np.shape(leaf.get_value()), mesh, rules)
+    except ValueError as err:
+      raise ValueError(f"{jax.tree_util.keystr(path)}: {err}") from None
+    return leaf.replace(NamedSharding(mesh, spec))
+
+  return jax.tree_util.tree_map_with_path(one, tree, is_leaf=_is_variable)
+
+
+def abstract_with_shardings(init_fn: Callable, *args, mesh: Mesh, rules: str | Rules):
+  """`(abstract, shardings)`: `jax.eval_shape(init_fn, *args)` with each `ShapeDtypeStruct` carrying
+  its `.sharding` (the target of an Orbax restore), and the `shardings_for` tree. No memory is used."""
+  abstract = jax.eval_shape(init_fn, *args)
+  shardings = shardings_for(abstract, mesh, rules)
+  sharded = jax.tree.map(lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s), abstract,
+                         shardings)
+  return sharded, shardings
+
+
+def init_sharded(init_fn: Callable, *args, mesh: Mesh, rules: str | Rules):
+  """`init_fn(*args)` computed by `jax.jit(out_shardings=...)`: every device creates only its shards,
+  so the full model never exists on one host or device."""
+  _, shardings = abstract_with_shardings(init_fn, *args, mesh=mesh, rules=rules)
+  return jax.jit(init_fn, out_shardings=shardings)(*args)
+
+
+def batch_sharding(mesh: Mesh, rules: str | Rules, ndim: int, *, sequence_axis: int | None = None,
+                   sequence_name: str = "frames") -> NamedSharding:
+  """Sharding of a data array `[B, ...]`: the leading axis by the batch rule; `sequence_axis` (e.g. 1,
+  the latent frames of `[B, T, h, w, C]`) by the rule of `sequence_name` (fsdp_cp: context)."""
+  if not isinstance(ndim, (int, np.integer)) or ndim < 1:
+    raise ValueError(f"ndim: expected a positive integer (a leading batch axis), got {ndim!r}")
+  names: list[str | None] = ["batch"] + [None] * (ndim - 1)
+  if sequence_axis is not None:
+    if not 1 <= sequence_axis < ndim:
+      raise ValueError(f"sequence_axis: expected an axis in [1, {ndim}), got {sequence_axis}")
+    names[sequence_axis] = sequence_name
+  return NamedSharding(mesh, logical_to_spec(names, _activation_rules(rules)))
+
+
+def data_parallel_size(mesh: Mesh, rules: str | Rules | None = None) -> int:
+  """Number of batch shards: the product of the mesh axes of the batch rule (every preset: data x fsdp)."""
+  axes = _BATCH if rules is None else dict(resolve_rules(rules)).get("batch")
+  return math.prod(mesh.shape[a] for a in _axes_tuple(axes))
+
+
+def global_batch_from_local(local_batch, mesh: Mesh, rules: str | Rules, *,
+                            sequence_axis: int | None = None):
+  """Global `jax.Array`s from this process's part of the batch (`jax.make_array_from_process_local_data`).
+
+  Each host feeds its own rows (the grain pipeline's host shard); the global batch is
+  `process_count * local rows` and must divide into `data_parallel_size(mesh, rules)` shards.
+  """
+  dp = data_parallel_size(mesh, rules)
+
+  def one(path, leaf):
+    leaf = np.asarray(leaf)
+    rows = leaf.shape[0] * jax.process_count() if leaf.ndim else None
+    if rows is None or rows % dp:
+      raise ValueError(f"local_batch{jax.tree_util.keystr(path)}: expected a leading batch axis with a "
+                       f"global size ({jax.process_count()} processes x local rows) divisible by the "
+                       f"data-parallel size {dp}, got shape {leaf.shape} locally")
+    seq = sequence_axis if sequence_axis is not None and leaf.ndim > sequence_axis else None
+    sharding = batch_sharding(mesh, rules, leaf.ndim, sequence_axis=seq)
+    return jax.make_array_from_process_local_data(sharding, leaf)
+
+  return jax.tree_util.tree_map_with_path(one, local_batch)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Activation constraints
+
+_ACTIVE: contextvars.ContextVar[tuple[Mesh, Rules] | None] = contextvars.ContextVar(
+    "hydra0_parallel_rules", default=None)
+
+
+@contextlib.contextmanager
+def use_rules(mesh: Mesh, rules: str | Rules):
+  """Activate `(mesh, rules)` for `constrain` while functions are traced. `jax.jit` traces at the first
+  call and caches the trace by function and argument types, not by these rules: trace (first call)
+  the train step inside this block; a function traced before keeps its earlier trace."""
+  token = _ACTIVE.set((mesh, resolve_rules(rules)))
+  try:
+    yield
+  finally:
+    _ACTIVE.reset(token)
+
+
+def constrain(x: jax.Array, names: Sequence[str | None]) -> jax.Array:
+  """`with_sharding_constraint` of an activation by logical names under the active rules; the identity
+  when no rules are active (models run without a mesh). Numerics are unchanged either way."""
+  active = _ACTIVE.get()
+  if active is None:
+    return x
+  mesh, rules = active
+  spec = spec_for_shape(names, x.shape, mesh, _activation_rules(rules))
+  return jax.lax.with_sharding_constraint(x, NamedSharding(mesh, spec))
+
+
+# ---------------------------------------------------------------------------------------------------
+# Reporting
+
+
+def _bytes(tree, shardings) -> tuple[int, int, int, int]:
+  """(global bytes, per-device bytes, arrays, sharded arrays) of a tree and its shardings."""
+  total = per_device = count = sharded = 0
+  for leaf, sharding in zip(jax.tree.leaves(tree), jax.tree.leaves(shardings)):
+    shape, itemsize = tuple(np.shape(leaf)), np.dtype(leaf.dtype).itemsize
+    shard = sharding.shard_shape(shape)
+    total += math.prod(shape) * itemsize
+    per_device += math.prod(shard) * itemsize
+    count += 1
+    sharded += shard != shape
+  return total, per_device, count, sharded
+
+
+def _gib(n: int) -> str:
+  return f"{n / 2 ** 30:.3f} GiB" if n >= 2 ** 26 else f"{n / 2 ** 20:.3f} MiB"
+
+
+def describe(mesh: Mesh, shardings, params, *, opt_state=None, opt_shardings=None) -> str:
+  """Per-device memory of the parameters (and optimizer state) under a mesh, e.g. from `eval_shape`
+  trees for paper-scale configs on a `jax.sharding.AbstractMesh` (no devices needed); the train CLI
+  prints it."""
+  lines = ["mesh " + " ".join(f"{a}={mesh.shape[a]}" for a in mesh.axis_names) +
+           f" ({math.prod(mesh.shape.values())} devices)"]
+  parts = [("params", params, shardings)]
+  if opt_state is not None:
+    if opt_shardings is None:
+      raise ValueError("opt_shardings: expected the shardings of opt_state, got None")
+    parts.append(("optimizer", opt_state, opt_shardings))
+  device_total = 0
+  for name, tree, shard_tree in parts:
+    total, per_device, count, sharded = _bytes(tree, shard_tree)
+    device_total += per_device
+    lines.append(f"{name}: {_gib(total)} total, {_gib(per_device)} per device "
+                 f"({sharded} of {count} arrays sharded)")
+  lines.append(f"per device: {_gib(device_total)}")
+  return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Multi-process initialisation
+
+DISTRIBUTED_MODES = ("auto", "none", "slurm", "tpu", "explicit")
+_EXPLICIT_ENV = ("HYDRA0_COORDINATOR", "HYDRA0_NUM_PROCESSES", "HYDRA0_PROCESS_ID")
+
+
+def _int_env(name: str, value) -> int:
+  try:
+    return int(value)
+  except (TypeError, ValueError):
+    raise ValueError(f"{name}: expected an integer, got {value!r}") from None
+
+
+def _device_ids(value) -> list[int] | None:
+  if value is None or value == "":
+    return None
+  if isinstance(value, str):
+    return [_int_env("HYDRA0_LOCAL_DEVICE_IDS", v) for v in value.split(",")]
+  return [int(value)] if isinstance(value, (int, np.integer)) else [int(v) for v in value]
+
+
+def _detect_mode(env: Mapping[str, str]) -> str:
+  """auto: HYDRA0_DISTRIBUTED, then explicit HYDRA0_* variables, SLURM (several tasks), a multi-host
+  TPU slice (TPU_WORKER_HOSTNAMES), else one process."""
+  forced = env.get("HYDRA0_DISTRIBUTED")
+  if forced:
+    if forced not in DISTRIBUTED_MODES or forced == "auto":
+      raise ValueError(f"HYDRA0_DISTRIBUTED: expected one of {DISTRIBUTED_MODES[1:]}, got {forced!r}")
+    return forced
+  if any(env.get(k) for k in _EXPLICIT_ENV):
+    return "explicit"
+  if env.get("SLURM_JOB_ID") and _int_env("SLURM_NTASKS", env.get("SLURM_NTASKS", "1")) > 1:
+    return "slurm"
+  if len([h for h in env.get("TPU_WORKER_HOSTNAMES", "").split(",") if h.strip()]) > 1:
+    return "tpu"
+  return "none"
+
+
+def _explicit_args(env, coordinator, num_processes, process_id) -> dict:
+  given = dict(zip(_EXPLICIT_ENV, (coordinator, num_processes, process_id)))
+  given = {k: env.get(k) if v is None else v for k, v in given.items()}
+  missing = [k for k, v in given.items() if v in (None, "")]
+  if missing:
+    raise ValueError(f"explicit distributed init: expected {_EXPLICIT_ENV} (or the coordinator= / "
+                     f"num_processes= / process_id= arguments) all set, missing {missing}")
+  coord = str(given["HYDRA0_COORDINATOR"])
+  if ":" not in coord:
+    raise ValueError(f"HYDRA0_COORDINATOR: expected host:port, got {coord!r}")
+  n = _int_env("HYDRA0_NUM_PROCESSES", given["HYDRA0_NUM_PROCESSES"])
+  pid = _int_env("HYDRA0_PROCESS_ID", given["HYDRA0_PROCESS_ID"])
+  if n < 1 or not 0 <= pid < n:
+    raise ValueError(f"HYDRA0_PROCESS_ID: expected 0 <= id < HYDRA0_NUM_PROCESSES={n}, got {pid}")
+  return dict(coordinator_address=coord, num_processes=n, process_id=pid)
+
+
+def _slurm_args(env, coordinator, num_processes, process_id, ids) -> dict:
+  if "SLURM_JOB_ID" not in env:
+    raise ValueError("mode='slurm': expected a SLURM job step (SLURM_JOB_ID unset)")
+  n = _int_env("SLURM_NTASKS", num_processes or env.get("SLURM_NTASKS"))
+  nodes, gpus = env.get("SLURM_JOB_NUM_NODES", env.get("SLURM_NNODES")), env.get("SLURM_GPUS_ON_NODE")
+  if ids is None and nodes and gpus and int(nodes) == n:
+    ids = list(range(int(gpus)))  # one process per node drives all its GPUs
+  pid = _int_env("SLURM_PROCID", env.get("SLURM_PROCID") if process_id is None else process_id)
+  return dict(coordinator_address=coordinator or env.get("HYDRA0_COORDINATOR") or None, num_processes=n,
+              process_id=pid, local_device_ids=ids)
+
+
+def initialize_distributed(mode: str = "auto", *, coordinator: str | None = None,
+                           num_processes: int | None = None, process_id: int | None = None,
+                           local_device_ids=None) -> dict:
+  """Start `jax.distributed` (the only call site in the package); returns a summary for logging.
+
+  mode: "none" (one process), "explicit" (coordinator / num_processes / process_id from the arguments
+    or HYDRA0_COORDINATOR, HYDRA0_NUM_PROCESSES, HYDRA0_PROCESS_ID), "slurm" (SLURM_NTASKS /
+    SLURM_PROCID; coordinator from HYDRA0_COORDINATOR or jax's SLURM detection), "tpu" (jax's Cloud
+    TPU detection) or "auto" (HYDRA0_DISTRIBUTED if set, else the first of explicit / slurm / tpu
+    whose environment is present, else none).
+  local_device_ids: devices of this process (or HYDRA0_LOCAL_DEVICE_IDS "0,1,..."). Under SLURM jax
+    otherwise picks only device SLURM_LOCALID (one process per GPU); with one task per node and no ids
+    given, the node's SLURM_GPUS_ON_NODE devices are passed.
+  Must run before anything touches a JAX backend. Calling it again is a no-op.
+  Returns {mode, process_index, process_count, local_devices, global_devices, platform}.
+  """
+  if mode not in DISTRIBUTED_MODES:
+    raise ValueError(f"mode: expected one of {DISTRIBUTED_MODES}, got {mode!r}")
+  env = os.environ
+  resolved = _detect_mode(env) if mode == "auto" else mode
+  if resolved != "none" and not jax.distributed.is_initialized():
+    ids = _device_ids(env.get("HYDRA0_LOCAL_DEVICE_IDS") if local_device_ids is None else local_device_ids)
+    if resolved == "explicit":
+      kwargs = dict(_explicit_args(env, coordinator, num_processes, process_id), local_device_ids=ids)
+    elif resolved == "slurm":
+      kwargs = _slurm_args(env, coordinator, num_processes, process_id, ids)
+    else:  # tpu: jax reads the slice topology from the TPU metadata
+      kwargs = dict(coordinator_address=coordinator, num_processes=num_processes, process_id=process_id,
+                    local_device_ids=ids)
+    jax.distributed.initialize(**kwargs)
+  return {"mode": resolved, "process_index": jax.process_index(), "process_count": jax.process_count(),
+          "local_devices": jax.local_device_count(), "global_devices": jax.device_count(),
+          "platform": jax.default_backend()}

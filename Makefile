@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 export MUJOCO_GL ?= egl
 export PYTHONUNBUFFERED := 1
 
-.PHONY: demo test bench-flow sysdeps install clean
+.PHONY: demo flow-demo test bench-flow sysdeps install clean
 
 # Debian packages for offscreen MuJoCo rendering through EGL (Mesa on CPU machines).
 sysdeps:
@@ -23,7 +23,10 @@ $(BIN)/.installed: pyproject.toml requirements/cpu-py311.txt
 install: sysdeps $(BIN)/.installed
 
 demo: install
-	$(BIN)/python -m hydra0_jax.flow.demo --out runs/demo
+	$(BIN)/python -m hydra0_jax.train --config configs/demo.py
+
+flow-demo: install
+	$(BIN)/python -m hydra0_jax.flow.demo --out runs/flow_demo
 
 test: install
 	$(BIN)/python -m pytest -q tests

@@ -249,3 +249,26 @@ def test_paper_configs_build_abstractly(name, devices):
   assert frozen["total_gib"] == pytest.approx(frozen["parameters"] * 2 / 2**30)  # the bf16 base
   assert frozen["per_device_gib"] < 1.5 * frozen["total_gib"] / devices  # fsdp shards the base
   assert report["mesh"]["fsdp"] == devices
+
+
+@pytest.mark.slow
+def test_train_loop_under_fsdp_matches_one_device(tmp_path):
+  """The whole loop (global batches from host-local data, sharded init, jit with shardings and
+  donation, checkpoint) on 8 fake CPU devices equals the same run on one device, step by step."""
+  from hydra0_jax.train import loop  # noqa: PLC0415
+
+  root = tmp_path / "data"
+  runs = {}
+  for name, mesh, preset in (("one", dict(data=1), "dp"), ("fsdp", dict(data=2, fsdp=4), "fsdp")):
+    namespace = {}
+    exec(textwrap.dedent(CONFIG.format(workdir=str(tmp_path / name), root=str(root))), namespace)  # noqa: S102
+    c = namespace["get_config"]()
+    c.data.batch_size, c.train.steps, c.train.checkpoint_every = 8, 3, 3
+    c.model.num_heads, c.model.dim, c.model.ffn_dim = 4, 32, 64
+    c.mesh.data, c.mesh.fsdp, c.mesh.preset = mesh.get("data", 1), mesh.get("fsdp", 1), preset
+    c.eval.num_windows = 0
+    loop.run(c)
+    runs[name] = _losses(tmp_path / name)
+  assert sorted(runs["one"]) == [1, 2, 3]
+  for s in (1, 2, 3):
+    np.testing.assert_allclose(runs["fsdp"][s], runs["one"][s], rtol=2e-5, err_msg=f"step {s}")

@@ -219,8 +219,12 @@ def run(c) -> dict:
   sampler = evaluate.Evaluator(job, workdir)
   ckpt = checkpoint.Checkpointer(checkpoint.checkpoint_dir(workdir), keep=int(c.train.keep_checkpoints),
                                  interval=int(c.train.checkpoint_every), async_save=bool(c.train.async_checkpoint))
+  deadline = time.time() + 60.0 * float(c.train.max_minutes) if c.train.max_minutes else None
   try:
     while step < total:
+      if deadline is not None and time.time() > deadline:
+        log.write(f"train.max_minutes = {c.train.max_minutes} reached at step {step}: stopping")
+        break
       arrays, info = data_lib.model_inputs(next(iterator), job.text_encoder)
       batch = parallel.global_batch_from_local(arrays, job.mesh, job.rules)
       with parallel.use_rules(job.mesh, job.rules):
@@ -233,11 +237,15 @@ def run(c) -> dict:
         _check_finite(history, infos, step - len(history))
         log.log(step, _interval_scalars(history, time.time() - interval_start, int(c.data.batch_size)))
         history, infos, interval_start = [], [], time.time()
-      if step % int(c.train.checkpoint_every) == 0 or step == total:
-        ckpt.save(step, state, data_state=iterator.get_state(), metadata=_metadata(job, fingerprint), force=step == total
-                  and step % int(c.train.checkpoint_every) != 0)
+      if step % int(c.train.checkpoint_every) == 0:
+        ckpt.save(step, state, data_state=iterator.get_state(), metadata=_metadata(job, fingerprint))
       if c.train.sample_every and step % int(c.train.sample_every) == 0 and step != total:
         log.log_eval(step, sampler.run(state, frozen, step, final=False))
+    if history:  # a stop between log steps
+      _check_finite(history, infos, step - len(history))
+      log.log(step, _interval_scalars(history, time.time() - interval_start, int(c.data.batch_size)))
+    if step > start_step and step not in ckpt.all_steps():  # the last step is always saved
+      ckpt.save(step, state, data_state=iterator.get_state(), metadata=_metadata(job, fingerprint), force=True)
     # 8. eval
     final = sampler.run(state, frozen, step, final=True)
     log.log_eval(step, final)

@@ -142,11 +142,18 @@ def run(argv: list[str] | None = None) -> list[dict]:
     cfg = configs_lib.CONFIGS[name]
     if not args.quick:
       cfg = dataclasses.replace(cfg, param_dtype="bfloat16", dtype="bfloat16")
-    records += bench_ours(name, cfg, LATENT_GRIDS[name], iters=args.iters, rate=rate)
-    if not args.no_torch:
-      record = bench_diffusers(name, cfg, LATENT_GRIDS[name], iters=args.iters, rate=rate)
-      if record is not None:
-        records.append(record)
+    # One failing measurement (e.g. an attention backend a card lacks) must not lose the others.
+    for what, fn in (("hydra0_jax", lambda: bench_ours(name, cfg, LATENT_GRIDS[name], iters=args.iters, rate=rate)),
+                     ("diffusers_sdpa", None if args.no_torch else
+                      lambda: [bench_diffusers(name, cfg, LATENT_GRIDS[name], iters=args.iters, rate=rate)])):
+      if fn is None:
+        continue
+      try:
+        records += [r for r in fn() if r is not None]
+      except Exception as err:  # noqa: BLE001 (reported as a JSON line, then the next measurement runs)
+        if args.quick:
+          raise
+        emit("dit.error", {"model": name, "impl": what}, None, error=f"{type(err).__name__}: {err}"[:2000])
   return records
 
 

@@ -18,8 +18,10 @@ mkdir -p "$RESULTS"
 export MUJOCO_GL=${MUJOCO_GL:-egl} PYTHONUNBUFFERED=1
 
 start=$(date +%s)
-python3 -m hydra0_jax.data.synth --out runs/data/small --preset small --episodes "$EPISODES" \
-  --workers "$WORKERS" 2>&1 | tail -n 1 | tee "$RESULTS/generate.log"
+# The generator's workers run MuJoCo and JAX on the CPU: on the GPU each would preallocate 75% of it.
+JAX_PLATFORMS=cpu python3 -m hydra0_jax.data.synth --out runs/data/small --preset small --episodes "$EPISODES" \
+  --workers "$WORKERS" > "$RESULTS/generate.log" 2>&1 || { tail -n 30 "$RESULTS/generate.log"; exit 1; }
+tail -n 1 "$RESULTS/generate.log"
 echo "generation: $(( $(date +%s) - start )) s" | tee -a "$RESULTS/generate.log"
 
 pids=()

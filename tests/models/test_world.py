@@ -1,0 +1,106 @@
+"""The world model spec (models/world.py): every condition at init equals its backbone, bf16 compute
+tracks fp32, and the conditioned DiT sharded over 8 fake devices (fsdp, fsdp_cp) equals the unsharded one."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+
+from hydra0_jax import parallel
+from hydra0_jax.models import conditioning, configs, dit, world
+
+C = 12
+BASE = configs.DiTConfig(in_channels=C, out_channels=C, dim=32, ffn_dim=64, num_heads=4, num_layers=2,
+                         text_dim=16, text_len=8, dtype="float32", attention="xla")
+
+
+def _backbone(condition):
+  extra = conditioning.I2V_MASK_CHANNELS + C if condition == "i2v" else 0
+  return dataclasses.replace(BASE, in_channels=C + extra)
+
+
+def _inputs(key, b=2, k=3, n=8):
+  keys = jax.random.split(key, 5)
+  x0 = jax.random.normal(keys[0], (b, k, 4, 4, C))
+  batch = dict(latent_tracks=jax.random.uniform(keys[1], (b, k, n, 2), minval=-0.9, maxval=0.9),
+               latent_visible=jax.random.bernoulli(keys[2], 0.8, (b, k, n)),
+               actions=jax.random.normal(keys[3], (b, 1 + 4 * (k - 1), 20)))
+  context = jax.random.normal(keys[4], (b, 5, 16))
+  t = jnp.array([[0.0, 700.0, 700.0], [0.0, 300.0, 300.0]])[:b]
+  return x0, batch, context, t
+
+
+def _randomise(params, key, scale=0.05):
+  """Every float leaf perturbed: zero-initialised heads and adapters become live (a trained model)."""
+  flat = nnx.to_flat_state(params)
+  keys = jax.random.split(key, len(flat))
+  return nnx.from_flat_state([(p, v.replace(v.get_value() + scale * jax.random.normal(k, v.shape, v.dtype)))
+                              if isinstance(v, nnx.Param) else (p, v) for (p, v), k in zip(flat, keys)])
+
+
+def _velocity(model, params, x0, batch, context, t):
+  cond = world.conditions(model, x0, batch)
+  noisy = x0 + 0.5  # any input; the frames are not pinned here
+  return world.velocity(model, params, noisy, t, context, cond)
+
+
+@pytest.mark.parametrize("condition", ["side_input", "side_concat", "i2v", "native_action"])
+def test_condition_is_the_identity_at_init_and_live_after_training(condition):
+  model = world.WorldModel(_backbone(condition), condition=condition, latent_channels=C, lora_spec=None)
+  # A pretrained-like backbone (non-zero head), then the world model built on it: adapters start at zero,
+  # side concat's new patch-embedding rows are zero.
+  pretrained = _randomise(dit.init_params(model.backbone, jax.random.key(0)), jax.random.key(2))
+  params = world.init_params(model, jax.random.key(1), backbone=pretrained)
+  x0, batch, context, t = _inputs(jax.random.key(1))
+  v = _velocity(model, params, x0, batch, context, t)
+  noisy = x0 + 0.5
+  if condition == "i2v":
+    # The I2V condition is input, not an adapter: compare with the condition built in numpy from M, g.
+    m, g = world.motion(model, x0[:, 0], batch["latent_tracks"], batch["latent_visible"])
+    pristine = np.concatenate([np.asarray(x0[:, :1]), np.zeros_like(np.asarray(x0[:, 1:]))], axis=1)
+    later = np.arange(x0.shape[1])[None, :, None, None] > 0
+    latent = np.where(later[..., None], np.asarray(m) + (1 - np.asarray(g)[..., None]) * pristine, pristine)
+    mask = np.where(later, np.asarray(g), 1.0)[..., None].repeat(4, -1)
+    ref = dit.apply(model.backbone, pretrained, jnp.asarray(np.concatenate([np.asarray(noisy), mask, latent], -1),
+                                                            jnp.float32), t, context)
+  else:  # the pretrained backbone alone, unwidened and without the adapter
+    ref = dit.apply(model.backbone, pretrained, noisy, t, context)
+  np.testing.assert_allclose(np.asarray(v), np.asarray(ref), rtol=1e-5, atol=1e-5)
+  if condition != "i2v":  # once the adapter (or the new rows) are trained, the condition matters
+    trained = _randomise(params, jax.random.key(3))
+    blank = {**batch, "actions": batch["actions"] * 0, "latent_visible": batch["latent_visible"] & False}
+    assert not np.allclose(np.asarray(_velocity(model, trained, x0, batch, context, t)),
+                           np.asarray(_velocity(model, trained, x0, blank, context, t)), atol=1e-4)
+
+
+@pytest.mark.parametrize("condition", ["side_input", "native_action"])
+def test_bf16_compute_tracks_fp32(condition):
+  model32 = world.WorldModel(BASE, condition=condition, latent_channels=C, lora_spec=None)
+  model16 = world.WorldModel(dataclasses.replace(BASE, dtype="bfloat16"), condition=condition, latent_channels=C,
+                             lora_spec=None)
+  params = _randomise(world.init_params(model32, jax.random.key(0)), jax.random.key(4))
+  x0, batch, context, t = _inputs(jax.random.key(5))
+  v32 = np.asarray(_velocity(model32, params, x0, batch, context, t))
+  v16 = np.asarray(_velocity(model16, params, x0, batch, context, t))
+  assert v16.dtype == np.float32  # the velocity comes back in fp32 whatever the compute dtype
+  rel = np.linalg.norm(v16 - v32) / np.linalg.norm(v32)
+  assert rel < 3e-2, rel
+
+
+@pytest.mark.parametrize("preset, shape", [("fsdp", dict(fsdp=8)), ("fsdp_cp", dict(fsdp=2, context=4))])
+def test_sharded_conditioned_dit_equals_unsharded(preset, shape):
+  model = world.WorldModel(BASE, condition="side_input", latent_channels=C, lora_spec=None)
+  x0, batch, context, t = _inputs(jax.random.key(6))
+  mesh = parallel.make_mesh(shape)
+  params = parallel.init_sharded(lambda k: _randomise(world.init_params(model, k), k), jax.random.key(7),
+                                 mesh=mesh, rules=preset)
+  assert any(not s.is_fully_replicated for s in jax.tree.leaves(jax.tree.map(lambda x: x.sharding, params)))
+  ref = _velocity(model, jax.device_get(params), x0, batch, context, t)
+  with parallel.use_rules(mesh, preset):
+    got = jax.jit(lambda p: _velocity(model, p, x0, batch, context, t))(params)
+  np.testing.assert_allclose(np.asarray(got), np.asarray(ref), rtol=2e-5, atol=2e-5)

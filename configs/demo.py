@@ -24,7 +24,8 @@ def get_config():
   c.model.backbone = "custom"
   c.model.dim, c.model.ffn_dim, c.model.num_heads, c.model.num_layers = 96, 256, 4, 3
   c.model.text_dim, c.model.text_len = 32, 16
-  c.model.codec_stride = 4  # 64 x 64 frames -> 16 x 16 latents (8 x 8 tokens), 192 channels
+  # 64 x 64 frames -> 16 x 16 x 16 DCT latents (12x compression, ~30 dB round trip), 8 x 8 tokens a frame
+  c.model.codec, c.model.codec_stride, c.model.codec_channels = "dct", 4, 16
   c.model.condition = "side_input"
   c.model.trainable = (".*",)
   c.optim.learning_rate = 3e-4

@@ -4,8 +4,8 @@ The same backbone, data and budget as configs/small_native.py, which swaps the c
 native-action baseline (Cosmos-Predict 2.5's relative end-effector actions), so the two runs isolate
 the condition (paper §4, Table "Checkpoint evaluation"). The backbone is trained from scratch (no
 pretrained Wan weights on the device), fully: LoRA needs a pretrained backbone (configs/demo.py).
-81-frame windows at 224 x 128 through the pixel-shuffle codec (stride 8: 21 x 16 x 28 latents with 768
-channels; 8 x 14 tokens per latent frame after the (1, 2, 2) patch, 2352 tokens per window).
+81-frame windows at 224 x 128 through the DCT codec (stride 8, 48 channels: 21 x 16 x 28 x 48 latents,
+16x compression; 8 x 14 tokens per latent frame after the (1, 2, 2) patch, 2352 tokens per window).
 """
 
 from hydra0_jax.train.config import base_config
@@ -26,12 +26,13 @@ def get_config():
   c.data.batch_size = 8
   c.data.num_threads = 8
   c.data.prefetch = 8
+  c.data.cache_gb = 8.0  # the whole small corpus' decoded windows (~5 GB for 160 episodes) stay in memory
   c.model.backbone = "custom"
   c.model.dim, c.model.ffn_dim, c.model.num_heads, c.model.num_layers = 512, 2048, 8, 8
   c.model.text_dim, c.model.text_len = 128, 32
   c.model.dtype = "bfloat16"
   c.model.attention = "auto"
-  c.model.codec_stride = 8
+  c.model.codec, c.model.codec_stride, c.model.codec_channels = "dct", 8, 48
   c.model.condition = "side_input"
   c.model.trainable = (".*",)
   c.optim.learning_rate = 2e-4

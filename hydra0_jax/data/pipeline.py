@@ -69,7 +69,8 @@ class PipelineConfig:
   `precomputed_latents` names the codec whose stored latents are read instead (not both). Shards default
   to `jax.process_index()` of `jax.process_count()`. `num_epochs` None repeats forever. `action_dim` adds
 the per-frame native actions (`models.conditioning.frame_actions`, 10 per end effector) zero-padded to
-that width, for the native-action baseline."""
+that width, for the native-action baseline. `cache_bytes` keeps up to that many bytes of decoded windows in
+memory (first come, first kept), so later epochs of a small corpus skip the video decode."""
   batch_size: int = 8
   seed: int = 0
   max_tracks: int = 1024
@@ -80,6 +81,7 @@ that width, for the native-action baseline."""
   precomputed_latents: str | None = None
   include_video: bool = True
   action_dim: int | None = None
+  cache_bytes: int = 0
   num_epochs: int | None = None
   shuffle: bool = True
   drop_remainder: bool = True
@@ -114,6 +116,7 @@ def check_config(config: PipelineConfig) -> tuple[int, int]:
     _check_int("PipelineConfig.num_epochs", config.num_epochs, 1)
   if config.action_dim is not None:
     _check_int("PipelineConfig.action_dim", config.action_dim, 1)
+  _check_int("PipelineConfig.cache_bytes", config.cache_bytes, 0)
   if not isinstance(config.sampling, sampling.SamplingConfig):
     raise ValueError(f"PipelineConfig.sampling: expected a SamplingConfig, got {type(config.sampling).__name__}")
   most = max(config.sampling.part_range[1], config.sampling.all_range[1])
@@ -204,14 +207,34 @@ def _precomputed(spec: DatasetSpec, record: dict, codec: str) -> np.ndarray:
   return np.asarray(latents, np.float32)
 
 
+class WindowCache:
+  """Decoded windows by (dataset, index line), up to `capacity` bytes (first come, first kept; a window
+  is immutable, so threads may share it; two threads loading one window at once just both decode it)."""
+
+  def __init__(self, capacity: int):
+    self.capacity, self.used, self._items = int(capacity), 0, {}
+
+  def get(self, key, load):
+    item = self._items.get(key)
+    if item is None:
+      item = load()
+      size = sum(np.asarray(x).nbytes for data in item.cameras.values()
+                 for x in (data.video, data.flow.tracks, data.flow.visible) if x is not None)
+      if self.used + size <= self.capacity:
+        self._items[key] = item
+        self.used += size
+    return item
+
+
 def load_sample(spec: DatasetSpec, name: str, dataset: int, line: int, record: dict, epoch: int,
-                config: PipelineConfig) -> dict[str, Any]:
+                config: PipelineConfig, cache: WindowCache | None = None) -> dict[str, Any]:
   """One element: the decoded, fitted window with its sampled, padded flow condition (module docstring)."""
   where = (f"{spec.root}: episode {record['episode_id']!r} camera {record['camera']!r} window "
            f"{record['window_index']} (index line {line})")
   try:
     need_video = config.include_video or config.codec is not None
-    window = windows.load_window(spec.root, record, load_video=need_video, load_extras=False)
+    load = lambda: windows.load_window(spec.root, record, load_video=need_video, load_extras=False)  # noqa: E731
+    window = load() if cache is None else cache.get((dataset, line), load)
     data = window.cameras[record["camera"]]
     video, tracks, visible = data.video, np.asarray(data.flow.tracks), np.asarray(data.flow.visible)
     size = data.size
@@ -351,8 +374,9 @@ def build(specs: Sequence[DatasetSpec], config: PipelineConfig) -> grain.IterDat
     parts.append(source.repeat(config.num_epochs).map_with_index(functools.partial(_with_epoch, per_epoch)))
     weights.append(float(spec.weight))
   mixed = parts[0] if len(parts) == 1 else grain.MapDataset.mix(parts, weights)
+  cache = WindowCache(config.cache_bytes) if config.cache_bytes else None
   mixed = mixed.map(lambda item: load_sample(specs[item[0]], names[item[0]], item[0], item[1], item[2], item[3],
-                                             config))
+                                             config, cache))
   encode = None if config.codec is None else jax.jit(config.codec.encode)
   read = grain.ReadOptions(num_threads=config.num_threads, prefetch_buffer_size=config.prefetch)
   return mixed.to_iter_dataset(read).batch(config.batch_size, drop_remainder=config.drop_remainder,

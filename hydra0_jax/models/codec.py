@@ -5,6 +5,8 @@ layout (DESIGN §3 "Latent time"): T = 1 + 4 (K - 1); latent 0 <- frame 0 alone,
 4k-3 .. 4k; h = H / s, w = W / s for the spatial stride s. Channels-last throughout. The Wan2.1 / Wan2.2
 VAEs (strides 4x8x8 with 16 channels, 4x16x16 with 48) implement the same protocol in the VAE issue.
 
+`DCTCodec` (below) is the lossy, Wan-rate variant for training small models.
+
 `PixelShuffleCodec` is that layout without learning: each latent cell stacks the s x s pixels of its
 patch for the 4 frames of its group, so C = 4 * 3 * s^2 and the round trip is exact. Channel order is
 (frame in group, row in patch, column in patch, rgb), rgb fastest:
@@ -113,3 +115,75 @@ class PixelShuffleCodec:
     same = jnp.all(copies == copies[:, :1], axis=1)
     first = jnp.where(same, copies[:, 0], jnp.mean(copies, axis=1))[:, None]
     return jnp.concatenate([first, groups[:, 1:].reshape(b, (k - 1) * g, h * s, w * s, 3)], axis=1)
+
+
+def _dct_matrix(n: int) -> np.ndarray:
+  """Orthonormal DCT-II `[n, n]` (row k = frequency k), float64."""
+  k, x = np.arange(n)[:, None], np.arange(n)[None, :]
+  m = np.cos(np.pi * (2 * x + 1) * k / (2 * n)) * np.sqrt(2.0 / n)
+  m[0] /= np.sqrt(2.0)
+  return m
+
+
+# Orthonormal opponent colour basis: luminance, red-blue, green-magenta (rows).
+_COLOUR = np.array([[1, 1, 1], [1, 0, -1], [1, -2, 1]], np.float64) / np.sqrt([[3.0], [2.0], [6.0]])
+
+
+@dataclasses.dataclass(frozen=True)
+class DCTCodec:
+  """A weight-free *lossy* codec with Wan-like compression: each latent cell keeps the `channels` lowest
+  frequencies of the 3D DCT (4 frames x s x s pixels) x opponent-colour transform of its block.
+
+  Why: the lossless pixel shuffle gives 4 * 3 * s^2 channels per cell, which a small DiT cannot carry
+  through its width (a 768-value patch into a 96-wide token loses most of the noise it must predict, so
+  flow matching plateaus); the Wan VAEs compress 48x (16 channels for 4 x 8 x 8 x 3 values). This codec
+  reaches the same rate with an orthonormal basis truncated in order of frequency (luminance first, then
+  by the sum of the temporal, vertical, horizontal and colour indices), so `decode(encode(x))` is the
+  least-squares reconstruction from the kept coefficients, exact when `channels` = 4 * 3 * s^2.
+  Latents are whitened as the Wan VAEs' are by fixed per-channel constants: coefficient r (in the order
+  above) is divided by 0.4 sqrt(P) for r = 0 (the block mean / 0.4) and by 0.15 sqrt(P) (1 + r)^-0.75
+  for r >= 1, a power law fitted to the coefficient spread of the built-in corpus (P = 4 * 3 * s^2; the
+  fit is within 0.5-6x of every channel's std for s = 4, 8 and 16-48 channels), so every channel enters
+  flow matching near unit scale. Latent 0 is frame 0 repeated (Wan's causal layout, as the pixel shuffle).
+  """
+  spatial_stride: int = 4
+  temporal_stride: int = 4
+  channels: int = 16
+
+  def __post_init__(self):
+    PixelShuffleCodec(self.spatial_stride, self.temporal_stride)  # validates the strides
+    full = self.temporal_stride * 3 * self.spatial_stride ** 2
+    if isinstance(self.channels, bool) or not isinstance(self.channels, (int, np.integer)) or not 1 <= self.channels <= full:
+      raise ValueError(f"channels: expected an integer in [1, {full}] (4 x 3 x s^2 for s = {self.spatial_stride}), "
+                       f"got {self.channels!r}")
+
+  @property
+  def _shuffle(self) -> PixelShuffleCodec:
+    return PixelShuffleCodec(self.spatial_stride, self.temporal_stride)
+
+  def basis(self) -> tuple[np.ndarray, np.ndarray]:
+    """(B `[4 * 3 * s^2, channels]` orthonormal columns in the pixel-shuffle channel order, the whitening
+    weight of each column `[channels]`: latent = (block @ B) * weight); float32."""
+    g, s = self.temporal_stride, self.spatial_stride
+    full = np.kron(np.kron(np.kron(_dct_matrix(g), _dct_matrix(s)), _dct_matrix(s)), _COLOUR)  # rows: (ft, fy, fx, cc)
+    ft, fy, fx, cc = np.meshgrid(np.arange(g), np.arange(s), np.arange(s), np.arange(3), indexing="ij")
+    order = np.lexsort((fx.ravel(), fy.ravel(), ft.ravel(), cc.ravel(),
+                        (ft + fy + fx + cc).ravel()))[:self.channels]
+    rank = np.arange(self.channels, dtype=np.float64)
+    spread = np.where(rank == 0, 0.4, 0.15 * (1.0 + rank) ** -0.75) * np.sqrt(full.shape[0])
+    return full[order].T.astype(np.float32), (1.0 / spread).astype(np.float32)
+
+  def encode(self, video):
+    """video [B, T, H, W, 3] in [-1, 1] -> latents [B, K, H / s, W / s, channels] (float32)."""
+    blocks = self._shuffle.encode(jnp.asarray(video, jnp.float32))
+    b, scale = self.basis()
+    return jnp.einsum("...p,pc->...c", blocks, b, precision=jax.lax.Precision.HIGHEST) * scale
+
+  def decode(self, latents):
+    """latents [B, K, h, w, channels] -> video [B, 1 + 4 (K - 1), h s, w s, 3] (float32)."""
+    latents = jnp.asarray(latents, jnp.float32)
+    if latents.ndim != 5 or latents.shape[-1] != self.channels:
+      raise ValueError(f"latents: expected shape [B, K, h, w, {self.channels}], got {latents.shape}")
+    b, scale = self.basis()
+    blocks = jnp.einsum("...c,pc->...p", latents / scale, b, precision=jax.lax.Precision.HIGHEST)
+    return self._shuffle.decode(blocks)

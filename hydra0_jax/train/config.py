@@ -53,6 +53,7 @@ def base_config() -> ml_collections.ConfigDict:
   c.data.probs = sampling.DEFAULT_PROBS  # flow modes none / embodiment / object / all (DESIGN §1.2)
   c.data.num_threads = 2
   c.data.prefetch = 4
+  c.data.cache_gb = 0.0  # keep this many GiB of decoded windows in host memory (small corpora: all of it)
   c.data.eval_splits = ("val", "test")  # held-out windows of the training embodiments
   c.data.heldout_splits = ("train", "val", "test")  # windows of held-out embodiments (zero-shot), any split
   c.data.eval_keep_only = False  # also evaluate windows the filters dropped from training
@@ -75,8 +76,9 @@ def base_config() -> ml_collections.ConfigDict:
   c.model.splat_impl = "scatter"
   c.model.beta, c.model.top_k = 220.0, 2
   c.model.action_dim = 20  # native action: 10 per end effector, two end effectors at most
-  c.model.codec = "pixel_shuffle"
+  c.model.codec = "dct"  # dct (lossy, Wan-like rate) | pixel_shuffle (lossless) | wan2.1-vae | wan2.2-vae
   c.model.codec_stride = 4
+  c.model.codec_channels = 16  # dct: kept coefficients per latent cell
   c.model.text_encoder = "hashed"  # hashed | stored
   c.model.text_embeddings = ""  # .npz for "stored"
 
@@ -135,17 +137,22 @@ def codec_channels(c: ml_collections.ConfigDict) -> int:
   """Latent channels of `model.codec` without building it (abstract, paper-scale configs)."""
   if c.model.codec == "pixel_shuffle":
     return 4 * 3 * int(c.model.codec_stride) ** 2
+  if c.model.codec == "dct":
+    return int(c.model.codec_channels)
   if c.model.codec in VAE_CODECS:
     return VAE_CODECS[c.model.codec][0]
-  raise ValueError(f"model.codec: expected 'pixel_shuffle' or one of {sorted(VAE_CODECS)}, got {c.model.codec!r}")
+  raise ValueError(f"model.codec: expected 'dct', 'pixel_shuffle' or one of {sorted(VAE_CODECS)}, got "
+                   f"{c.model.codec!r}")
 
 
 def make_codec(c: ml_collections.ConfigDict):
   if c.model.codec == "pixel_shuffle":
     return codec_lib.PixelShuffleCodec(spatial_stride=c.model.codec_stride)
+  if c.model.codec == "dct":
+    return codec_lib.DCTCodec(spatial_stride=int(c.model.codec_stride), channels=int(c.model.codec_channels))
   codec_channels(c)  # validates the name
   raise ValueError(f"model.codec: {c.model.codec!r} is a Wan VAE; this build has only 'pixel_shuffle' (the JAX "
-                   f"Wan VAEs are issue 6); precompute latents or use --abstract for memory reports")
+                   f"Wan VAEs are issue 6); use 'dct', precompute latents, or --abstract for memory reports")
 
 
 def make_world_model(c: ml_collections.ConfigDict) -> world.WorldModel:
@@ -195,7 +202,8 @@ def make_pipeline_config(c: ml_collections.ConfigDict, codec, model: world.World
   return pipeline.PipelineConfig(
       batch_size=batch_size, seed=int(c.seed) + split_seed, max_tracks=int(d.max_tracks),
       resolution=tuple(d.resolution) or None, sampling=sampling.SamplingConfig(probs=tuple(d.probs)),
-      temporal_stride=codec.temporal_stride, codec=codec, include_video=False,
+      temporal_stride=codec.temporal_stride, codec=None, include_video=True,  # encoded on the device
+      cache_bytes=int(float(d.cache_gb) * 2**30),
       action_dim=model.action_dim if model.condition == "native_action" else None,
       num_threads=int(d.num_threads), prefetch=int(d.prefetch), **overrides)
 

@@ -10,7 +10,8 @@ the only thing whose
 motion a command determines), or the native actions for the baseline. The rollout (rollout.py) starts
 from the window's first frame; frames 1.. are scored:
 
-- PSNR and SSIM (eval/metrics.py) of the generated against the ground-truth frames;
+- PSNR and SSIM (eval/metrics.py) of the generated against the ground-truth frames, and of the first
+  frame held still (`*_still`: the reference a world model has to beat);
 - at the end (`final`), the paper's gripper / object EPE: the generated video is tracked from the
   ground-truth frame-0 positions with the fallback tracker and compared with the exact ground-truth
   tracks of the corpus (every embodiment and object track of the window, not just the condition's);
@@ -107,6 +108,10 @@ class Evaluator:
       ssim = metrics.ssim(generated[:, 1:], gt[:, 1:], data_range=255.0).mean
       results[f"{split}/psnr"] = float(np.mean(psnr))
       results[f"{split}/ssim"] = float(np.mean(ssim))
+      # The reference a world model must beat: the first frame held still.
+      still = np.broadcast_to(gt[:, :1], gt[:, 1:].shape)
+      results[f"{split}/psnr_still"] = float(np.mean(metrics.psnr(still, gt[:, 1:], data_range=255.0).mean))
+      results[f"{split}/ssim_still"] = float(np.mean(metrics.ssim(still, gt[:, 1:], data_range=255.0).mean))
       results[f"{split}/windows"] = int(len(gt))
       if final and c.eval.flow_epe:
         results.update(_flow_epe(split, generated, gt, flows))
@@ -121,14 +126,23 @@ class Evaluator:
 
 
 def _flow_epe(split: str, generated: np.ndarray, gt: np.ndarray, flows) -> dict:
-  """Mean gripper (embodiment) and object EPE over the windows, and the tracker's floor on the GT video."""
+  """Mean gripper (embodiment) and object EPE over the windows, with two references: the tracker's floor
+  (the same tracker on the ground-truth video) and the static baseline (every point kept at its frame-0
+  position: what a video that does not move scores; a tracker that loses a point also freezes it)."""
   sums: dict[str, list[float]] = {}
+
+  def add(tag, scores):
+    for pool, score in scores.items():
+      if int(score.count):
+        sums.setdefault(f"{split}/{tag}epe_{pool}", []).append(float(score.epe))
+        sums.setdefault(f"{split}/{tag}epe480_{pool}", []).append(float(score.epe_480p))
+
   for i, flow in enumerate(flows):
     tracks, visible, category = (np.asarray(flow.tracks), np.asarray(flow.visible), np.asarray(flow.category))
     for tag, video in (("", generated[i]), ("floor_", gt[i])):
-      result = tracking.flow_epe(video, tracks, visible, category)
-      for pool, score in result.scores.items():
-        if int(score.count):
-          sums.setdefault(f"{split}/{tag}epe_{pool}", []).append(float(score.epe))
-          sums.setdefault(f"{split}/{tag}epe480_{pool}", []).append(float(score.epe_480p))
+      add(tag, tracking.flow_epe(video, tracks, visible, category).scores)
+    static = np.broadcast_to(tracks[:1], tracks.shape)
+    height, width = gt.shape[2:4]
+    add("static_", jax.tree.map(np.asarray, metrics.track_epe(static, tracks, visible & visible[:1], category,
+                                                               width=width, height=height)))
   return {k: float(np.mean(v)) for k, v in sums.items()}

@@ -207,7 +207,7 @@ def run(c) -> dict:
     fingerprint = checkpoint.save_frozen(checkpoint.frozen_dir(workdir), frozen)
   # 5. step
   train_step = step_lib.make_train_step(job.model, config_lib.make_objective(c), job.tx, job.optim,
-                                        num_datasets=len(c.data.roots))
+                                        num_datasets=len(c.data.roots), codec=job.codec)
   with parallel.use_rules(job.mesh, job.rules):
     jitted = jax.jit(train_step, in_shardings=(job.state_shardings, job.frozen_shardings, None),
                      out_shardings=(job.state_shardings, None), donate_argnums=(0,))

@@ -87,9 +87,20 @@ def init_state(trainable: nnx.State, tx: optax.GradientTransformation, key, *, e
           "ema": jax.tree.map(jnp.copy, trainable) if ema else None, "rng": key}
 
 
+def batch_latents(codec, batch: Mapping[str, jax.Array]) -> jax.Array:
+  """Clean latents Z_0 `[B, K, h, w, C]`: precomputed `latents`, or `video` uint8 `[B, T, H, W, 3]`
+  encoded here, on the device (uint8 crosses the host link: 4x fewer bytes than float latents)."""
+  if "latents" in batch:
+    return jnp.asarray(batch["latents"], jnp.float32)
+  if codec is None or "video" not in batch:
+    raise ValueError(f"batch: expected 'latents', or 'video' and a codec, got keys {sorted(batch)}")
+  return codec.encode(jnp.asarray(batch["video"], jnp.float32) / 127.5 - 1.0)
+
+
 def make_train_step(model: world.WorldModel, objective: objective_lib.Objective, tx: optax.GradientTransformation,
-                    config: OptimConfig, *, num_datasets: int = 1):
-  """`train_step(state, frozen, batch) -> (state, metrics)`, pure; jit it in the loop.
+                    config: OptimConfig, *, num_datasets: int = 1, codec=None):
+  """`train_step(state, frozen, batch) -> (state, metrics)`, pure; jit it in the loop. The batch holds
+  `latents`, or uint8 `video` that `codec` encodes inside the step (`batch_latents`).
 
   metrics (all device arrays): loss, grad_norm, learning_rate, finite (bool), and per-sample `loss_per`
   [B]; `mode_loss_sum` / `mode_count` [4] per flow mode and `dataset_loss_sum` / `dataset_count`
@@ -99,6 +110,7 @@ def make_train_step(model: world.WorldModel, objective: objective_lib.Objective,
 
   def train_step(state: dict, frozen: nnx.State, batch: Mapping[str, jax.Array]):
     rng, key = jax.random.split(state["rng"])
+    batch = {**{k: v for k, v in batch.items() if k != "video"}, "latents": batch_latents(codec, batch)}
 
     def loss_fn(trainable):
       return objective_lib.loss_terms(model, objective, merge_params(trainable, frozen), batch, key)

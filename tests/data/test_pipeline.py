@@ -245,6 +245,20 @@ def test_resume_from_saved_state(roots):
   assert max(int(b["epoch"].max()) for b in expected) >= 1
 
 
+def test_window_cache_gives_the_same_batches_and_skips_decoding(roots, monkeypatch):
+  specs = [pipeline.DatasetSpec(roots[1])]  # 6 windows: two epochs in 3 batches of 4
+  expected = take(pipeline.make_iterator(specs, config(num_threads=0)), 3)
+  calls = []
+  original = windows.load_window
+  monkeypatch.setattr(windows, "load_window", lambda *a, **k: calls.append(a[1]["window_index"]) or original(*a, **k))
+  got = take(pipeline.make_iterator(specs, config(num_threads=0, cache_bytes=2**30)), 3)
+  assert_batches_equal(expected, got)
+  assert len(calls) == 6  # every window decoded once, the second epoch served from memory
+  calls.clear()
+  take(pipeline.make_iterator(specs, config(num_threads=0, cache_bytes=1)), 3)
+  assert len(calls) == 12  # a cache too small for one window keeps nothing
+
+
 # ---------------------------------------------------------------------------------- mixture and shards
 
 

@@ -83,3 +83,33 @@ def test_bf16_and_errors():
     c.decode(jnp.zeros((1, 2, 2, 2, 7)))
   with pytest.raises(ValueError, match="spatial_stride"):
     codec.PixelShuffleCodec(spatial_stride=0)
+
+
+def test_dct_codec_matches_scipy_and_is_the_least_squares_projection():
+  from scipy.fft import dctn  # noqa: PLC0415 (an independent DCT-II)
+
+  rng = np.random.default_rng(7)
+  s, c_keep = 4, 24
+  video = rng.uniform(-1, 1, size=(1, 9, 8, 12, 3)).astype(np.float32)
+  full = codec.DCTCodec(spatial_stride=s, channels=4 * 3 * s * s)
+  assert isinstance(full, codec.Codec) and full.channels == 192
+  basis, weight = full.basis()
+  np.testing.assert_allclose(basis.T @ basis, np.eye(192), atol=2e-6)
+  np.testing.assert_allclose(np.asarray(full.decode(full.encode(video))), video, atol=2e-5)  # lossless when full
+  # Latent (k=1, cell (1, 2)) from scipy: frames 1..4, rows 4..7, cols 8..11, opponent colours.
+  block = video[0, 1:5, 4:8, 8:12].astype(np.float64)  # [4, s, s, 3]
+  opponent = block @ (np.array([[1, 1, 1], [1, 0, -1], [1, -2, 1]]) / np.sqrt([3.0, 2.0, 6.0])[:, None]).T
+  coefficients = np.stack([dctn(opponent[..., i], norm="ortho") for i in range(3)], -1)  # [ft, fy, fx, cc]
+  latent = np.asarray(full.encode(video))[0, 1, 1, 2] / weight
+  assert np.isclose(latent[0], coefficients[0, 0, 0, 0], atol=1e-4)  # channel 0: DC of the luminance
+  np.testing.assert_allclose(np.sort(np.abs(latent)), np.sort(np.abs(coefficients.ravel())), atol=1e-4)
+  # Truncated: decode(encode(x)) is the orthogonal projection onto the kept basis (float64 reference).
+  lossy = codec.DCTCodec(spatial_stride=s, channels=c_keep)
+  kept, _ = lossy.basis()
+  blocks = np.asarray(codec.PixelShuffleCodec(s).encode(video), np.float64)
+  projected = blocks @ kept.astype(np.float64) @ kept.T.astype(np.float64)
+  expected = np.asarray(codec.PixelShuffleCodec(s).decode(projected.astype(np.float32)))
+  np.testing.assert_allclose(np.asarray(lossy.decode(lossy.encode(video))), expected, atol=2e-5)
+  assert np.asarray(lossy.encode(video)).shape == (1, 3, 2, 3, c_keep)
+  with pytest.raises(ValueError, match="channels"):
+    codec.DCTCodec(spatial_stride=2, channels=49)

@@ -1,0 +1,221 @@
+"""The forward-mode generator: `python -m hydra0_jax.generate` from a recorded window and from a command
+executed in MJX (each writes a readable MP4 of the expected frames and size), `load_run` against a direct
+Checkpointer restore, the scene rebuilt from an episode against its recorded video, and the errors of
+bad checkpoints, episode specs and command files.
+
+`trained_run` trains ONE tiny run through the train CLI per session (cached under pytest's base temp);
+tests/test_rollout.py and tests/test_notebook.py import it from here. Subprocesses share a persistent
+JAX compilation cache, so the notebook reuses what the --command CLI test compiled.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import jax
+import numpy as np
+import pytest
+
+from hydra0_jax import checkpoint, generate
+from hydra0_jax.data import video_io, windows
+from hydra0_jax.eval import metrics
+from hydra0_jax.flow import camera, egomotion
+from hydra0_jax.train import inference, loop
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+STEPS, CHECKPOINT_EVERY, NUM_STEPS = 6, 3, 2
+
+CONFIG = """
+from hydra0_jax.train.config import base_config
+
+def get_config():
+  c = base_config()
+  c.workdir = {workdir!r}
+  c.data.roots = ({root!r},)
+  c.data.generate_preset = "tiny"
+  c.data.generate_episodes = 8
+  c.data.generate_workers = 1
+  c.data.window = 17
+  c.data.floor_px = 10.0
+  c.data.filters = ("frozen_gripper", "caption")
+  c.data.batch_size = 2
+  c.data.num_threads = 1
+  c.model.dim, c.model.ffn_dim, c.model.num_heads, c.model.num_layers = 32, 64, 2, 1
+  c.model.text_dim, c.model.text_len = 16, 8
+  c.model.codec, c.model.codec_stride = "pixel_shuffle", 8  # lossless: the rollout tests check exact frames
+  c.model.trainable = (".*",)
+  c.optim.warmup_steps = 2
+  c.optim.learning_rate = 1e-3
+  c.train.steps = {steps}
+  c.train.log_every = 3
+  c.train.checkpoint_every = {every}
+  c.train.async_checkpoint = False
+  c.train.progress = False
+  c.eval.num_windows = 1
+  c.eval.num_steps = 2
+  c.eval.flow_epe = False
+  return c.lock()
+"""
+
+
+def subprocess_env(cache_dir) -> dict:
+  """One CPU device (no fake devices), offscreen EGL, and the session's persistent compilation cache."""
+  env = dict(os.environ, JAX_PLATFORMS="cpu", MUJOCO_GL="egl", PYOPENGL_PLATFORM="egl", PYTHONUNBUFFERED="1",
+             JAX_COMPILATION_CACHE_DIR=str(cache_dir))
+  env.pop("XLA_FLAGS", None)
+  return env
+
+
+@pytest.fixture(scope="module")
+def trained_run(tmp_path_factory):
+  """{"workdir", "root", "cache"}: a tiny side-input run (6 steps, checkpoints at 3 and 6), trained once."""
+  base = tmp_path_factory.getbasetemp()
+  run = {"workdir": str(base / "generate_run"), "root": str(base / "generate_data"), "cache": str(base / "jax_cache")}
+  if not os.path.exists(os.path.join(run["workdir"], "summary.json")):
+    config = base / "generate_config.py"
+    config.write_text(textwrap.dedent(CONFIG.format(workdir=run["workdir"], root=run["root"], steps=STEPS,
+                                                    every=CHECKPOINT_EVERY)))
+    done = subprocess.run([sys.executable, "-m", "hydra0_jax.train", f"--config={config}"], cwd=ROOT,
+                          env=subprocess_env(run["cache"]), capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+  return run
+
+
+def _generate(run, *args):
+  cmd = [sys.executable, "-m", "hydra0_jax.generate", "--checkpoint", run["workdir"], "--num-steps", str(NUM_STEPS),
+         *args]
+  return subprocess.run(cmd, cwd=ROOT, env=subprocess_env(run["cache"]), capture_output=True, text=True, timeout=600)
+
+
+def _summary(stdout: str) -> dict:
+  return json.loads(stdout[stdout.index("{"):])
+
+
+def test_episode_cli_writes_the_panel_and_scores(trained_run, tmp_path):
+  record = windows.read_index(trained_run["root"])[0]
+  out = tmp_path / "episode.mp4"
+  done = _generate(trained_run, "--out", str(out), "--episode",
+                   f"{trained_run['root']}:{record['episode_id']}:{record['camera']}:0")
+  assert done.returncode == 0, done.stderr[-3000:]
+  summary = _summary(done.stdout)
+  frames, fps = video_io.read_video(out)
+  # Rows: action-flow overlay, generated, ground truth (eval/panels.py), one window of the index.
+  assert frames.shape == (record["length"], 3 * record["height"], record["width"], 3)
+  assert fps == pytest.approx(16.0)
+  assert summary["frames"] == record["length"] and summary["step"] == STEPS
+  assert np.isfinite(summary["psnr"]) and -1.0 <= summary["ssim"] <= 1.0
+  # The ground-truth row is the window itself (H.264 twice: close, not equal), below its burned-in label.
+  gt = windows.load_window(trained_run["root"], record).cameras[record["camera"]].video
+  row = frames[:, 2 * record["height"]:]
+  assert float(metrics.psnr(row[:, 24:], gt[:, 24:], data_range=255.0).mean) > 30.0
+
+
+def test_command_cli_runs_mjx_and_writes_the_overlay(trained_run, tmp_path):
+  spec = generate.command_episode(trained_run["root"])
+  scene = generate.rebuild_scene(spec)
+  command = tmp_path / "command.json"
+  command.write_text(json.dumps(generate.example_command(scene, frames=16)))
+  out = tmp_path / "command.mp4"
+  done = _generate(trained_run, "--out", str(out), "--command", str(command), "--episode",
+                   f"{spec.root}:{spec.episode_id}:{spec.camera}:{spec.window}")
+  assert done.returncode == 0, done.stderr[-3000:]
+  summary = _summary(done.stdout)
+  frames, _ = video_io.read_video(out)
+  assert frames.shape == (17, 2 * scene.height, scene.width, 3)  # flow over the generated video, then clean
+  assert summary["candidates"] == 1 and summary["frames"] == 17 and summary["tracks"] >= 1
+
+
+def test_load_run_restores_the_trained_parameters(trained_run):
+  workdir = trained_run["workdir"]
+  loaded = inference.load_run(workdir, devices=1)
+  assert loaded.step == STEPS and loaded.job.mesh.size == 1
+  assert inference.checkpoint_steps(workdir) == list(range(CHECKPOINT_EVERY, STEPS + 1, CHECKPOINT_EVERY))
+  earlier = inference.load_run(workdir, step=CHECKPOINT_EVERY, devices=1)
+  abstract, _ = loop._abstract(loop.build_job(loaded.config))
+  for step, got in ((STEPS, loaded), (CHECKPOINT_EVERY, earlier)):
+    with checkpoint.Checkpointer(checkpoint.checkpoint_dir(workdir), read_only=True) as reader:
+      reference = reader.restore(abstract, step).state["params"]  # no EMA and no frozen part in this run
+    ref_leaves, got_leaves = jax.tree.leaves(reference), jax.tree.leaves(got.params)
+    assert len(ref_leaves) == len(got_leaves) == len(jax.tree.leaves(abstract["params"])) > 0
+    for a, b in zip(ref_leaves, got_leaves):
+      np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+  moved = [not np.array_equal(np.asarray(a), np.asarray(b))
+           for a, b in zip(jax.tree.leaves(loaded.params), jax.tree.leaves(earlier.params))]
+  assert any(moved)  # steps 3 -> 6 trained something: the comparison above can tell steps apart
+  # The run's config comes back with the stored values and the defaults of keys it never set.
+  assert loaded.config.model.dim == 32 and loaded.config.train.steps == STEPS
+  assert loaded.config.eval.shift == 5.0
+
+
+def test_rebuilt_scene_renders_the_recorded_first_frame(trained_run):
+  spec = generate.command_episode(trained_run["root"])
+  scene = generate.rebuild_scene(spec)
+  rgb, depth, seg = generate.render_start(scene)
+  recorded = windows.load_window(spec.root, scene.record).cameras[scene.camera].video[0]
+  # Same scene, state, lights and camera: only the corpus' H.264 coding separates the two.
+  assert float(metrics.psnr(rgb[None], recorded[None], data_range=255.0).mean) > 25.0
+  points = generate.robot_points(scene, depth, seg, num_tracks=5)
+  assert 1 <= points.num_points <= 5 and np.all(np.asarray(points.category) == 1)
+  # Where the flow starts: each point, moved by its link's pose at the first state and projected in
+  # float64, lands on a query pixel centre of the generator's grid at the rendered depth.
+  K, T_CW = (np.asarray(a, np.float64) for a in camera.from_mujoco(scene.model, scene.data, scene.camera,
+                                                                    scene.width, scene.height))
+  body, local = np.asarray(points.body_id), np.asarray(points.local, np.float64)
+  world_xyz = scene.data.xpos[body] + np.einsum("nij,nj->ni", scene.data.xmat.reshape(-1, 3, 3)[body], local)
+  cam = world_xyz @ T_CW[:3, :3].T + T_CW[:3, 3]
+  uv = (cam @ K.T)[:, :2] / cam[:, 2:]
+  grid = egomotion.query_grid(scene.height, scene.width, scene.preset.grid, scene.preset.grid)
+  assert np.min(np.linalg.norm(uv[:, None] - grid[None], axis=-1), axis=1).max() < 1e-3
+  np.testing.assert_allclose(cam[:, 2], depth[np.floor(uv[:, 1]).astype(int), np.floor(uv[:, 0]).astype(int)],
+                             rtol=1e-5)
+
+
+def test_missing_checkpoints_are_errors_naming_the_workdir(trained_run, tmp_path):
+  with pytest.raises(ValueError, match=r"nowhere: workdir: .*no such directory"):
+    inference.load_run(tmp_path / "nowhere")
+  with pytest.raises(ValueError, match=r"checkpoints: expected checkpoints/"):
+    inference.load_run(tmp_path)
+  with pytest.raises(ValueError, match=r"step: expected one of the committed steps \[3, 6\], got 4"):
+    inference.load_run(trained_run["workdir"], step=4)
+  done = _generate(trained_run, "--checkpoint", str(tmp_path / "nowhere"), "--out", str(tmp_path / "x.mp4"),
+                   "--episode", f"{trained_run['root']}:ep000000")
+  assert done.returncode == 2 and "no such directory" in done.stderr
+  assert not (tmp_path / "x.mp4").exists()
+
+
+def test_bad_episode_specs_are_errors(trained_run):
+  root = trained_run["root"]
+  for bad in ("just_a_root", f"{root}:", f"{root}:ep000000:ext0:one", "a:b:c:d:e"):
+    with pytest.raises(ValueError, match=r"--episode"):
+      inference.parse_episode_spec(bad)
+  with pytest.raises(ValueError, match=r"episode: expected one of the indexed episodes .*got 'ep999999'"):
+    inference.find_window(inference.parse_episode_spec(f"{root}:ep999999"))
+  with pytest.raises(ValueError, match=r"camera: expected one of .*got 'nocam'"):
+    inference.find_window(inference.parse_episode_spec(f"{root}:ep000000:nocam"))
+  with pytest.raises(ValueError, match=r"window: expected one of \[0\], got 7"):
+    inference.find_window(inference.parse_episode_spec(f"{root}:ep000000:ext0:7"))
+  with pytest.raises(ValueError, match=r"windows.jsonl: file: expected a window index"):
+    inference.find_window(inference.parse_episode_spec(f"{trained_run['workdir']}:ep000000"))
+
+
+def test_bad_command_files_are_errors(trained_run, tmp_path):
+  scene = generate.rebuild_scene(generate.command_episode(trained_run["root"]))
+  good = generate.example_command(scene, frames=8)
+  spec, commands = generate.read_command(good, scene)
+  assert commands.shape == (1, 8, spec.width)
+  np.testing.assert_allclose(commands[0], np.asarray(good["commands"], np.float32))
+  cases = [({"commands": good["commands"], "speed": 2}, r"keys: .*unknown \['speed'\]"),
+           ({"mode": good["mode"], "commands": [row + [0.0] for row in good["commands"]]}, r"commands: expected width"),
+           ({"mode": good["mode"], "commands": good["commands"][:6]}, r"commands: expected T rows with T a multiple "
+            r"of 4 .*got T = 6"),
+           ({"mode": "teleport", "commands": good["commands"]}, r"mode: expected one of"),
+           ({"rows": []}, r"commands: expected a JSON object with 'commands'")]
+  for record, message in cases:
+    path = tmp_path / "bad.json"
+    path.write_text(json.dumps(record))
+    with pytest.raises(ValueError, match=rf"bad.json: {message}"):
+      generate.read_command(str(path), scene)

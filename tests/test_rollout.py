@@ -1,0 +1,114 @@
+"""The jitted bidirectional rollout (hydra0_jax/rollout.py) on the trained tiny run of tests/test_generate.py:
+frame 0 reproduces the first frame exactly (lossless codec), a fresh model (Wan's zero-initialised head:
+zero velocity) leaves the start noise untouched (checked against an independent numpy decode), the key
+alone decides the noise, a second call does not retrace, and bad inputs are errors."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import numpy as np
+import pytest
+from test_generate import trained_run  # noqa: F401 (the shared fixture: one trained run per session)
+
+from hydra0_jax import rollout as rollout_lib
+from hydra0_jax.data import windows
+from hydra0_jax.models import world
+from hydra0_jax.train import inference
+
+SETTINGS = rollout_lib.SampleSettings(num_steps=3)
+
+
+@pytest.fixture(scope="module")
+def setup(trained_run):  # noqa: F811
+  """(loaded run on one device, one window's rollout inputs, the jitted rollout, its trace counter)."""
+  loaded = inference.load_run(trained_run["workdir"], devices=1)
+  record = windows.read_index(trained_run["root"])[0]
+  spec = inference.EpisodeSpec(trained_run["root"], record["episode_id"], record["camera"], record["window_index"])
+  batch, _ = inference.episode_batch(loaded, spec)
+  inputs = dict(first_frame=batch["video"][:, 0], tracks_px=batch["tracks"], visible=batch["visible"],
+                context=loaded.job.text_encoder.encode([str(c) for c in batch["caption"]]))
+  traces = []
+  with pytest.MonkeyPatch.context() as patch:
+    original = rollout_lib.sample_latents
+
+    def counted(*args, **kwargs):
+      traces.append(1)  # sample_latents runs in Python only while the rollout is traced
+      return original(*args, **kwargs)
+
+    patch.setattr(rollout_lib, "sample_latents", counted)
+    fn = rollout_lib.make_rollout(loaded.job.model, loaded.job.codec, SETTINGS)
+    fn(loaded.params, key=jax.random.key(0), **inputs).block_until_ready()  # traced here, under the patch
+  return loaded, inputs, fn, traces
+
+
+def _decode_numpy(latents: np.ndarray, s: int) -> np.ndarray:
+  """PixelShuffleCodec.decode from its documented channel order, in float64 loops:
+  latent[b, k, i, j, ((f s + p) s + q) 3 + c] = video[b, 4k - 3 + f, i s + p, j s + q, c] for k >= 1."""
+  b, k, h, w, _ = latents.shape
+  video = np.zeros((b, 1 + 4 * (k - 1), h * s, w * s, 3))
+  for kk in range(1, k):
+    for f in range(4):
+      for p in range(s):
+        for q in range(s):
+          channels = ((f * s + p) * s + q) * 3 + np.arange(3)
+          video[:, 4 * kk - 3 + f, p::s, q::s] = latents[:, kk][..., channels]
+  return video
+
+
+def test_frame_zero_is_the_first_frame_exactly(setup):
+  _, inputs, fn, _ = setup
+  loaded = setup[0]
+  video = np.asarray(fn(loaded.params, key=jax.random.key(1), **inputs))
+  assert video.shape == (1, 17, 64, 64, 3) and video.dtype == np.float32
+  np.testing.assert_array_equal(np.asarray(rollout_lib.to_uint8(video[:, 0])), inputs["first_frame"])
+  assert not np.allclose(video[:, 1:], video[:, :1], atol=0.05)  # the later frames are generated
+
+
+def test_a_zero_velocity_model_returns_the_start_noise(setup):
+  loaded, inputs, fn, _ = setup
+  fresh = world.init_params(loaded.job.model, jax.random.key(5))  # Wan's zero head and adapter: v = 0
+  key = jax.random.key(7)
+  video = np.asarray(fn(fresh, key=key, **inputs), np.float64)
+  first = np.asarray(loaded.job.codec.encode(inputs["first_frame"][:, None].astype(np.float32) / 127.5 - 1.0))
+  # The rollout draws its start noise as jax.random.normal(key, [B, K, h, w, C]); the sampler must keep it.
+  noise = np.asarray(jax.random.normal(key, (1, 5) + first.shape[2:]), np.float64)
+  expected = np.clip(_decode_numpy(noise, loaded.job.codec.spatial_stride), -1.0, 1.0)
+  np.testing.assert_allclose(video[:, 1:], expected[:, 1:], atol=2e-5)
+  np.testing.assert_array_equal(np.asarray(rollout_lib.to_uint8(video[:, 0])), inputs["first_frame"])
+
+
+def test_the_key_decides_the_video_and_a_second_call_does_not_retrace(setup):
+  loaded, inputs, fn, traces = setup
+  assert len(traces) == 1
+  a = np.asarray(fn(loaded.params, key=jax.random.key(3), **inputs))
+  b = np.asarray(fn(loaded.params, key=jax.random.key(3), **inputs))
+  c = np.asarray(fn(loaded.params, key=jax.random.key(4), **inputs))
+  np.testing.assert_array_equal(a, b)
+  assert np.abs(a[:, 1:] - c[:, 1:]).mean() > 0.05
+  np.testing.assert_array_equal(a[:, 0], c[:, 0])
+  # New values of every input (same shapes) reuse the compiled rollout.
+  other = dict(inputs, first_frame=inputs["first_frame"][:, ::-1].copy(), tracks_px=inputs["tracks_px"] + 1.0)
+  fn(loaded.params, key=jax.random.key(5), **other).block_until_ready()
+  assert len(traces) == 1
+
+
+def test_native_action_needs_actions_and_bad_shapes_are_errors(setup):
+  loaded, inputs, _, _ = setup
+  codec = loaded.job.codec
+  backbone = loaded.job.model.backbone
+  native = world.WorldModel(backbone, condition="native_action", latent_channels=codec.channels, lora_spec=None)
+  with pytest.raises(ValueError, match=r"actions: the native_action condition needs per-frame actions"):
+    rollout_lib.rollout(native, codec, SETTINGS, None, key=jax.random.key(0), **inputs)
+  model = loaded.job.model
+  call = lambda **changes: rollout_lib.rollout(model, codec, SETTINGS, loaded.params,  # noqa: E731
+                                                key=jax.random.key(0), **{**inputs, **changes})
+  with pytest.raises(ValueError, match=r"first_frame: expected \[B, H, W, 3\], got \(64, 64, 3\)"):
+    call(first_frame=inputs["first_frame"][0])
+  with pytest.raises(ValueError, match=r"tracks_px: expected \[B, T, N, 2\] with T = 1 \+ 4 \(K - 1\), got \(1, 16,"):
+    call(tracks_px=inputs["tracks_px"][:, :16], visible=inputs["visible"][:, :16])
+  with pytest.raises(ValueError, match=r"SampleSettings.sampler: expected 'unipc' or 'euler', got 'ddim'"):
+    dataclasses.replace(SETTINGS, sampler="ddim")
+  with pytest.raises(ValueError, match=r"SampleSettings.num_steps: expected an integer >= 1, got 0"):
+    dataclasses.replace(SETTINGS, num_steps=0)

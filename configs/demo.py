@@ -30,9 +30,9 @@ def get_config():
   c.model.trainable = (".*",)
   c.optim.learning_rate = 3e-4
   c.optim.warmup_steps = 20
-  c.train.steps = 300
+  c.train.steps = 600
   c.train.log_every = 10
-  c.train.checkpoint_every = 100
+  c.train.checkpoint_every = 200
   c.train.sample_every = 0
   c.eval.num_windows = 4
   c.eval.num_steps = 20

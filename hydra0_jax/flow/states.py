@@ -36,8 +36,9 @@ def _check_mocap(model: mujoco.MjModel, value, name: str, width: int, frames: in
 
 def iter_states(model: mujoco.MjModel, qpos, mocap_pos=None, mocap_quat=None, *,
                 cameras: bool = True) -> Iterator[tuple[int, mujoco.MjData]]:
-  """Yields (t, data) with `mj_kinematics` done for frame t (+ `mj_comPos` and `mj_camlight` when
-  `cameras`, so body-mounted cameras and lights follow). One MjData is reused: copy what you keep."""
+  """Yields (t, data) with `mj_kinematics` done for frame t (+ `mj_flex` when the model has flexes, and
+  `mj_comPos` and `mj_camlight` when `cameras`, so body-mounted cameras and lights follow). One MjData is
+  reused: copy what you keep."""
   qpos = check_qpos(model, qpos)
   mocap_pos = _check_mocap(model, mocap_pos, "mocap_pos", 3, qpos.shape[0])
   mocap_quat = _check_mocap(model, mocap_quat, "mocap_quat", 4, qpos.shape[0])
@@ -49,6 +50,8 @@ def iter_states(model: mujoco.MjModel, qpos, mocap_pos=None, mocap_quat=None, *,
     if mocap_quat is not None:
       data.mocap_quat[:] = mocap_quat[t]
     mujoco.mj_kinematics(model, data)
+    if model.nflex:  # flex vertex positions: the renderer draws flexes (cloth) from them, not from bodies
+      mujoco.mj_flex(model, data)
     if cameras:
       mujoco.mj_comPos(model, data)
       mujoco.mj_camlight(model, data)

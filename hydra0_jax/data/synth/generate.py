@@ -1,15 +1,19 @@
 """The built-in MuJoCo multi-embodiment corpus: scene assembly, rendering, exact tracks, episodes (paper §3).
 
-One episode = one procedural scene (an embodiment from embodiments.py, a table, 1-3 objects, randomised
-lighting, table / floor / sky colours and external look-at cameras) and one scripted task (tasks.py). Every
-camera is rendered with `mujoco.Renderer` at 16 fps (RGB, z-depth, geom segmentation). Ground-truth
-tracks follow the geometry-aware route of §2.1 applied to every body: query-grid pixels of frame 0 are
-unprojected with the rendered depth and attached to the body the segmentation shows
-(`surface.points_from_depth`; category robot 1, objects 2, scene 0), then moved by recorded-state forward
-kinematics and depth-tested per frame (`kinematic.recorded_flow`, C API, depth buffer).
+One episode = one procedural scene (an embodiment from embodiments.py, a table, 1-3 objects or a rope or a
+cloth, randomised lighting, table / floor / sky colours and external look-at cameras) and one scripted task
+(tasks.py, deformables.py). Every camera is rendered with `mujoco.Renderer` at 16 fps (RGB, z-depth, geom
+segmentation). Ground-truth tracks follow the geometry-aware route of §2.1 applied to every body:
+query-grid pixels of frame 0 are unprojected with the rendered depth and attached to the body the
+segmentation shows (`surface.points_from_depth`; category robot 1, objects 2, scene 0), then moved by
+recorded-state forward kinematics and depth-tested per frame (`kinematic.recorded_flow`, C API, depth
+buffer). Cloth pixels show a flex, not a geom: they attach to its triangles instead
+(`deformables.flex_points_from_depth`).
 
 Episode i of a run with seed S draws everything from `np.random.default_rng([S, i])`, so it is the same
-whatever the worker count or order; `write_episode` is atomic, so a rerun skips finished episodes.
+whatever the worker count or order; `write_episode` is atomic, so a rerun skips finished episodes. Whether
+a parallel-gripper episode becomes a rope / cloth episode (`Preset.deformable_share`) comes from
+`[S, i, 11]`, so the rigid episodes of a seed are what they were before the deformables came.
 """
 
 from __future__ import annotations
@@ -20,6 +24,7 @@ from typing import Sequence
 
 import numpy as np
 
+from hydra0_jax.data.synth import deformables
 from hydra0_jax.data.synth import embodiments as emb_lib
 from hydra0_jax.data.synth import objects as obj_lib
 from hydra0_jax.data.synth import tasks as task_lib
@@ -44,10 +49,13 @@ class Preset:
   shadows: bool = True  # shadow maps cost ~35 ms per RGB frame under CPU (software EGL) rendering
   wrist: bool = True
   lossless: bool = False
+  # Share of the episodes of parallel-gripper embodiments that become rope / cloth episodes (drawn from a
+  # generator of their own: the other episodes of a seed are unchanged). Deformables are the paper's focus.
+  deformable_share: float = 0.5
 
 
 PRESETS = {
-    "tiny": Preset("tiny", 64, 64, 17, 16, 1, shadows=False),
+    "tiny": Preset("tiny", 64, 64, 17, 16, 1, shadows=False, deformable_share=0.3),
     "small": Preset("small", 224, 128, 81, 64, 2),
     "paper": Preset("paper", 832, 480, 81, 128, 3),
 }
@@ -93,12 +101,14 @@ def scene_xml(emb: emb_lib.Embodiment, specs: Sequence[obj_lib.ObjectSpec], rng:
               external_cameras: int, *, offsize: int = 1024) -> str:
   """The whole scene: embodiment + table + objects + lights + cameras, with randomised appearance."""
   obj_assets, obj_bodies = obj_lib.objects_xml(list(specs))
+  # A rope is ~16 capsules: coarser primitive tessellation halves their cost under CPU (software) rendering.
+  tessellation = ' numslices="16" numstacks="8"' if any(s.kind == "rope" for s in specs) else ""
   key = rng.uniform([-0.6, -0.8, 1.6], [1.2, 0.8, 2.4])
   fill = rng.uniform([-0.8, -1.0, 1.0], [0.8, 1.0, 1.8])
   return f"""<mujoco model="synth_{emb.name}">
   <compiler angle="radian" autolimits="true"/>
   <option timestep="{TIMESTEP}" integrator="implicitfast"/>
-  <visual><global offwidth="{offsize}" offheight="{offsize}"/><quality shadowsize="1024"/>
+  <visual><global offwidth="{offsize}" offheight="{offsize}"/><quality shadowsize="1024"{tessellation}/>
     <headlight ambient="{_colour(rng, 0.05, 0.25)}" diffuse="{_colour(rng, 0.2, 0.5)}"/></visual>
   <default>{emb.defaults}</default>
   <asset>
@@ -185,9 +195,17 @@ def episode_scene(preset: Preset | str, seed: int, index: int, *, embodiment: st
   model with it to interpret stored segmentation (geom ids)."""
   preset = get_preset(preset) if isinstance(preset, str) else preset
   rng = episode_rng(seed, index)
-  name, task = choose(rng, embodiment, task)
+  name, drawn = choose(rng, embodiment, task)
   emb = emb_lib.get(name)
-  specs = obj_lib.random_objects(rng, int(rng.integers(1, 4)), emb.workspace)
+  # Whether a rope / cloth replaces the drawn task comes from a generator of its own, so the other
+  # episodes keep every draw (objects, scene, plan) and so their content for a given seed.
+  task = task or deformables.draw_task(seed, index, emb, preset.deformable_share) or drawn
+  if task in deformables.TASKS:
+    if not deformables.supports(emb):
+      raise ValueError(f"task: {task!r} needs parallel grippers; embodiment {name!r} has none")
+    specs = deformables.random_deformable(rng, task, emb.workspace)
+  else:
+    specs = obj_lib.random_objects(rng, int(rng.integers(1, 4)), emb.workspace)
   model, data = build(emb, specs, rng, preset.external_cameras)
   return rng, name, task, emb, specs, model, data
 
@@ -218,11 +236,19 @@ def make_episode(preset: Preset | str, seed: int, index: int, *, embodiment: str
   controller = task_lib.Controller(model, emb)
   sites = place_effectors(rng, controller, data)
   duration = (preset.num_frames - 1) / FPS
-  plan = task_lib.make_plan(task, rng, emb, sites, specs, duration)
+  deformable = task in deformables.TASKS
+  if deformable:
+    reach = deformables.fingertip_reach(model, data, controller)
+    plan = deformables.make_plan(task, rng, emb, sites, specs, duration, reach)
+  else:
+    plan = task_lib.make_plan(task, rng, emb, sites, specs, duration)
   result = task_lib.simulate(model, data, controller, plan, sites, preset.num_frames, FPS)
-  xpos, _ = kinematic.body_poses_cpu(model, result["qpos"], result["mocap_pos"], result["mocap_quat"])
-  object_ids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, s.name) for s in specs]
-  success = task_lib.evaluate(plan, result, xpos[:, object_ids], specs)
+  xpos, xmat = kinematic.body_poses_cpu(model, result["qpos"], result["mocap_pos"], result["mocap_quat"])
+  if deformable:
+    success = deformables.evaluate(model, plan, specs, xpos, xmat)
+  else:
+    object_ids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, s.name) for s in specs]
+    success = task_lib.evaluate(plan, result, xpos[:, object_ids], specs)
 
   mocap = (result["mocap_pos"], result["mocap_quat"]) if model.nmocap else (None, None)
   cameras = list(EXTERNAL_CAMERAS[:preset.external_cameras])
@@ -246,6 +272,11 @@ def make_episode(preset: Preset | str, seed: int, index: int, *, embodiment: str
                                      backend="cpu", depth="render", mocap_pos=mocap[0], mocap_quat=mocap[1])
       K = camera_lib.intrinsics_from_mujoco(model, cam, preset.width, preset.height)
       T_CW = camera_lib.extrinsics_sequence(model, cam, result["qpos"], *mocap)
+      if model.nflex:
+        flex_map = deformables.render_flex_map(renderer, model, frame0, cam)
+        flex_points = deformables.flex_points_from_depth(model, frame0, cam, preset.width, preset.height, query,
+                                                         depth[0], flex_map)
+        flow = deformables.add_flex_tracks(flow, flex_points, xpos, xmat, K, T_CW, depth)
       moving = cam == emb_lib.WRIST_CAMERA
       streams[cam] = layout.CameraData(K=K, T_CW=T_CW if moving else T_CW[0], flow=flow, query_points=query,
                                        video=rgb, query_grid=(preset.grid, preset.grid), depth=depth,
@@ -259,6 +290,9 @@ def make_episode(preset: Preset | str, seed: int, index: int, *, embodiment: str
            "objects": [dataclasses.asdict(s) for s in specs], "target_object": specs[plan.target].name,
            "goal": plan.goal.tolist(), "held_out": emb.held_out,
            "segmentation": "MuJoCo geom ids, -1 background"}
+  if deformable:  # the grasped rope point / cloth vertex, and the far end / opposite corner (-1: none)
+    extra.update(grasp_point=plan.point, other_point=plan.other,
+                 segmentation="MuJoCo geom ids, -1 background or a flex (cloth) surface")
   if model.nmocap:  # mocap poses are not in qpos; kept so the tracks can be recomputed from the states
     extra["mocap_pos"] = np.round(result["mocap_pos"], 6).tolist()
     extra["mocap_quat"] = np.round(result["mocap_quat"], 6).tolist()
@@ -323,6 +357,8 @@ def generate(root, preset: str, episodes: int, *, seed: int = 0, workers: int = 
     raise ValueError(f"episodes/workers: expected episodes >= 0 and workers >= 1, got {episodes} and {workers}")
   for name in embodiments or ():
     emb_lib.get(name)
+  if task in deformables.TASKS and not embodiments:  # rope / cloth tasks cycle over the parallel grippers
+    embodiments = [n for n in emb_lib.EMBODIMENTS if deformables.supports(emb_lib.get(n))]
   fixed = {i: (embodiments[i % len(embodiments)] if embodiments else None) for i in range(episodes)}
   # The embodiment of every episode is known up front (its first draw), so the manifest's splits are too.
   plan = {i: fixed[i] or choose(episode_rng(seed, i), None, None)[0] for i in range(episodes)}

@@ -1,8 +1,8 @@
 """Rigid objects of the built-in corpus: blocks and cylinders with random sizes and named colours (paper §3).
 
 Each object is a free body `obj<i>` with one geom `obj<i>_geom` resting on the table top (z = 0); its
-colour name feeds the caption templates. Deformables are not shipped in this version: a capsule-chain
-rope and a flex cloth were left out (no stability test yet), so the rope and cloth tasks are absent.
+colour name feeds the caption templates. The deformables (kinds "rope" and "cloth", body `obj<i>` too)
+live in deformables.py; `objects_xml` hands their specs over.
 """
 
 from __future__ import annotations
@@ -66,6 +66,13 @@ def objects_xml(specs: list[ObjectSpec]) -> tuple[str, str]:
   """(asset materials, worldbody bodies) MJCF fragments."""
   assets, bodies = [], []
   for spec in specs:
+    if spec.kind not in KINDS:  # a rope or cloth (deformables imports this module, hence the late import)
+      from hydra0_jax.data.synth.deformables import deformable_xml
+
+      asset, body = deformable_xml(spec)
+      assets.append(asset)
+      bodies.append(body)
+      continue
     r, g, b = COLOURS[spec.colour]
     assets.append(f'<material name="{spec.name}_mat" rgba="{r} {g} {b} 1"/>')
     if spec.kind == "block":

@@ -1,7 +1,8 @@
 """Scripted, noisy tasks of the built-in corpus: plans, a C-API controller, success predicates, captions.
 
 Paper §3 trains on interaction episodes with success labels; here each episode runs one task (reach,
-push to a goal, pick and place) with a waypoint plan for one end effector. The plan's skill varies per
+push to a goal, pick and place; the rope and cloth tasks of deformables.py reuse the plan, controller and
+simulation below) with a waypoint plan for one end effector. The plan's skill varies per
 episode (waypoint noise up to several cm, grasp height and timing jitter), so both successes and
 failures occur, and the success label comes from the simulator state by a predicate per task.
 
@@ -21,7 +22,10 @@ import numpy as np
 from hydra0_jax.data.synth.embodiments import Embodiment
 from hydra0_jax.data.synth.objects import ObjectSpec
 
-TASKS = ("reach", "push", "pick_place")
+RIGID_TASKS = ("reach", "push", "pick_place")
+# Rope and cloth tasks: plans, predicates and captions in deformables.py (parallel grippers only).
+DEFORMABLE_TASKS = ("drag_rope", "straighten_rope", "drag_cloth", "fold_cloth")
+TASKS = RIGID_TASKS + DEFORMABLE_TASKS
 # Directions from the robot's point of view: the robots face +x, so +y is their left.
 DIRECTIONS = {"left": (0.0, 1.0), "right": (0.0, -1.0), "forward": (1.0, 0.0), "backward": (-1.0, 0.0)}
 REACH_TOL, PLACE_TOL, LIFT_MIN = 0.03, 0.045, 0.03

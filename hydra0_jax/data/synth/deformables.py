@@ -1,0 +1,560 @@
+"""Deformable objects of the built-in corpus: a rope and a cloth, their tasks, predicates and exact tracks.
+
+Paper §3 keeps "mainly deformable-object interaction data (cloth, cable, rope, bag, and paper)"; the corpus
+(DESIGN §1.10) ships two deformables, both stable at its 2.5 ms `implicitfast` step with grippers on them:
+
+  - **rope**: a chain of capsule bodies joined by damped ball joints. MuJoCo 4.0 removed
+    `<composite type="cable">`; its successor, the 1D flexcomp rod, needs the `discrete` integrator (the
+    docs: "implicit and implicitfast are not supported for 1D rod elasticity"), which would change every
+    other episode's physics. Ordinary bodies need neither, and the geometry-aware route of §2.1 tracks them
+    unchanged: a query pixel attaches to the capsule that the segmentation shows.
+  - **cloth**: a 2D `<flexcomp type="grid">` with edge equality constraints (no bending stiffness: a towel).
+    A grid of bodies cannot close its loops without an equality per cell; the flex is MuJoCo's cloth. The
+    renderer draws the flex surface itself (segmentation type mjOBJ_FLEX, no geom), so a query pixel on it
+    attaches to the triangle under it: barycentric weights of the closest mid-surface point plus the residual
+    in the triangle's frame, moved with the vertex bodies' recorded poses (`flex_points_from_depth`,
+    `flex_points_world`), then projected and depth-tested like every other track (`add_flex_tracks`).
+
+Tasks (for embodiments whose effectors are all parallel grippers): drag the rope by an end or its middle
+to a goal, straighten an S-curved rope, drag the cloth by a corner, fold it corner to corner. Grasps are
+physical pinches (fingertips brought to the table around the grasp point, as pick and place grasps a
+block); skill scales the waypoint noise as in tasks.py, so grasps slip or miss and both outcomes occur.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import mujoco
+import numpy as np
+
+from hydra0_jax.data.synth import tasks as task_lib
+from hydra0_jax.data.synth.objects import COLOURS, ObjectSpec
+
+KINDS = ("rope", "cloth")
+TASKS = task_lib.DEFORMABLE_TASKS
+TASK_KIND = {"drag_rope": "rope", "straighten_rope": "rope", "drag_cloth": "cloth", "fold_cloth": "cloth"}
+STRAIGHT_FRACTION = 0.85  # straighten_rope: end-to-end distance over the rope's length at the end
+FOLD_TOL = 0.3  # fold_cloth: corner-to-corner distance over the cloth's side at the end
+RESTING = 0.035  # m: a rope end or cloth corner below this height lies on the table (or the cloth)
+_SALT = 11  # the deformable draw's own generator, [seed, index, _SALT]: rigid episodes keep their draws
+
+
+@dataclasses.dataclass(frozen=True)
+class DeformableSpec(ObjectSpec):
+  """half_size: rope (length / 2, radius, radius), cloth (side / 2, side / 2, radius); pos its centre."""
+
+  segments: int = 0  # rope: capsule bodies; cloth: vertices per side
+  bends: tuple[float, ...] = ()  # rope: rest yaw of each of the segments - 1 ball joints (rad)
+
+  @property
+  def radius(self) -> float:
+    return self.half_size[2]
+
+  @property
+  def length(self) -> float:  # rope length, cloth side
+    return 2.0 * self.half_size[0]
+
+
+def supports(emb) -> bool:
+  """Deformable tasks need a pinch: every effector a parallel gripper (one grip actuator)."""
+  return all(len(eff.grip) == 1 for eff in emb.effectors)
+
+
+def draw_task(seed: int, index: int, emb, share: float) -> str | None:
+  """The deformable task of episode `index` (None: a rigid one), from its own generator."""
+  rng = np.random.default_rng([int(seed), int(index), _SALT])
+  if not supports(emb) or not rng.uniform() < share:
+    return None
+  return str(rng.choice(list(TASKS)))
+
+
+# ------------------------------------------------------------------------------------ objects
+
+
+def _rotate(xy, yaw: float) -> np.ndarray:
+  c, s = np.cos(yaw), np.sin(yaw)
+  return np.asarray(xy, float) @ np.array([[c, s], [-s, c]])
+
+
+def _chain(spec: DeformableSpec) -> np.ndarray:
+  """[segments + 1, 2] joint points of the rest rope in its own frame, starting at the origin."""
+  step = spec.length / spec.segments
+  angles = np.concatenate([[0.0], np.cumsum(spec.bends)])
+  return np.concatenate([[[0.0, 0.0]], np.cumsum(step * np.stack([np.cos(angles), np.sin(angles)], -1), 0)])
+
+
+def rope_rest_points(spec: DeformableSpec) -> np.ndarray:
+  """[segments + 1, 3] world points of the rope at rest: the segments' ends, centred on spec.pos."""
+  chain = _chain(spec)
+  chain -= 0.5 * (chain[1:] + chain[:-1]).mean(0)
+  return np.concatenate([_rotate(chain, spec.yaw) + spec.pos, np.full((len(chain), 1), spec.radius)], -1)
+
+
+def cloth_rest_vertices(spec: DeformableSpec) -> np.ndarray:
+  """[n * n, 3] world vertices of the flat cloth in flexcomp grid order (vertex i * n + j at (x_i, y_j))."""
+  n = spec.segments
+  ticks = (np.arange(n) - (n - 1) / 2) * spec.length / (n - 1)
+  local = np.stack(np.meshgrid(ticks, ticks, indexing="ij"), -1).reshape(-1, 2)
+  return np.concatenate([_rotate(local, spec.yaw) + spec.pos, np.full((n * n, 1), spec.radius)], -1)
+
+
+def cloth_corners(spec: DeformableSpec) -> np.ndarray:
+  """Vertex ids of the four corners, each followed by its opposite: [[a, opposite(a)], ...]."""
+  n = spec.segments
+  return np.array([[0, n * n - 1], [n * n - 1, 0], [n - 1, n * (n - 1)], [n * (n - 1), n - 1]])
+
+
+def _wave(segments: int, amplitude: float, periods: float, phase: float) -> tuple[float, ...]:
+  # Segment k's yaw is amplitude * sin(2 pi periods (k + 1/2) / segments + phase): with whole periods and
+  # no phase the end segments run along the chord, so a pinch across them and a pull along it work.
+  angles = amplitude * np.sin(2 * np.pi * periods * (np.arange(segments) + 0.5) / segments + phase)
+  return tuple(float(b) for b in np.diff(angles))
+
+
+def random_rope(rng: np.random.Generator, name: str, colour: str, workspace, *, straighten: bool) -> DeformableSpec:
+  """A rope along the robots' x axis (±0.4 rad: the fingers close along world y), mildly curved for
+  dragging, S-curved to an end-to-end distance of 45-65 % of its length for straightening."""
+  length, radius = rng.uniform(0.2, 0.28), rng.uniform(0.005, 0.0065)
+  segments = int(np.clip(round(length / 0.016), 12, 18))
+  if straighten:
+    target = rng.uniform(0.45, 0.65)
+    # Chord ratio of the wave = J0(amplitude): bisect the monotone branch below the first zero.
+    low, high = 0.0, 2.4
+    for _ in range(40):
+      mid = 0.5 * (low + high)
+      spec = DeformableSpec(name, "rope", colour, (length / 2, radius, radius), (0.0, 0.0), 0.0, segments,
+                            _wave(segments, mid, 1.0, 0.0))
+      chain = _chain(spec)
+      low, high = (mid, high) if np.linalg.norm(chain[-1]) / length > target else (low, mid)
+    bends = _wave(segments, rng.choice([-1.0, 1.0]) * 0.5 * (low + high), 1.0, 0.0)
+  else:
+    bends = _wave(segments, rng.uniform(0.0, 0.5), float(rng.choice([0.5, 1.0])), rng.uniform(-0.3, 0.3))
+  (x0, x1), (y0, y1) = workspace
+  spec = DeformableSpec(name, "rope", colour, (length / 2, radius, radius), (0.0, 0.0), 0.0, segments, bends)
+  chain = _chain(spec)
+  chord = np.arctan2(chain[-1, 1], chain[-1, 0])
+  yaw = rng.uniform(-0.4, 0.4) - chord + (np.pi if rng.uniform() < 0.5 else 0.0)
+  centre = (rng.uniform(x0, x1), rng.uniform(y0 + 0.04, y1 - 0.04))
+  return dataclasses.replace(spec, pos=(float(centre[0]), float(centre[1])), yaw=float(yaw))
+
+
+def random_cloth(rng: np.random.Generator, name: str, colour: str, workspace) -> DeformableSpec:
+  side, radius = rng.uniform(0.12, 0.17), rng.uniform(0.004, 0.005)
+  (x0, x1), (y0, y1) = workspace
+  centre = (float(rng.uniform(x0, x1)), float(rng.uniform(y0 + 0.03, y1 - 0.03)))
+  return DeformableSpec(name, "cloth", colour, (side / 2, side / 2, radius), centre,
+                        float(rng.uniform(-np.pi / 4, np.pi / 4)), 8)
+
+
+def random_deformable(rng: np.random.Generator, task: str, workspace) -> list[DeformableSpec]:
+  """The object list of a deformable episode: the task's rope or cloth alone, `obj0`, a random colour."""
+  if task not in TASK_KIND:
+    raise ValueError(f"task: expected one of {list(TASKS)}, got {task!r}")
+  colour = str(rng.choice(list(COLOURS)))
+  if TASK_KIND[task] == "rope":
+    return [random_rope(rng, "obj0", colour, workspace, straighten=task == "straighten_rope")]
+  return [random_cloth(rng, "obj0", colour, workspace)]
+
+
+def deformable_xml(spec: DeformableSpec) -> tuple[str, str]:
+  """(asset material, worldbody body) MJCF fragments of a rope or cloth."""
+  r, g, b = COLOURS[spec.colour]
+  asset = f'<material name="{spec.name}_mat" rgba="{r} {g} {b} 1"/>'
+  radius = spec.radius
+  if spec.kind == "cloth":
+    spacing = spec.length / (spec.segments - 1)
+    # Stiff contacts (solref 5 ms, twice the step) with condim 6: a pinch between two finger pads must resist
+    # rolling and twisting of the few vertices it holds. Friction 1: MuJoCo takes the larger of two geoms',
+    # so the fingers' 1.5 holds the pinch while the table's 1 resists the drag (2 tore the cloth out).
+    return asset, f"""
+    <body name="{spec.name}" pos="{spec.pos[0]} {spec.pos[1]} {radius + 5e-4}" euler="0 0 {spec.yaw}">
+      <flexcomp name="{spec.name}" type="grid" count="{spec.segments} {spec.segments} 1" dim="2"
+                spacing="{spacing} {spacing} {spacing}" radius="{radius}" material="{spec.name}_mat" mass="0.03">
+        <edge equality="true" damping="0.005"/>
+        <contact condim="6" selfcollide="none" contype="2" conaffinity="3" friction="1 0.01 0.001" solref="0.005 1"/>
+      </flexcomp>
+    </body>"""
+  if spec.kind != "rope":
+    raise ValueError(f"spec.kind: expected one of {list(KINDS)}, got {spec.kind!r}")
+  step = spec.length / spec.segments
+  start = rope_rest_points(spec)[0]
+  mass = 600.0 * np.pi * radius**2 * step  # ~600 kg/m^3: a light cotton rope
+
+  def geom(k: int) -> str:
+    # Stiff contacts (solref 5 ms): soft ones let a pinched capsule squeeze out of the fingers when pulled.
+    return (f'<geom name="{spec.name}_geom{k}" type="capsule" fromto="0 0 0 {step} 0 0" size="{radius}" '
+            f'mass="{mass}" material="{spec.name}_mat" contype="2" conaffinity="3" condim="4" '
+            f'friction="1.2 0.01 0.001" solref="0.005 1" solimp="0.95 0.99 0.001"/>')
+  body = (f'<body name="{spec.name}" pos="{start[0]} {start[1]} {radius + 5e-4}" euler="0 0 {spec.yaw}">'
+          f'<freejoint name="{spec.name}_free"/>{geom(0)}')
+  for k in range(1, spec.segments):
+    # A limp rope: joint damping (implicit under implicitfast) and no spring, which would pull back toward
+    # qpos0, the curved rest pose, and so give the rope a memory of its initial shape.
+    body += (f'<body name="{spec.name}_{k}" pos="{step} 0 0" euler="0 0 {spec.bends[k - 1]}">'
+             f'<joint name="{spec.name}_j{k}" type="ball" damping="2e-4" armature="1e-7"/>{geom(k)}')
+  return asset, body + "</body>" * spec.segments
+
+
+# ---------------------------------------------------------------------------------- sim state
+
+
+def rope_bodies(model: mujoco.MjModel, spec: DeformableSpec) -> np.ndarray:
+  """[segments] body ids of the rope, from its first segment to its last."""
+  names = [spec.name] + [f"{spec.name}_{k}" for k in range(1, spec.segments)]
+  ids = np.array([mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, n) for n in names])
+  if (ids < 0).any():
+    raise ValueError(f"rope {spec.name!r}: expected bodies {names[0]}..{names[-1]} in the model, some are missing")
+  return ids
+
+
+def rope_points(model: mujoco.MjModel, spec: DeformableSpec, xpos, xmat) -> np.ndarray:
+  """[T, segments + 1, 3]: the segments' start points (body origins) and the last segment's end."""
+  ids = rope_bodies(model, spec)
+  xpos, xmat = np.asarray(xpos), np.asarray(xmat)
+  end = xpos[:, ids[-1]] + xmat[:, ids[-1], :, 0] * (spec.length / spec.segments)
+  return np.concatenate([xpos[:, ids], end[:, None]], axis=1)
+
+
+def flex_vertices(model: mujoco.MjModel, flex: int, xpos, xmat) -> np.ndarray:
+  """[..., nvert, 3] world vertices of flex `flex` from body poses xpos[..., nbody, 3], xmat[..., nbody, 3, 3]."""
+  first, count = int(model.flex_vertadr[flex]), int(model.flex_vertnum[flex])
+  body = model.flex_vertbodyid[first:first + count]
+  xpos, xmat = np.asarray(xpos), np.asarray(xmat)
+  return xpos[..., body, :] + np.einsum("...nij,nj->...ni", xmat[..., body, :, :], model.flex_vert[first:first + count])
+
+
+def flex_id(model: mujoco.MjModel, spec: DeformableSpec) -> int:
+  index = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_FLEX, spec.name)
+  if index < 0:
+    raise ValueError(f"cloth {spec.name!r}: expected a flex of that name in the model, got none")
+  return int(index)
+
+
+# ---------------------------------------------------------------------------- success predicates
+
+
+def drag_rope_success(points, index: int, goal_xy, *, tol: float = task_lib.PLACE_TOL) -> bool:
+  """points[T, P, 3]: rope point `index` ends within `tol` (xy) of the goal."""
+  points = np.asarray(points, float)
+  return bool(np.linalg.norm(points[-1, index, :2] - np.asarray(goal_xy, float)) < tol)
+
+
+def straighten_rope_success(points, length: float, *, fraction: float = STRAIGHT_FRACTION) -> bool:
+  """points[T, P, 3]: the ends finish at least fraction * length apart, both back on the table (released:
+  a rope held up by one end is straight without having been straightened)."""
+  points = np.asarray(points, float)
+  return bool(np.linalg.norm(points[-1, -1] - points[-1, 0]) >= fraction * length
+              and max(points[-1, 0, 2], points[-1, -1, 2]) < RESTING)
+
+
+def drag_cloth_success(vertices, goal_xy, *, tol: float = task_lib.PLACE_TOL) -> bool:
+  """vertices[T, V, 3]: the cloth's centroid ends within `tol` (xy) of the goal."""
+  vertices = np.asarray(vertices, float)
+  return bool(np.linalg.norm(vertices[-1, :, :2].mean(0) - np.asarray(goal_xy, float)) < tol)
+
+
+def fold_cloth_success(vertices, corner: int, opposite: int, side: float, *, tol: float = FOLD_TOL) -> bool:
+  """vertices[T, V, 3]: `corner` ends within tol * side of the `opposite` corner and low (released onto
+  the cloth, not held above it)."""
+  vertices = np.asarray(vertices, float)
+  return bool(np.linalg.norm(vertices[-1, corner] - vertices[-1, opposite]) < tol * side
+              and vertices[-1, corner, 2] < RESTING)
+
+
+# ------------------------------------------------------------------------------------------- plans
+
+
+@dataclasses.dataclass
+class DeformablePlan(task_lib.Plan):
+  point: int = -1  # the rope point / cloth vertex the plan grasps
+  other: int = -1  # straighten_rope: the far rope end; fold_cloth: the opposite corner
+
+
+def fingertip_reach(model: mujoco.MjModel, data: mujoco.MjData, controller: task_lib.Controller) -> np.ndarray:
+  """[E] how far each effector's colliding geoms (fingers, hand) reach beyond its site along the site's z
+  (the approach axis), at `data`: a pinch puts the site this high above the table."""
+  from hydra0_jax.flow.surface import body_subtree
+
+  reach = []
+  for eff in controller.effectors:
+    site = eff["site"]
+    axis, origin = data.site_xmat[site].reshape(3, 3)[:, 2], data.site_xpos[site]
+    best = 0.0
+    for geom in np.flatnonzero(np.isin(model.geom_bodyid, body_subtree(model, int(model.site_bodyid[site])))):
+      if not (model.geom_contype[geom] or model.geom_conaffinity[geom]):
+        continue
+      rot, size, kind = data.geom_xmat[geom].reshape(3, 3), model.geom_size[geom], int(model.geom_type[geom])
+      along = np.abs(rot.T @ axis)
+      if kind == mujoco.mjtGeom.mjGEOM_BOX:
+        extent = float(along @ size)
+      elif kind == mujoco.mjtGeom.mjGEOM_CAPSULE:
+        extent = float(size[0] + along[2] * size[1])
+      elif kind == mujoco.mjtGeom.mjGEOM_CYLINDER:
+        extent = float(along[2] * size[1] + size[0] * np.sqrt(max(0.0, 1.0 - along[2] ** 2)))
+      else:
+        extent = float(np.max(size))
+      best = max(best, float((data.geom_xpos[geom] - origin) @ axis) + extent)
+    reach.append(best)
+  return np.array(reach)
+
+
+def _caption(emb, task: str, obj: DeformableSpec, direction: str) -> str:
+  s = "" if emb.plural else "s"
+  thing = f"the {obj.colour} {obj.kind}"
+  where = {"left": "to the left", "right": "to the right"}.get(direction, direction)
+  if task in ("drag_rope", "drag_cloth"):
+    return f"{emb.noun} drag{s} {thing} {where}"
+  if task == "straighten_rope":
+    return f"{emb.noun} straighten{s} {thing}"
+  return f"{emb.noun} fold{s} {thing} corner to corner"
+
+
+def _direction_word(vector) -> str:
+  names = list(task_lib.DIRECTIONS)
+  return names[int(np.argmax([np.dot(vector[:2], task_lib.DIRECTIONS[n]) for n in names]))]
+
+
+def make_plan(task: str, rng: np.random.Generator, emb, start_sites: np.ndarray, objects: list[DeformableSpec],
+              duration: float, reach: np.ndarray, *, skill: float | None = None) -> DeformablePlan:
+  """A noisy pinch-and-move plan; start_sites[E, 3] and reach[E] (`fingertip_reach`) at frame 0. skill in
+  [0, 1] (1: no waypoint noise) is drawn uniformly unless given."""
+  if task not in TASKS or not supports(emb):
+    raise ValueError(f"task: expected one of {list(TASKS)} for an embodiment with parallel grippers, "
+                     f"got {task!r} for {emb.name}")
+  obj = objects[0]
+  if obj.kind != TASK_KIND[task]:
+    raise ValueError(f"objects[0].kind: expected {TASK_KIND[task]!r} for {task}, got {obj.kind!r}")
+  skill = float(rng.uniform()) if skill is None else float(skill)
+  if not 0.0 <= skill <= 1.0:
+    raise ValueError(f"skill: expected a value in [0, 1], got {skill}")
+  sigma = 0.03 * (1.0 - skill) ** 1.5  # the waypoint noise of tasks.make_plan
+
+  def noisy(p, scale=1.0):
+    p = np.array(p, float)
+    p[:2] += rng.normal(0.0, sigma * scale, 2)
+    return p
+
+  other = -1
+  direction = str(rng.choice(list(task_lib.DIRECTIONS)))
+  unit = np.asarray(task_lib.DIRECTIONS[direction])
+  if obj.kind == "rope":
+    points = rope_rest_points(obj)
+    candidates = [0, obj.segments]
+  else:
+    points = cloth_rest_vertices(obj)
+    candidates = list(cloth_corners(obj)[:, 0])
+  # A drag pulls, never pushes (that crumples): the rope by its leading end or its middle, the cloth by its
+  # leading corner. Otherwise the effector nearest to a candidate grasps the candidate nearest to it (an
+  # end to pull out, a corner to fold over).
+  if task.startswith("drag"):
+    lead = candidates[int(np.argmax((points[candidates, :2] - obj.pos) @ unit))]
+    candidates = [lead if task == "drag_cloth" or rng.uniform() < 0.6 else obj.segments // 2]
+  dist = np.linalg.norm(start_sites[:, None, :2] - points[candidates][None, :, :2], axis=-1)
+  effector = int(np.argmin(dist.min(1)))
+  point = int(candidates[int(np.argmin(dist[effector]))])
+  start, tip = start_sites[effector], float(reach[effector])
+  target = points[point].copy()
+  if obj.kind == "cloth":  # a pinch 1-2 cm inside the corner, so both fingers land on the cloth
+    target[:2] += rng.uniform(0.01, 0.02) * (obj.pos - target[:2]) / np.linalg.norm(obj.pos - target[:2])
+  if obj.kind == "rope" and point in (0, obj.segments):  # the joint next to the end: the pinch holds two
+    target = points[1 if point == 0 else obj.segments - 1]  # segments (one alone slips out under tension)
+  # Fingertips 1.5-4.5 mm above the table around a rope (pressed on the table, friction stalls the closing
+  # fingers); on the cloth they press through it to the table, and their friction gathers it into the pinch.
+  if obj.kind == "rope":
+    height = tip + max(rng.uniform(0.0015, 0.0045) + rng.normal(0.0, 0.003 * (1 - skill)), 0.0005)
+  else:
+    height = tip + rng.uniform(-0.003, 0.002) + rng.normal(0.0, 0.003 * (1 - skill))
+  # Half the noise of a block grasp on the thin rope, whose 5-6.5 mm radius a 3 cm miss never touches.
+  grasp = noisy([*target[:2], height], 0.5 if obj.kind == "rope" else 1.0)
+  lift = rng.uniform(0.012, 0.03)
+  if task in ("drag_rope", "drag_cloth"):
+    shift = unit * rng.uniform(0.07, 0.12)
+    goal = (points[point, :2] if task == "drag_rope" else obj.pos) + shift
+    place = noisy([*(grasp[:2] + shift), grasp[2]], 0.7)
+    carry = [(0.52, grasp + [0, 0, lift]), (0.8, place + [0, 0, lift]), (0.85, place)]
+  elif task == "straighten_rope":
+    other = obj.segments if point == 0 else 0
+    pull = (points[point, :2] - points[other, :2]) / np.linalg.norm(points[point, :2] - points[other, :2])
+    goal = points[other, :2] + pull * obj.length * rng.uniform(0.92, 1.02)
+    place = noisy([*(grasp[:2] + goal - points[point, :2]), grasp[2]], 0.7)
+    direction = _direction_word(pull)
+    carry = [(0.52, grasp + [0, 0, lift]), (0.8, place + [0, 0, lift]), (0.85, place)]
+  else:
+    other = int(dict(cloth_corners(obj))[point])
+    goal = points[other, :2]
+    high = rng.uniform(0.05, 0.08)
+    over = noisy([*(goal + (points[point, :2] - goal) * rng.uniform(0.0, 0.12)), tip + 4 * obj.radius])
+    direction = _direction_word(goal - points[point, :2])
+    carry = [(0.55, np.array([*(0.7 * grasp[:2] + 0.3 * over[:2]), tip + high])),
+             (0.78, over + [0, 0, 0.5 * high]), (0.85, over)]
+  close = rng.uniform(0.34, 0.4)
+  # A short dwell moves before the fingers have closed; they need ~0.2 s (0.1 s servo time constant)
+  # whatever the episode's length, so short episodes dwell longer and carry faster.
+  dwell = rng.uniform(0.03, 0.1) + min(0.2 / duration, 0.2)
+  carry[0] = (max(carry[0][0], close + dwell + 0.04), carry[0][1])
+  keys = ([(0.0, start, 1.0), (0.18, grasp + [0, 0, 0.07], 1.0), (0.3, grasp, 1.0), (close, grasp, 0.0),
+           (close + dwell, grasp, 0.0)] + [(t, p, 0.0) for t, p in carry]
+          + [(0.91, carry[-1][1], 1.0), (0.96, carry[-1][1], 1.0), (1.0, carry[-1][1] + [0, 0, 0.04], 1.0)])
+  return DeformablePlan(task=task, effector=effector, target=0, goal=np.asarray(goal, float),
+                        times=np.array([k[0] for k in keys]) * duration,
+                        positions=np.array([k[1] for k in keys], float), grips=np.array([k[2] for k in keys], float),
+                        direction=direction, skill=skill, caption=_caption(emb, task, obj, direction),
+                        point=point, other=other)
+
+
+def evaluate(model: mujoco.MjModel, plan: DeformablePlan, objects: list[DeformableSpec], xpos, xmat) -> bool:
+  """The plan's success predicate on recorded body poses xpos[T, nbody, 3], xmat[T, nbody, 3, 3]."""
+  obj = objects[plan.target]
+  if plan.task == "drag_rope":
+    return drag_rope_success(rope_points(model, obj, xpos, xmat), plan.point, plan.goal)
+  if plan.task == "straighten_rope":
+    return straighten_rope_success(rope_points(model, obj, xpos, xmat), obj.length)
+  vertices = flex_vertices(model, flex_id(model, obj), xpos, xmat)
+  if plan.task == "drag_cloth":
+    return drag_cloth_success(vertices, plan.goal)
+  return fold_cloth_success(vertices, plan.point, plan.other, obj.length)
+
+
+# ------------------------------------------------------------------------------------- flex tracks
+
+
+@dataclasses.dataclass(frozen=True)
+class FlexPoints:
+  """M points on 2D flex surfaces, each filling one query slot (track index) of a camera's flow."""
+
+  slot: np.ndarray  # [M] int: the track the point becomes
+  body: np.ndarray  # [M, 3] int: the bodies of its triangle's vertices
+  local: np.ndarray  # [M, 3, 3]: those vertices in their bodies' frames
+  weights: np.ndarray  # [M, 3]: barycentric weights of the closest point of the triangle (the mid-surface)
+  residual: np.ndarray  # [M, 3]: the point minus that closest point, in the triangle's frame (`_frames`)
+
+  @property
+  def num_points(self) -> int:
+    return int(self.slot.shape[0])
+
+
+def render_flex_map(renderer: mujoco.Renderer, model: mujoco.MjModel, data: mujoco.MjData, camera) -> np.ndarray:
+  """[H, W] int32: the flex id the renderer's segmentation shows at each pixel of `data` (-1: none)."""
+  renderer.update_scene(data, camera=camera)
+  renderer.enable_segmentation_rendering()
+  try:
+    raw = renderer.render()
+  finally:
+    renderer.disable_segmentation_rendering()
+  return np.where(raw[..., 1] == int(mujoco.mjtObj.mjOBJ_FLEX), raw[..., 0], -1).astype(np.int32)
+
+
+def _frames(triangles: np.ndarray) -> np.ndarray:
+  """[..., 3, 3] orthonormal frames (columns: first edge, in-plane normal, face normal) of [..., 3, 3] vertices."""
+  edge = triangles[..., 1, :] - triangles[..., 0, :]
+  normal = np.cross(edge, triangles[..., 2, :] - triangles[..., 0, :])
+  edge = edge / np.linalg.norm(edge, axis=-1, keepdims=True)
+  normal = normal / np.linalg.norm(normal, axis=-1, keepdims=True)
+  return np.stack([edge, np.cross(normal, edge), normal], axis=-1)
+
+
+def _closest_on_triangles(points: np.ndarray, triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+  """Squared distances [M, E] from points[M, 3] to triangles[E, 3, 3] and barycentric weights [M, E, 3] of
+  the closest points: the plane projection when it falls inside, else the closest point of an edge."""
+  a, b, c = triangles[:, 0], triangles[:, 1], triangles[:, 2]
+  ab, ac, ap = b - a, c - a, points[:, None] - a[None]
+  d00, d01, d11 = (ab * ab).sum(-1), (ab * ac).sum(-1), (ac * ac).sum(-1)
+  d20, d21 = (ap * ab).sum(-1), (ap * ac).sum(-1)
+  det = d00 * d11 - d01 ** 2
+  v, w = (d11 * d20 - d01 * d21) / det, (d00 * d21 - d01 * d20) / det
+  weights = [np.stack([1.0 - v - w, v, w], -1)]
+  distances = [np.where((weights[0] >= 0).all(-1), 0.0, np.inf)]
+  for i, j in ((0, 1), (1, 2), (2, 0)):
+    p, q = triangles[:, i], triangles[:, j]
+    t = np.clip(((points[:, None] - p) * (q - p)).sum(-1) / ((q - p) ** 2).sum(-1), 0.0, 1.0)
+    edge_weights = np.zeros(t.shape + (3,))
+    edge_weights[..., i], edge_weights[..., j] = 1.0 - t, t
+    weights.append(edge_weights)
+    distances.append(0.0)
+  weights = np.stack(weights)  # [4, M, E, 3]
+  closest = np.einsum("kmev,evd->kmed", weights, triangles)
+  d2 = ((points[None, :, None] - closest) ** 2).sum(-1) + np.stack(np.broadcast_arrays(*distances))
+  best = np.argmin(d2, axis=0)[None]
+  return np.take_along_axis(d2, best, 0)[0], np.take_along_axis(weights, best[..., None], 0)[0]
+
+
+def flex_points_from_depth(model: mujoco.MjModel, data: mujoco.MjData, camera, width: int, height: int,
+                           query_uv, depth, flex_map) -> FlexPoints:
+  """Attaches the query pixels that show a 2D flex to its triangles (the flex analogue of
+  `surface.points_from_depth`): unproject with the rendered depth, find the closest triangle of the flex
+  at `data` (forward-evaluated), keep its vertices' bodies, barycentric weights and the residual."""
+  from hydra0_jax.flow import camera as camera_lib
+
+  query_uv = np.asarray(query_uv, np.float64)
+  depth, flex_map = np.asarray(depth, np.float64), np.asarray(flex_map)
+  for name, arr in (("depth", depth), ("flex_map", flex_map)):
+    if arr.shape != (height, width):
+      raise ValueError(f"{name}: expected shape {(height, width)} (H, W), got {arr.shape}")
+  if query_uv.ndim != 2 or query_uv.shape[1] != 2:
+    raise ValueError(f"query_uv: expected shape [N, 2], got {query_uv.shape}")
+  K, T_CW = camera_lib.from_mujoco(model, data, camera, width, height)
+  inside = (query_uv >= 0).all(1) & (query_uv[:, 0] < width) & (query_uv[:, 1] < height)
+  row = np.clip(np.floor(query_uv[:, 1]).astype(int), 0, height - 1)
+  col = np.clip(np.floor(query_uv[:, 0]).astype(int), 0, width - 1)
+  flex, z = np.where(inside, flex_map[row, col], -1), depth[row, col]
+  flex = np.where(np.isfinite(z) & (z > 0), flex, -1)
+  # Unprojection in float64 (camera.unproject is float32 jnp): x_cam = K^-1 [u, v, 1] z.
+  cam = np.linalg.solve(K, np.stack([query_uv[:, 0], query_uv[:, 1], np.ones(len(query_uv))])).T * z[:, None]
+  world = (cam - T_CW[:3, 3]) @ T_CW[:3, :3]
+  body = model.flex_vertbodyid  # every flex's vertices, in world coordinates at `data`
+  vertices = data.xpos[body] + np.einsum("nij,nj->ni", data.xmat.reshape(-1, 3, 3)[body], model.flex_vert)
+  parts = []
+  for f in np.unique(flex[flex >= 0]):
+    if int(model.flex_dim[f]) != 2:
+      continue  # 1D / 3D flexes are not in the corpus; their pixels stay padding
+    slot = np.flatnonzero(flex == f)
+    first, count = int(model.flex_elemdataadr[f]), int(model.flex_elemnum[f])
+    element = model.flex_elem[first:first + 3 * count].reshape(count, 3) + int(model.flex_vertadr[f])
+    triangles = vertices[element]
+    d2, weights = _closest_on_triangles(world[slot], triangles)
+    best = np.argmin(d2, axis=1)
+    weights = weights[np.arange(len(slot)), best]
+    corners = element[best]
+    closest = np.einsum("mv,mvd->md", weights, triangles[best])
+    residual = np.einsum("mji,mj->mi", _frames(triangles[best]), world[slot] - closest)
+    parts.append((slot, model.flex_vertbodyid[corners], model.flex_vert[corners], weights, residual))
+  if not parts:
+    return FlexPoints(np.zeros(0, int), np.zeros((0, 3), int), np.zeros((0, 3, 3)), np.zeros((0, 3)), np.zeros((0, 3)))
+  return FlexPoints(*(np.concatenate(p) for p in zip(*parts)))
+
+
+def flex_points_world(xpos, xmat, points: FlexPoints) -> np.ndarray:
+  """[T, M, 3] world positions from body poses xpos[T, nbody, 3], xmat[T, nbody, 3, 3]: the weighted
+  triangle point plus the residual in the triangle's current frame (exact while a triangle moves rigidly)."""
+  xpos, xmat = np.asarray(xpos, np.float64), np.asarray(xmat, np.float64)
+  vertices = xpos[:, points.body] + np.einsum("tmvij,mvj->tmvi", xmat[:, points.body], points.local)
+  closest = np.einsum("mv,tmvd->tmd", points.weights, vertices)
+  return closest + np.einsum("tmij,mj->tmi", _frames(vertices), points.residual)
+
+
+def add_flex_tracks(flow, points: FlexPoints, xpos, xmat, K, T_CW, depth_buffer):
+  """The flow with `points`' slots (padding so far: no geom there) filled by their projected, depth-tested
+  tracks, category object (2). T_CW[4, 4] or [T, 4, 4]; depth_buffer[T, H, W] the rendered depth."""
+  from hydra0_jax.flow import kinematic
+  from hydra0_jax.flow.tracks import OBJECT, ActionFlow
+
+  if points.num_points == 0:
+    return flow
+  category = np.array(flow.category)
+  if (category[points.slot] >= 0).any():
+    raise ValueError(f"points.slot: expected padding slots of the flow, got categories "
+                     f"{sorted(set(category[points.slot].tolist()))}")
+  # Padded to the flow's N (padding slots project the origin, never visible) so that the jit-compiled
+  # projection has the shapes of the flow's own: a new point count per camera would recompile (~0.4 s).
+  count = points.num_points
+  world = np.zeros((flow.num_frames, flow.num_points, 3))
+  world[:, :count] = flex_points_world(xpos, xmat, points)
+  sub_category = np.where(np.arange(flow.num_points) < count, OBJECT, -1).astype(np.int8)
+  sub = kinematic.kinematic_flow(K, T_CW, world, sub_category, width=flow.width, height=flow.height,
+                                 depth_buffer=depth_buffer)
+  tracks, visible = np.array(flow.tracks), np.array(flow.visible)
+  tracks[:, points.slot] = np.asarray(sub.tracks)[:, :count]
+  visible[:, points.slot] = np.asarray(sub.visible)[:, :count]
+  category[points.slot] = OBJECT
+  return ActionFlow.create(tracks, visible, category, width=flow.width, height=flow.height)

@@ -41,7 +41,9 @@ def main(argv=None) -> int:
   from hydra0_jax.train import loop  # noqa: PLC0415 (after flags: fast --help and errors)
 
   summary = loop.run(flag_values.config)
-  if summary.get("process_index", 0) == 0:
+  import jax  # noqa: PLC0415
+
+  if jax.process_index() == 0:
     print(json.dumps({k: summary[k] for k in ("workdir", "steps", "wall_s", "checkpoints", "samples", "metrics")},
                      indent=1))
     print("eval: " + json.dumps(summary["eval"], indent=1))

@@ -101,7 +101,7 @@ def base_config() -> ml_collections.ConfigDict:
   c.train.async_checkpoint = True
   c.train.sample_every = 500  # 0: only at the end
   c.train.progress = True
-  c.train.max_minutes = 0.0  # stop (checkpoint + final eval) after this much training time; 0: no limit
+  c.train.max_minutes = 0.0  # stop (checkpoint + final eval) once this much time is spent, checked at log steps; 0: none
 
   c.eval = ml_collections.ConfigDict()
   c.eval.num_windows = 4  # held-out windows sampled for videos and PSNR / SSIM

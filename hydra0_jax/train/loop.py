@@ -182,6 +182,17 @@ def _check_finite(history: list[dict], infos: list[dict], first_step: int) -> No
                           f"episodes (episode/camera#window): {', '.join(ids)}")
 
 
+def _past(deadline: float) -> bool:
+  """Whether the wall-clock budget is spent, decided by process 0 for every process (hosts whose clocks
+  disagreed would stop at different steps and leave the others waiting in a collective)."""
+  past = time.time() > deadline
+  if jax.process_count() > 1:
+    from jax.experimental import multihost_utils  # noqa: PLC0415
+
+    past = bool(multihost_utils.broadcast_one_to_all(np.asarray(past)))
+  return past
+
+
 def run(c) -> dict:
   """Trains by config `c` (a `base_config()`-shaped ConfigDict); returns the summary it writes."""
   started = time.time()
@@ -222,7 +233,7 @@ def run(c) -> dict:
   deadline = time.time() + 60.0 * float(c.train.max_minutes) if c.train.max_minutes else None
   try:
     while step < total:
-      if deadline is not None and time.time() > deadline:
+      if deadline is not None and step % int(c.train.log_every) == 0 and _past(deadline):
         log.write(f"train.max_minutes = {c.train.max_minutes} reached at step {step}: stopping")
         break
       arrays, info = data_lib.model_inputs(next(iterator), job.text_encoder)

@@ -179,3 +179,36 @@ def test_bad_input():
     gen.generate("/nonexistent", "tiny", 1, workers=0)
   with pytest.raises(ValueError, match="embodiment"):
     gen.generate("/nonexistent", "tiny", 1, embodiments=["octopus"])
+
+
+@pytest.mark.slow
+def test_hard_kill_mid_corpus_then_resume_gives_the_uninterrupted_corpus(tmp_path):
+  """SIGKILL the generator CLI once its first episode is committed; the rerun skips what is finished,
+  clears the killed writer's temporary folder and yields exactly the episodes a clean run writes."""
+  import signal  # noqa: PLC0415
+  import subprocess  # noqa: PLC0415
+  import sys  # noqa: PLC0415
+  import time  # noqa: PLC0415
+
+  root, mix, count = tmp_path / "corpus", ["handheld", "arm7"], 4
+  cmd = [sys.executable, "-m", "hydra0_jax.data.synth", "--out", str(root), "--preset", "tiny", "--episodes",
+         str(count), "--seed", str(SEED), "--embodiments", *mix]
+  env = dict(os.environ, JAX_PLATFORMS="cpu", MUJOCO_GL="egl")
+  proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+  deadline = time.time() + 240
+  while time.time() < deadline and not layout.list_episodes(root):
+    time.sleep(0.05)
+  os.killpg(proc.pid, signal.SIGKILL)
+  proc.wait()
+  finished = layout.list_episodes(root)
+  assert 1 <= len(finished) < count, finished
+  assert subprocess.run(cmd, env=env, capture_output=True, timeout=300).returncode == 0
+  assert layout.list_episodes(root) == [gen.episode_id(i) for i in range(count)]
+  assert not [n for n in os.listdir(root / layout.EPISODES) if n.startswith(".")]  # no temporaries left
+  for i in range(count):
+    stored = layout.read_episode(root, gen.episode_id(i))
+    fresh = gen.make_episode("tiny", SEED, i, embodiment=mix[i % len(mix)])
+    np.testing.assert_array_equal(stored.states.qpos, fresh.states.qpos)
+    for cam in stored.cameras:
+      np.testing.assert_array_equal(np.asarray(stored.cameras[cam].flow.tracks),
+                                    np.asarray(fresh.cameras[cam].flow.tracks))

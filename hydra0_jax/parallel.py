@@ -312,7 +312,7 @@ def constrain(x: jax.Array, names: Sequence[str | None]) -> jax.Array:
 # Reporting
 
 
-def _bytes(tree, shardings) -> tuple[int, int, int, int]:
+def sharded_bytes(tree, shardings) -> tuple[int, int, int, int]:
   """(global bytes, per-device bytes, arrays, sharded arrays) of a tree and its shardings."""
   total = per_device = count = sharded = 0
   for leaf, sharding in zip(jax.tree.leaves(tree), jax.tree.leaves(shardings)):
@@ -342,7 +342,7 @@ def describe(mesh: Mesh, shardings, params, *, opt_state=None, opt_shardings=Non
     parts.append(("optimizer", opt_state, opt_shardings))
   device_total = 0
   for name, tree, shard_tree in parts:
-    total, per_device, count, sharded = _bytes(tree, shard_tree)
+    total, per_device, count, sharded = sharded_bytes(tree, shard_tree)
     device_total += per_device
     lines.append(f"{name}: {_gib(total)} total, {_gib(per_device)} per device "
                  f"({sharded} of {count} arrays sharded)")

@@ -121,11 +121,6 @@ def init_params(model: WorldModel, key: jax.Array, backbone: nnx.State | None = 
   return params
 
 
-def abstract_params(model: WorldModel) -> nnx.State:
-  """`init_params`' result as ShapeDtypeStructs with the logical-axis metadata (no memory)."""
-  return jax.eval_shape(lambda k: init_params(model, k), jax.random.key(0))
-
-
 def trainable_filter(model: WorldModel):
   """The nnx filter of the trained parameters: LoRA factors + `model.trainable` paths."""
   return lora.trainable_filter(model.trainable)

@@ -197,10 +197,10 @@ def make_optim(c: ml_collections.ConfigDict) -> OptimConfig:
 
 
 def make_pipeline_config(c: ml_collections.ConfigDict, codec, model: world.WorldModel, *, batch_size: int,
-                         split_seed: int = 0, **overrides) -> pipeline.PipelineConfig:
+                         **overrides) -> pipeline.PipelineConfig:
   d = c.data
   return pipeline.PipelineConfig(
-      batch_size=batch_size, seed=int(c.seed) + split_seed, max_tracks=int(d.max_tracks),
+      batch_size=batch_size, seed=int(c.seed), max_tracks=int(d.max_tracks),
       resolution=tuple(d.resolution) or None, sampling=sampling.SamplingConfig(probs=tuple(d.probs)),
       temporal_stride=codec.temporal_stride, codec=None, include_video=True,  # encoded on the device
       cache_bytes=int(float(d.cache_gb) * 2**30),

@@ -39,10 +39,10 @@ from hydra0_jax.data import pipeline, windows
 from hydra0_jax.eval import metrics
 from hydra0_jax.flow import sampling
 from hydra0_jax.train import config as config_lib
+from hydra0_jax.train.evaluate import EMBODIMENT_ONLY
 from hydra0_jax.train import loop
 from hydra0_jax.train import step as step_lib
 
-EMBODIMENT_ONLY = (0.0, 1.0, 0.0, 0.0)  # flow-mode probabilities: the robot's own flow (deployment)
 DEFAULT_TRACKS = sampling.DEFAULT_PART_RANGE[1]  # the most embodiment tracks a training sample draws
 
 

@@ -24,7 +24,6 @@ import os
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from hydra0_jax import checkpoint, parallel
@@ -74,16 +73,8 @@ def build_job(c) -> Job:
 
 def _init_fn(job: Job):
   """key, backbone -> (train state, frozen): the one initialiser behind `_abstract` and `_fresh`."""
-  model, tx, ema = job.model, job.tx, job.optim.ema_decay is not None
-  frozen_dtype = job.config.model.frozen_dtype or None
-
-  def init_all(key, backbone=None):
-    trainable, frozen = step_lib.split_params(model, world.init_params(model, key, backbone))
-    if frozen_dtype:  # e.g. a bf16 base under fp32 LoRA factors (DESIGN §4 "Numerics")
-      frozen = jax.tree.map(lambda x: x.astype(frozen_dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x, frozen)
-    return step_lib.init_state(trainable, tx, key, ema=ema), frozen
-
-  return init_all
+  return step_lib.make_init(job.model, job.tx, ema=job.optim.ema_decay is not None,
+                            frozen_dtype=job.config.model.frozen_dtype or None)
 
 
 def _abstract(job: Job):
@@ -270,17 +261,3 @@ def run(c) -> dict:
   if jax.process_index() == 0:
     write_json(os.path.join(workdir, "summary.json"), summary)
   return summary
-
-
-def latest_loss(workdir: str) -> float | None:
-  """The last logged training loss of a run (for tests and reports)."""
-  path = os.path.join(workdir, "metrics.jsonl")
-  loss = None
-  with open(path) as f:
-    for line in f:
-      record = json.loads(line)
-      if "loss" in record and record["loss"] is not None:
-        loss = record["loss"]
-  return loss
-
-

@@ -16,7 +16,6 @@ import numpy as np
 from jax.sharding import AbstractMesh, AxisType
 
 from hydra0_jax import parallel
-from hydra0_jax.models import world
 from hydra0_jax.train import config as config_lib
 from hydra0_jax.train import step as step_lib
 
@@ -35,28 +34,12 @@ def abstract_mesh(c, num_devices: int) -> AbstractMesh:
   return AbstractMesh(tuple(sizes.values()), parallel.MESH_AXES, axis_types=(AxisType.Auto,) * len(sizes))
 
 
-def _bytes(tree, shardings) -> tuple[int, int]:
-  total = per_device = 0
-  for leaf, sharding in zip(jax.tree.leaves(tree), jax.tree.leaves(shardings)):
-    shape, itemsize = tuple(np.shape(leaf)), np.dtype(leaf.dtype).itemsize
-    total += math.prod(shape) * itemsize
-    per_device += math.prod(sharding.shard_shape(shape)) * itemsize
-  return total, per_device
-
-
 def memory_report(c, num_devices: int) -> dict:
   """{part: {"total_gib", "per_device_gib"}} for trainable, frozen, optimizer, ema, and the sum."""
   model = config_lib.make_world_model(c)
   optim = config_lib.make_optim(c)
   tx = step_lib.make_tx(optim)
-  frozen_dtype = c.model.frozen_dtype or None
-
-  def init_all(key):
-    trainable, frozen = step_lib.split_params(model, world.init_params(model, key))
-    if frozen_dtype:
-      frozen = jax.tree.map(lambda x: x.astype(frozen_dtype), frozen)
-    return step_lib.init_state(trainable, tx, key, ema=optim.ema_decay is not None), frozen
-
+  init_all = step_lib.make_init(model, tx, ema=optim.ema_decay is not None, frozen_dtype=c.model.frozen_dtype or None)
   state, frozen = jax.eval_shape(init_all, jax.random.key(0))
   mesh = abstract_mesh(c, num_devices)
   rules = parallel.resolve_rules(c.mesh.preset)
@@ -65,7 +48,7 @@ def memory_report(c, num_devices: int) -> dict:
     parts["ema"] = state["ema"]
   report, device_sum = {}, 0
   for name, tree in parts.items():
-    total, per_device = _bytes(tree, parallel.shardings_for(tree, mesh, rules))
+    total, per_device, _, _ = parallel.sharded_bytes(tree, parallel.shardings_for(tree, mesh, rules))
     report[name] = {"total_gib": total / 2**30, "per_device_gib": per_device / 2**30,
                     "parameters": int(sum(math.prod(np.shape(x)) for x in jax.tree.leaves(tree)))}
     device_sum += per_device

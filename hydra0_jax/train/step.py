@@ -97,6 +97,20 @@ def batch_latents(codec, batch: Mapping[str, jax.Array]) -> jax.Array:
   return codec.encode(jnp.asarray(batch["video"], jnp.float32) / 127.5 - 1.0)
 
 
+def make_init(model: world.WorldModel, tx: optax.GradientTransformation, *, ema: bool, frozen_dtype=None):
+  """`init(key, backbone=None) -> (train state, frozen)`: fresh (or pretrained-backbone) parameters split
+  by the model's filter, the frozen base optionally stored in `frozen_dtype` (a bf16 base under fp32 LoRA,
+  DESIGN §4 "Numerics"). Traceable: `jax.eval_shape` it for the abstract state, jit it with out_shardings."""
+
+  def init(key, backbone=None):
+    trainable, frozen = split_params(model, world.init_params(model, key, backbone))
+    if frozen_dtype:
+      frozen = jax.tree.map(lambda x: x.astype(frozen_dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x, frozen)
+    return init_state(trainable, tx, key, ema=ema), frozen
+
+  return init
+
+
 def make_train_step(model: world.WorldModel, objective: objective_lib.Objective, tx: optax.GradientTransformation,
                     config: OptimConfig, *, num_datasets: int = 1, codec=None):
   """`train_step(state, frozen, batch) -> (state, metrics)`, pure; jit it in the loop. The batch holds

@@ -104,12 +104,15 @@ def main(argv: Sequence[str] | None = None) -> str:
   parser.add_argument("--fps", type=float, default=16.0)
   parser.add_argument("--short-side", type=int, default=None, help="resample to this short side (default: keep)")
   parser.add_argument("--index", default=windows.INDEX, help="window index name (ROOT/NAME.jsonl)")
+  parser.add_argument("--static-tracks", choices=windows.STATIC_TRACKS, default="all",
+                      help="the static filter over all tracks (paper) or the foreground (fixed cameras)")
   args = parser.parse_args(argv)
   rows = []
   for path in args.dirs:
     for root in dataset_roots(path):
       if args.build:
-        windows.build_index(root, window=args.window, fps=args.fps, size=args.short_side, index=args.index)
+        windows.build_index(root, window=args.window, fps=args.fps, size=args.short_side, index=args.index,
+                            static_tracks=args.static_tracks)
       rows.extend(dataset_rows(root, args.index))
   table = format_table(rows)
   print(table)

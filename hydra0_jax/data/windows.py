@@ -5,7 +5,10 @@ Streams are resampled to the training rate and size (16 fps, 480p in the paper) 
 non-overlapping windows of 81 frames per camera stream; a remainder shorter than a window is dropped.
 Three window-level filters, each recorded with its statistic in the window index:
 - static window: the 90th percentile of visible track path length is below 50 px at 480p (the floor
-  scales linearly with the short side of the resampled stream);
+  scales linearly with the short side of the resampled stream); over all tracks (the paper), or with
+  `static_tracks="foreground"` over embodiment and object tracks only: with a fixed camera the scene
+  tracks never move, so when the robot and objects cover under 10% of the image (the built-in corpus at
+  224 x 128) the all-track percentile is 0 for every window, moving or not;
 - frozen gripper: the same statistic over embodiment tracks only, under the same floor (applied only
   when the stream has embodiment tracks);
 - contentless caption: the caption fully matches one of a set of regular expressions.
@@ -27,6 +30,7 @@ resampling (they cannot be resampled).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import os
 import re
@@ -44,6 +48,7 @@ from hydra0_jax.flow.camera import scale_intrinsics
 from hydra0_jax.flow.tracks import EMBODIMENT
 
 FILTERS = ("static", "frozen_gripper", "caption")
+STATIC_TRACKS = ("all", "foreground")  # the static filter's track population (module docstring)
 FLOOR_PX, REFERENCE_SHORT_SIDE, PERCENTILE = 50.0, 480, 90.0
 # Matched (case-insensitively) against the whole stripped caption.
 DEFAULT_CAPTION_PATTERNS = (r"[\W_]*", r"none", r"null", r"nan", r"unknown", r"n/?a", r"tbd", r"todo",
@@ -205,14 +210,16 @@ def _masked_percentile(values, mask, q):
   return jnp.where(jnp.any(mask, axis=-1), p, 0.0), jnp.sum(mask, axis=-1)
 
 
-@jax.jit
-def motion_statistics(tracks, visible, category, percentile=PERCENTILE):
+@functools.partial(jax.jit, static_argnames=("static_tracks",))
+def motion_statistics(tracks, visible, category, percentile=PERCENTILE, static_tracks="all"):
   """Filter statistics of windows tracks[..., L, N, 2] / visible[..., L, N] with category[N]:
-  {"static": percentile of path length over observed valid tracks, "frozen_gripper": the same over
-  embodiment tracks, plus the number of tracks each is taken over}; 0 when there are none."""
+  {"static": percentile of path length over observed valid tracks (all of them, or embodiment and
+  object tracks for static_tracks="foreground"), "frozen_gripper": the same over embodiment tracks,
+  plus the number of tracks each is taken over}; 0 when there are none."""
   length, observed = path_lengths(tracks, visible)
   category = jnp.asarray(category)
-  static, static_count = _masked_percentile(length, observed & (category >= 0), percentile)
+  population = category >= (EMBODIMENT if static_tracks == "foreground" else 0)
+  static, static_count = _masked_percentile(length, observed & population, percentile)
   gripper, gripper_count = _masked_percentile(length, observed & (category == EMBODIMENT), percentile)
   return dict(static=static, static_tracks=static_count, frozen_gripper=gripper, frozen_gripper_tracks=gripper_count)
 
@@ -238,12 +245,15 @@ def build_index(root, *, window: int = 81, fps: float = 16.0, size=None, cameras
                 filters: Sequence[str] = FILTERS, floor_px: float = FLOOR_PX,
                 reference_short_side: int = REFERENCE_SHORT_SIDE, percentile: float = PERCENTILE,
                 caption_patterns: Sequence[str] = DEFAULT_CAPTION_PATTERNS, states: str = "nearest",
-                write: bool = True, index: str = INDEX) -> list[dict]:
+                static_tracks: str = "all", write: bool = True, index: str = INDEX) -> list[dict]:
   """Cuts every episode's camera streams (resampled to `fps` and `size`) into windows, runs the filters
   and returns one record per window; with `write`, also ROOT/<index>.jsonl (one JSON record a line)
   and ROOT/<index>.meta.json (the parameters), both atomically. Only the filters named in `filters`
   decide `keep`; every verdict and statistic is recorded. `cameras` restricts the streams; a second
-  `index` name keeps e.g. the paper's separate 17-frame wrist-camera windows next to the main index."""
+  `index` name keeps e.g. the paper's separate 17-frame wrist-camera windows next to the main index.
+  `static_tracks`: the static filter's population, "all" (the paper) or "foreground" (module docstring)."""
+  if static_tracks not in STATIC_TRACKS:
+    raise ValueError(f"build_index: static_tracks: expected one of {STATIC_TRACKS}, got {static_tracks!r}")
   unknown = set(filters) - set(FILTERS)
   if unknown:
     raise ValueError(f"filters: expected names from {FILTERS}, got {sorted(unknown)}")
@@ -274,13 +284,14 @@ def build_index(root, *, window: int = 81, fps: float = 16.0, size=None, cameras
       tracks = jnp.pad(tracks, ((0, slots - len(starts)), (0, 0), (0, 0), (0, 0)))
       visible = jnp.stack([data.flow.visible[s:s + window] for s in starts])
       visible = jnp.pad(visible, ((0, slots - len(starts)), (0, 0), (0, 0)))
-      stats = jax.device_get(motion_statistics(tracks, visible, data.flow.category, percentile))
+      stats = jax.device_get(motion_statistics(tracks, visible, data.flow.category, percentile,
+                                                     static_tracks=static_tracks))
       threshold = floor_threshold(*data.size, floor_px=floor_px, reference_short_side=reference_short_side)
       has_embodiment = bool(np.any(np.asarray(data.flow.category) == EMBODIMENT))
       for k, start in enumerate(starts):
         verdicts = dict(
             static=dict(passed=bool(stats["static"][k] >= threshold), statistic=float(stats["static"][k]),
-                        threshold=threshold, tracks=int(stats["static_tracks"][k])),
+                        threshold=threshold, tracks=int(stats["static_tracks"][k]), population=static_tracks),
             frozen_gripper=dict(applicable=has_embodiment, threshold=threshold,
                                 passed=bool(not has_embodiment or stats["frozen_gripper"][k] >= threshold),
                                 statistic=float(stats["frozen_gripper"][k]) if has_embodiment else None,
@@ -298,7 +309,7 @@ def build_index(root, *, window: int = 81, fps: float = 16.0, size=None, cameras
     meta = dict(window=window, fps=fps, size=size, cameras=None if cameras is None else list(cameras),
                 filters=list(filters), floor_px=floor_px, reference_short_side=reference_short_side,
                 percentile=percentile, caption_patterns=list(caption_patterns), states=states,
-                windows=len(records), kept=sum(r["keep"] for r in records))
+                static_tracks=static_tracks, windows=len(records), kept=sum(r["keep"] for r in records))
     write_text(os.path.join(os.fspath(root), f"{index}.jsonl"), "".join(json.dumps(r) + "\n" for r in records))
     write_text(os.path.join(os.fspath(root), f"{index}.meta.json"), json.dumps(meta, indent=1) + "\n")
   return records

@@ -46,6 +46,7 @@ def base_config() -> ml_collections.ConfigDict:
   c.data.fps = 16.0
   c.data.filters = ("static", "frozen_gripper", "caption")  # data/windows.py FILTERS that decide `keep`
   c.data.floor_px = 50.0  # static / frozen-gripper floor at 480p, for 81-frame windows (paper §3)
+  c.data.static_tracks = "all"  # the static filter over "all" tracks (paper) or "foreground" (fixed cameras)
   c.data.resolution = ()  # (W, H) of the model input; () the stored one
   c.data.cameras = ()  # () every camera
   c.data.batch_size = 8  # global batch

@@ -25,7 +25,8 @@ HOST_FIELDS = ("episode_id", "camera", "caption", "window_index", "record", "epo
 
 
 def _index_settings(d) -> dict:
-  return dict(window=int(d.window), fps=float(d.fps), filters=tuple(d.filters), floor_px=float(d.floor_px))
+  return dict(window=int(d.window), fps=float(d.fps), filters=tuple(d.filters), floor_px=float(d.floor_px),
+              static_tracks=str(d.static_tracks))
 
 
 def _index_matches(root: str, settings: dict) -> bool:
@@ -35,7 +36,8 @@ def _index_matches(root: str, settings: dict) -> bool:
   meta = read_json(meta_path)
   return (meta.get("window") == settings["window"] and float(meta.get("fps", -1)) == settings["fps"]
           and meta.get("size") is None and tuple(meta.get("filters", ())) == settings["filters"]
-          and float(meta.get("floor_px", -1)) == settings["floor_px"])
+          and float(meta.get("floor_px", -1)) == settings["floor_px"]
+          and meta.get("static_tracks", "all") == settings["static_tracks"])
 
 
 def ensure_corpus(c, *, log=print) -> None:

@@ -135,12 +135,12 @@ def test_resample_states_linear():
 # ------------------------------------------------------------------------------------------ filters
 
 
-def _reference_statistics(tracks, visible, category, q=90.0):
+def _reference_statistics(tracks, visible, category, q=90.0, lowest_static_category=0):
   lengths, kept_all, kept_embodiment = [], [], []
   for n in range(tracks.shape[1]):
     pairs = [t for t in range(len(tracks) - 1) if visible[t, n] and visible[t + 1, n]]
     lengths.append(sum(np.linalg.norm(tracks[t + 1, n] - tracks[t, n]) for t in pairs))
-    if pairs and category[n] >= 0:
+    if pairs and category[n] >= lowest_static_category:
       kept_all.append(lengths[-1])
       if category[n] == 1:
         kept_embodiment.append(lengths[-1])
@@ -161,6 +161,41 @@ def test_motion_statistics_match_numpy():
     got = [stats[key][w] for key in ("static", "frozen_gripper", "static_tracks", "frozen_gripper_tracks")]
     np.testing.assert_allclose(got, want, rtol=2e-5)
   assert float(stats["static"][1]) == 0.0 and float(stats["frozen_gripper"][2]) == 0.0
+  foreground = windows.motion_statistics(tracks, visible, category, 90.0, static_tracks="foreground")
+  for w in range(5):
+    want = _reference_statistics(tracks[w].astype(np.float64), visible[w], category, lowest_static_category=1)
+    np.testing.assert_allclose([foreground["static"][w], foreground["static_tracks"][w]], [want[0], want[2]],
+                               rtol=2e-5)
+
+
+def test_static_filter_on_a_fixed_camera_scene(tmp_path):
+  """A fixed camera over a static scene: the robot and the object are 3 of 40 tracks. Over all tracks the
+  90th percentile is a scene track's 0 whether or not anything moves; over the foreground it tells the
+  moving windows from the still one (and the frozen-gripper filter still catches a pushed-only object)."""
+  rng = np.random.default_rng(5)
+  category = [0] * 37 + [1, 1, 2]
+  episodes = [
+      motion_episode(rng, "robot_moves", steps=[0.0] * 37 + [1.0, 1.0, 0.0], category=category),
+      motion_episode(rng, "object_moves", steps=[0.0] * 37 + [0.0, 0.0, 1.0], category=category),
+      motion_episode(rng, "still", steps=[0.0] * 37 + [0.1, 0.1, 0.0], category=category),
+  ]
+  root = dataset(tmp_path, episodes)
+  threshold = 50.0 * 24 / 480
+  every = {r["episode_id"]: r["filters"] for r in windows.build_index(root, window=8, write=False)}
+  assert all(f["static"]["statistic"] == 0.0 and not f["static"]["passed"] for f in every.values())
+  records = windows.build_index(root, window=8, static_tracks="foreground")
+  fore = {r["episode_id"]: r["filters"] for r in records}
+  for name, want in (("robot_moves", np.percentile([7.0, 7.0, 0.0], 90)), ("object_moves", np.percentile(
+      [0.0, 0.0, 7.0], 90)), ("still", np.percentile([0.7, 0.7, 0.0], 90))):
+    assert fore[name]["static"]["statistic"] == pytest.approx(want, rel=1e-5)
+    assert fore[name]["static"]["tracks"] == 3 and fore[name]["static"]["population"] == "foreground"
+  assert [fore[n]["static"]["passed"] for n in ("robot_moves", "object_moves", "still")] == [True, True, False]
+  assert fore["object_moves"]["static"]["threshold"] == threshold
+  assert [r["episode_id"] for r in records if r["keep"]] == ["robot_moves", "robot_moves"]
+  with open(os.path.join(root, windows.INDEX_META_FILE)) as f:
+    assert json.load(f)["static_tracks"] == "foreground"
+  with pytest.raises(ValueError, match="static_tracks: expected one of"):
+    windows.build_index(root, static_tracks="moving")
 
 
 def test_filters_in_the_index(tmp_path):

@@ -25,7 +25,9 @@ from hydra0_jax.bench.common import emit, peak_device_bytes, time_fn
 from hydra0_jax.models import configs as configs_lib
 from hydra0_jax.models import dit
 
-LATENT_GRIDS = {"wan2.1-1.3b": (21, 60, 104), "wan2.2-ti2v-5b": (21, 30, 52), "tiny": (9, 8, 8)}
+# 81 frames at 480 x 832: the 8x VAE (Wan2.1, also A14B's) and the 16x VAE (Wan2.2, TI2V-5B).
+LATENT_GRIDS = {"wan2.1-1.3b": (21, 60, 104), "wan2.2-ti2v-5b": (21, 30, 52), "wan2.2-i2v-a14b": (21, 60, 104),
+                "tiny": (9, 8, 8)}
 CHUNK, CACHED = 7, 14
 
 
@@ -140,6 +142,8 @@ def run(argv: list[str] | None = None) -> list[dict]:
   for name in names:
     # Inference storage in bf16: the frozen base may be stored bf16 (DESIGN §4 "Numerics").
     cfg = configs_lib.CONFIGS[name]
+    if cfg.experts:  # one evaluation runs one expert (A14B: high or low noise, the same shapes)
+      cfg = dataclasses.replace(cfg, experts=(), boundary=None)
     if not args.quick:
       cfg = dataclasses.replace(cfg, param_dtype="bfloat16", dtype="bfloat16")
     # One failing measurement (e.g. an attention backend a card lacks) must not lose the others.

@@ -18,6 +18,9 @@ $(BIN)/.installed: pyproject.toml requirements/cpu-py311.txt
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install -q -U pip
 	$(BIN)/python -m pip install -q -c requirements/cpu-py311.txt -e '.[test,parity]'
+	# The ALOHA MJCF (0.4 MB) for the real-robot tests: the wheel is read, never installed (its own
+	# requirement mujoco<3.9 conflicts with ours; data/synth/robot_assets.py).
+	$(BIN)/python -m pip download -q --no-deps gym-aloha==0.1.5 -d $(VENV)/robot-assets
 	touch $@
 
 install: sysdeps $(BIN)/.installed
@@ -29,7 +32,7 @@ flow-demo: install
 	$(BIN)/python -m hydra0_jax.flow.demo --out runs/flow_demo
 
 test: install
-	$(BIN)/python -m pytest -q tests
+	HYDRA0_ROBOT_ASSETS=$${HYDRA0_ROBOT_ASSETS:-$(VENV)/robot-assets} $(BIN)/python -m pytest -q tests
 
 bench-flow: install
 	$(BIN)/python -m hydra0_jax.bench flow

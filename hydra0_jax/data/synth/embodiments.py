@@ -11,13 +11,16 @@ the body roots whose subtrees are category 1 (embodiment) in the ground-truth tr
   - `hand`: a floating four-finger hand, mocap-driven wrist, 2-3 hinges per finger (EgoDex-like).
   - `scara`: a 4-DoF SCARA with a suction-like paddle, held out of training for zero-shot tests.
 
-Real robot MJCFs from PyPI packages (ALOHA, Panda, UR5e) are not included (an optional extra for later).
+Real robot MJCFs read from PyPI packages (ALOHA, Panda, UMI, UR5e) and any user MJCF live in
+real_robots.py / mjcf_embodiment.py: `get` builds them on request, but they are not in EMBODIMENTS (the
+default mix), so a corpus without their packages installed is what it was.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import xml.etree.ElementTree as ET
+from typing import Callable
 
 from hydra0_jax.data.synth import arm as arm_lib
 
@@ -66,6 +69,12 @@ class Embodiment:
   has_wrist_camera: bool = True
   plural: bool = False  # caption verb agreement ("the bimanual arms push")
   push_grip: float = 0.0  # grip command while pushing (0: closed fingers as a pusher)
+  # MJCF robots (mjcf_embodiment.py): scene XML -> MjModel with the robot attached to the scene's MjSpec
+  # (the fragments above are then empty): their meshes, classes and compiler settings survive no splicing.
+  compile_scene: Callable | None = None
+  # Whether rope / cloth episodes are drawn for it (deformables.supports decides if they can be): False
+  # where deformables.fingertip_reach, which bounds a mesh geom by its largest half-size, misjudges the hand.
+  deformables: bool = True
 
 
 def _attrs(element: ET.Element) -> str:
@@ -290,9 +299,12 @@ EMBODIMENTS = tuple(_BUILDERS)
 
 
 def get(name: str) -> Embodiment:
-  if name not in _BUILDERS:
-    raise ValueError(f"embodiment: expected one of {list(_BUILDERS)}, got {name!r}")
-  return _BUILDERS[name]()
+  """A procedural embodiment, a real robot or a registered user MJCF (real_robots.get)."""
+  if name in _BUILDERS:
+    return _BUILDERS[name]()
+  from hydra0_jax.data.synth import real_robots
+
+  return real_robots.get(name, procedural=list(_BUILDERS))
 
 
 def training_embodiments() -> tuple[str, ...]:

@@ -27,6 +27,7 @@ import numpy as np
 from hydra0_jax.data.synth import deformables
 from hydra0_jax.data.synth import embodiments as emb_lib
 from hydra0_jax.data.synth import objects as obj_lib
+from hydra0_jax.data.synth import real_robots
 from hydra0_jax.data.synth import tasks as task_lib
 from hydra0_jax.data.synth.arm import look_at_xyaxes
 from hydra0_jax.flow.tracks import OBJECT
@@ -136,7 +137,8 @@ def build(emb: emb_lib.Embodiment, specs, rng, external_cameras: int):
   """(model, data at the embodiment's home pose, forward-evaluated)."""
   import mujoco
 
-  model = mujoco.MjModel.from_xml_string(scene_xml(emb, specs, rng, external_cameras))
+  xml = scene_xml(emb, specs, rng, external_cameras)  # MJCF robots (real_robots.py) attach to its spec
+  model = emb.compile_scene(xml) if emb.compile_scene else mujoco.MjModel.from_xml_string(xml)
   data = mujoco.MjData(model)
   for joint, value in emb.home_qpos:
     data.qpos[model.jnt_qposadr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, joint)]] = value
@@ -146,7 +148,8 @@ def build(emb: emb_lib.Embodiment, specs, rng, external_cameras: int):
     adr = model.jnt_qposadr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, joint)]
     data.qpos[adr:adr + 7] = (*pos, *quat)
   for a in range(model.nu):  # servos start on their joints' home values
-    data.ctrl[a] = data.qpos[model.jnt_qposadr[model.actuator_trnid[a, 0]]]
+    if model.actuator_trntype[a] == mujoco.mjtTrn.mjTRN_JOINT:
+      data.ctrl[a] = data.qpos[model.jnt_qposadr[model.actuator_trnid[a, 0]]]
   mujoco.mj_forward(model, data)
   return model, data
 
@@ -199,7 +202,8 @@ def episode_scene(preset: Preset | str, seed: int, index: int, *, embodiment: st
   emb = emb_lib.get(name)
   # Whether a rope / cloth replaces the drawn task comes from a generator of its own, so the other
   # episodes keep every draw (objects, scene, plan) and so their content for a given seed.
-  task = task or deformables.draw_task(seed, index, emb, preset.deformable_share) or drawn
+  deformable = deformables.draw_task(seed, index, emb, preset.deformable_share) if emb.deformables else None
+  task = task or deformable or drawn
   if task in deformables.TASKS:
     if not deformables.supports(emb):
       raise ValueError(f"task: {task!r} needs parallel grippers; embodiment {name!r} has none")
@@ -316,13 +320,14 @@ def manifest_for(preset: Preset, seed: int, plan: dict[int, str]):
   from hydra0_jax.data import layout
 
   embodiments = {}
-  for name in emb_lib.EMBODIMENTS:
+  names = list(emb_lib.EMBODIMENTS) + sorted(set(plan.values()) - set(emb_lib.EMBODIMENTS))
+  for name in names:
     emb = emb_lib.get(name)
     embodiments[name] = ("held_out: " if emb.held_out else "") + emb.description
   splits = {s: [] for s in layout.SPLITS}
   for index, name in sorted(plan.items()):
     splits[split_of(seed, index, name)].append(episode_id(index))
-  held = [n for n in emb_lib.EMBODIMENTS if emb_lib.get(n).held_out]
+  held = [n for n in names if emb_lib.get(n).held_out]
   return layout.Manifest(
       name=f"hydra0_synth_{preset.name}", fps=FPS, resolution=(preset.width, preset.height),
       embodiments=embodiments, cameras=CAMERAS, splits=splits, license=LICENSE,
@@ -339,7 +344,8 @@ def _work(args) -> str:
   return episode_id(index)
 
 
-def _init_worker():
+def _init_worker(user_mjcfs: dict | None = None):
+  real_robots.register_all(user_mjcfs or {})  # user MJCFs registered in the parent process
   os.environ.setdefault("MUJOCO_GL", "egl")
   os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
   os.environ.setdefault("JAX_PLATFORMS", "cpu")
@@ -378,7 +384,9 @@ def generate(root, preset: str, episodes: int, *, seed: int = 0, workers: int = 
     import multiprocessing
 
     # spawn, not fork: each worker gets a fresh EGL context and no inherited JAX threads.
-    with multiprocessing.get_context("spawn").Pool(workers, initializer=_init_worker) as pool:
+    used_user_mjcfs = {n: a for n, a in real_robots.registered().items() if n in (embodiments or ())}
+    with multiprocessing.get_context("spawn").Pool(workers, initializer=_init_worker,
+                                                   initargs=(used_user_mjcfs,)) as pool:
       for done_id in pool.imap_unordered(_work, todo):
         written.append(done_id)
         bar.update(1)

@@ -16,8 +16,9 @@ Resume order (`resume_plan`; the first that applies wins):
       restarted or preempted job continues itself; `resume` and `pretrained` are then ignored);
   (b) "resume": `resume` names another run's checkpoint directory, a step directory inside it, or that
       run's workdir -> start from that step: params, optimizer state, EMA, step, key and data state;
-  (c) "pretrained": `pretrained` names a diffusers directory (`hydra0_jax.convert.load_pretrained`) or
-      a frozen/ directory (`restore_frozen`) -> the backbone from it, the trainable part fresh;
+  (c) "pretrained": `pretrained` names a directory `hydra0_jax.convert.load_pretrained` reads (diffusers,
+      official Wan, or converted by `python -m hydra0_jax.convert`) or a frozen/ directory
+      (`restore_frozen`) -> the backbone from it, the trainable part fresh;
   (d) "scratch": random initialisation.
 
 Atomicity (verified with orbax-checkpoint 0.12.8 on a POSIX filesystem; tests/test_checkpoint.py kills
@@ -47,6 +48,7 @@ from orbax.checkpoint import checkpoint_managers as policies
 from hydra0_jax.data.files import fail, read_json, write_json
 
 CHECKPOINTS, FROZEN, FINGERPRINT = "checkpoints", "frozen", "fingerprint.json"
+CONVERTED = "hydra0_converted.json"  # the manifest of a `python -m hydra0_jax.convert` output
 _FORMAT = 1  # version of the tree/ manifest and of fingerprint.json
 _OPTIONAL_ITEMS = ("data_state", "metadata")
 
@@ -413,7 +415,8 @@ class ResumePlan(NamedTuple):
 
   @property
   def format(self) -> str | None:
-    """"orbax" (a Checkpointer directory), "diffusers", "frozen" or None (scratch)."""
+    """"orbax" (a Checkpointer directory), "diffusers" (any directory `convert.load_pretrained` reads:
+    diffusers, official Wan, converted), "frozen" or None (scratch)."""
     if self.source == "pretrained":
       return "frozen" if os.path.isfile(os.path.join(self.path, FINGERPRINT)) else "diffusers"
     return None if self.source == "scratch" else "orbax"
@@ -454,13 +457,14 @@ def _resolve_resume(resume: str) -> ResumePlan:
 
 
 def _resolve_pretrained(pretrained: str) -> ResumePlan:
-  for name in ("config.json", "model_index.json", FINGERPRINT):
+  for name in ("config.json", "model_index.json", CONVERTED, FINGERPRINT):
     if os.path.isfile(os.path.join(pretrained, name)):
       return ResumePlan("pretrained", pretrained, None)
   if os.path.isfile(os.path.join(frozen_dir(pretrained), FINGERPRINT)):
     return ResumePlan("pretrained", frozen_dir(pretrained), None)
-  fail("pretrained", pretrained, "a diffusers directory (config.json or model_index.json) or a frozen/ "
-       f"directory ({FINGERPRINT})", "none of these" if os.path.exists(pretrained) else "no such path")
+  fail("pretrained", pretrained, "a diffusers or official Wan directory (config.json or model_index.json; "
+       f"for two experts, one expert's folder), a converted one ({CONVERTED}) or a frozen/ directory "
+       f"({FINGERPRINT})", "none of these" if os.path.exists(pretrained) else "no such path")
 
 
 def resume_plan(workdir, *, resume=None, pretrained=None) -> ResumePlan:
@@ -468,7 +472,8 @@ def resume_plan(workdir, *, resume=None, pretrained=None) -> ResumePlan:
   (a) `<workdir>/checkpoints` holds a committed step -> ("workdir", that directory, latest step);
   (b) `resume` (another run's checkpoint directory, a step directory inside it, or its workdir) ->
       ("resume", its checkpoint directory, that step or its latest): params, optimizer, step, data;
-  (c) `pretrained` (a diffusers directory or a frozen/ directory, or a workdir holding frozen/) ->
+  (c) `pretrained` (a diffusers, official or converted directory, a frozen/ directory, or a workdir
+      holding frozen/) ->
       ("pretrained", the directory, None): initialise the backbone from it;
   (d) ("scratch", None, None).
   A `resume` or `pretrained` that is consulted but holds nothing usable raises, naming the path;

@@ -1,9 +1,11 @@
-"""Weight import from PyTorch / safetensors checkpoints (DESIGN §2 `convert/`).
+"""Weight import from PyTorch / safetensors checkpoints (DESIGN §2 `convert/`; issue 6 item 2).
 
-`load_pretrained(path) -> (config, params)` reads a diffusers-layout `WanTransformer3DModel` directory
-(or a two-expert Wan2.2 pipeline directory); see `diffusers_wan`.
+`load_pretrained(path) -> (config, params)` reads a diffusers `WanTransformer3DModel` or pipeline
+directory, an official Wan2.1 / Wan2.2 `WanModel` directory (two-expert A14B included), a Wan VAE
+directory, or the output of `python -m hydra0_jax.convert --from DIR --to DIR --model NAME` (an Orbax
+checkpoint, convert/export.py); see `pretrained`. No pickle (`.pth`) is ever loaded.
 """
 
-from hydra0_jax.convert.diffusers_wan import load_pretrained
+from hydra0_jax.convert.pretrained import MODELS, load_pretrained
 
-__all__ = ["load_pretrained"]
+__all__ = ["MODELS", "load_pretrained"]

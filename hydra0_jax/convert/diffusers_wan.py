@@ -1,10 +1,10 @@
-"""Import diffusers-layout `WanTransformer3DModel` checkpoints into `hydra0_jax.models.dit` parameters.
+"""Import diffusers-layout `WanTransformer3DModel` checkpoints into `hydra0_jax.models.dit` parameters,
+and the layout-independent engine the other layouts share.
 
 Issue 4 item 7; names from notes/motion_conditioning.md §4.1. A diffusers directory holds `config.json`
 and `diffusion_pytorch_model.safetensors` (or shards listed in
-`diffusion_pytorch_model.safetensors.index.json`); a two-expert pipeline directory (Wan2.2-A14B) holds
-`model_index.json` with `boundary_ratio` and the experts in `transformer/` (high noise) and
-`transformer_2/` (low noise).
+`diffusion_pytorch_model.safetensors.index.json`); pipeline directories (`model_index.json`, the
+experts in `transformer/` and `transformer_2/`) are resolved by `convert/pretrained.py`.
 
 Tensors are read one at a time with `safetensors` (numpy backend; bf16 through `ml_dtypes`, which
 numpy cannot name), transformed and copied into preallocated buffers of the parameter dtype; per-block
@@ -12,10 +12,10 @@ tensors `blocks.{i}.*` go to slice i of the stacked ("layers") parameter. Every 
 arrive exactly once with its expected shape; the error names the source tensor, the expected and the
 actual shape. Unused source tensors are reported (an error unless `strict=False`).
 
-The engine (`convert_tensors`) is layout-independent: a layout is a tuple of `Rule`s, source-name
-templates with an optional `{layer}` field mapped to a dotted target path and a transform. The official
-Wan layout (`self_attn.q`, `ffn.0`, `head.head`, norm2/norm3 swapped w.r.t. diffusers, ...) and the VAEs
-are further rule tables over the same engine (the VAE issue).
+The engine (`fill_buffers`, `convert_tensors`) is layout-independent: a layout is a tuple of `Rule`s,
+source-name templates with an optional `{layer}` field mapped to a dotted target path and a transform.
+The official Wan layout (`self_attn.q`, `ffn.0`, `head.head`, norm2/norm3 swapped w.r.t. diffusers,
+...) is `convert/official_wan.py`, over the same engine.
 """
 
 from __future__ import annotations
@@ -25,7 +25,6 @@ import json
 import math
 import os
 import re
-import warnings
 from typing import Callable, Iterable, Mapping
 
 import jax
@@ -34,7 +33,6 @@ import numpy as np
 from flax import nnx
 
 from hydra0_jax.models.configs import DiTConfig
-from hydra0_jax.models.dit import abstract_params
 
 Transform = Callable[[np.ndarray], np.ndarray]
 INDEX_FILE = "diffusion_pytorch_model.safetensors.index.json"
@@ -75,14 +73,14 @@ class Rule:
     return re.compile(escaped + r"\Z")
 
 
-def _linear_rules(source: str, target: str) -> tuple[Rule, ...]:
+def linear_rules(source: str, target: str) -> tuple[Rule, ...]:
   return (Rule(f"{source}.weight", f"{target}.kernel", linear), Rule(f"{source}.bias", f"{target}.bias"))
 
 
 def _attention_rules(source: str, target: str) -> tuple[Rule, ...]:
   rules = ()
   for src, dst in (("to_q", "q"), ("to_k", "k"), ("to_v", "v"), ("to_out.0", "o")):
-    rules += _linear_rules(f"blocks.{{layer}}.{source}.{src}", f"blocks.{target}.{dst}")
+    rules += linear_rules(f"blocks.{{layer}}.{source}.{src}", f"blocks.{target}.{dst}")
   for norm in ("norm_q", "norm_k"):
     rules += (Rule(f"blocks.{{layer}}.{source}.{norm}.weight", f"blocks.{target}.{norm}.scale"),)
   return rules
@@ -91,20 +89,20 @@ def _attention_rules(source: str, target: str) -> tuple[Rule, ...]:
 DIFFUSERS_RULES: tuple[Rule, ...] = (
     Rule("patch_embedding.weight", "patch_embedding.kernel", conv3d_patch),
     Rule("patch_embedding.bias", "patch_embedding.bias"),
-    *_linear_rules("condition_embedder.time_embedder.linear_1", "time_embedding.fc1"),
-    *_linear_rules("condition_embedder.time_embedder.linear_2", "time_embedding.fc2"),
-    *_linear_rules("condition_embedder.time_proj", "time_projection"),
-    *_linear_rules("condition_embedder.text_embedder.linear_1", "text_embedding.fc1"),
-    *_linear_rules("condition_embedder.text_embedder.linear_2", "text_embedding.fc2"),
+    *linear_rules("condition_embedder.time_embedder.linear_1", "time_embedding.fc1"),
+    *linear_rules("condition_embedder.time_embedder.linear_2", "time_embedding.fc2"),
+    *linear_rules("condition_embedder.time_proj", "time_projection"),
+    *linear_rules("condition_embedder.text_embedder.linear_1", "text_embedding.fc1"),
+    *linear_rules("condition_embedder.text_embedder.linear_2", "text_embedding.fc2"),
     *_attention_rules("attn1", "self_attn"),
     *_attention_rules("attn2", "cross_attn"),
     # diffusers' norm2 is the affine cross-attention norm (Wan's norm3); norm1 / norm3 have no params.
     Rule("blocks.{layer}.norm2.weight", "blocks.cross_attn_norm.scale"),
     Rule("blocks.{layer}.norm2.bias", "blocks.cross_attn_norm.bias"),
-    *_linear_rules("blocks.{layer}.ffn.net.0.proj", "blocks.ffn.fc1"),
-    *_linear_rules("blocks.{layer}.ffn.net.2", "blocks.ffn.fc2"),
+    *linear_rules("blocks.{layer}.ffn.net.0.proj", "blocks.ffn.fc1"),
+    *linear_rules("blocks.{layer}.ffn.net.2", "blocks.ffn.fc2"),
     Rule("blocks.{layer}.scale_shift_table", "blocks.modulation", squeeze_table),
-    *_linear_rules("proj_out", "head.proj"),
+    *linear_rules("proj_out", "head.proj"),
     Rule("scale_shift_table", "head.modulation", squeeze_table),
 )
 
@@ -182,12 +180,26 @@ def _read_header(file: str) -> tuple[int, dict]:
 # Conversion engine
 
 
-def convert_tensors(source, rules: Iterable[Rule], abstract: nnx.State, num_layers: int, *,
-                    dtype=None) -> tuple[nnx.State, list[str]]:
-  """Fill `abstract` (an abstract `nnx.State`) from `source` (`names/shape/load`) through `rules`.
+def aligned_empty(shape, dtype, alignment: int = 64) -> np.ndarray:
+  """An uninitialised array whose data start on a 64-byte boundary: the CPU client of XLA then wraps it
+  without a copy (`jax.device_put(..., may_alias=True)`; measured with jax 0.10.2, a 16-byte-aligned
+  numpy buffer is copied), so turning the filled buffers into jax arrays costs no second model copy."""
+  dtype = np.dtype(dtype)
+  size = math.prod(shape) * dtype.itemsize
+  raw = np.empty(size + alignment, np.uint8)
+  offset = (-raw.ctypes.data) % alignment
+  return raw[offset:offset + size].view(dtype).reshape(shape)
 
-  Returns `(state, unused source names)`. Raises ValueError for a shape mismatch (naming the source
-  tensor, the target, the expected and the actual shape), a tensor mapped twice, or missing tensors.
+
+def fill_buffers(source, rules: Iterable[Rule], abstract: nnx.State, num_layers: int, *, dtype=None,
+                 progress: Callable[[str], None] | None = None) -> tuple[dict[str, np.ndarray], list[str]]:
+  """`({dotted target path: numpy buffer}, unused source names)`: every parameter of `abstract` filled
+  from `source` (`names/shape/load`) through `rules`, one source tensor in memory at a time (peak host
+  memory: the buffers, i.e. one model in the target dtype, plus about two source tensors).
+
+  Raises ValueError for a shape mismatch (naming the source tensor, the target, the expected and the
+  actual shape), a tensor mapped twice, or missing tensors (naming the source tensors expected).
+  `progress(name)` is called after each source tensor (a progress bar).
   """
   rules = tuple(rules)
   patterns = [(rule, rule.pattern()) for rule in rules]
@@ -196,6 +208,8 @@ def convert_tensors(source, rules: Iterable[Rule], abstract: nnx.State, num_laye
   filled: dict[str, set[int]] = {}
   unused = []
   for name in source.names():
+    if progress is not None:
+      progress(name)
     match = next(((rule, m) for rule, p in patterns if (m := p.match(name))), None)
     if match is None:
       unused.append(name)
@@ -209,20 +223,24 @@ def convert_tensors(source, rules: Iterable[Rule], abstract: nnx.State, num_laye
       unused.append(name)
       continue
     want = tuple(var.shape[1:] if rule.per_layer else var.shape)
+    if rule.transform is identity and tuple(source.shape(name)) != want:  # before reading it
+      raise ValueError(f"{name} -> {rule.target}: expected shape {want}, got {tuple(source.shape(name))}")
     value = rule.transform(source.load(name))
     if tuple(value.shape) != want:
       raise ValueError(f"{name} -> {rule.target}: expected shape {want} (source layout: "
                        f"{_source_shape_hint(rule, want)}), got {tuple(value.shape)} (source tensor "
                        f"{source.shape(name)})")
-    buf = buffers.setdefault(rule.target, np.empty(var.shape, dtype or var.dtype))
     slot = layer if rule.per_layer else -1
     if slot in filled.setdefault(rule.target, set()):
       raise ValueError(f"{name}: maps to {rule.target} (layer {layer}) already filled by another tensor")
+    if rule.target not in buffers:
+      buffers[rule.target] = aligned_empty(var.shape, dtype or var.dtype)
     filled[rule.target].add(slot)
     if rule.per_layer:
-      buf[layer] = value
+      buffers[rule.target][layer] = value
     else:
-      buf[...] = value
+      buffers[rule.target][...] = value
+    del value
   missing = []
   for target in expected:
     rule = next((r for r in rules if r.target == target), None)
@@ -235,9 +253,26 @@ def convert_tensors(source, rules: Iterable[Rule], abstract: nnx.State, num_laye
   if missing:
     raise ValueError(f"missing source tensors ({len(missing)}): {missing[:12]}"
                      + (" ..." if len(missing) > 12 else ""))
-  leaves = [(path, var.replace(value=jax.numpy.asarray(buffers.pop(".".join(map(str, path))))))
+  return buffers, unused
+
+
+def state_from_buffers(abstract: nnx.State, buffers: dict[str, np.ndarray]) -> nnx.State:
+  """`abstract` with its values taken (and removed) from `buffers`, one leaf at a time, as uncommitted
+  arrays on the default device (a later `jax.jit` with shardings may place them anywhere). On a CPU
+  device they alias the (64-byte-aligned) buffers; on an accelerator each is copied over."""
+  leaves = [(path, var.replace(value=jax.device_put(buffers.pop(".".join(map(str, path))), may_alias=True)))
             for path, var in nnx.to_flat_state(abstract)]
-  return nnx.from_flat_state(leaves), unused
+  return nnx.from_flat_state(leaves)
+
+
+def convert_tensors(source, rules: Iterable[Rule], abstract: nnx.State, num_layers: int, *,
+                    dtype=None, progress=None) -> tuple[nnx.State, list[str]]:
+  """Fill `abstract` (an abstract `nnx.State`) from `source` through `rules` (`fill_buffers`).
+
+  Returns `(state, unused source names)`; raises as `fill_buffers`.
+  """
+  buffers, unused = fill_buffers(source, rules, abstract, num_layers, dtype=dtype, progress=progress)
+  return state_from_buffers(abstract, buffers), unused
 
 
 def _source_shape_hint(rule: Rule, want) -> str:
@@ -249,7 +284,7 @@ def _source_shape_hint(rule: Rule, want) -> str:
 
 
 # ---------------------------------------------------------------------------------------------------
-# Configs and the public entry point
+# Configs
 
 
 def config_from_diffusers(cfg: Mapping, **overrides) -> DiTConfig:
@@ -272,51 +307,6 @@ def config_from_diffusers(cfg: Mapping, **overrides) -> DiTConfig:
       qk_norm=True, cross_attn_norm=bool(cfg.get("cross_attn_norm", True)))
   fields.update(overrides)
   return DiTConfig(**fields)
-
-
-def _load_one(path: str, overrides: Mapping, strict: bool) -> tuple[DiTConfig, nnx.State]:
-  config_path = os.path.join(path, "config.json")
-  if not os.path.exists(config_path):
-    raise FileNotFoundError(f"{config_path}: not found (expected a diffusers WanTransformer3DModel dir)")
-  with open(config_path) as f:
-    config = config_from_diffusers(json.load(f), **overrides)
-  params, unused = convert_tensors(SafetensorsDir(path), DIFFUSERS_RULES, abstract_params(config),
-                                   config.num_layers)
-  if unused:
-    message = f"{path}: {len(unused)} source tensors unused: {unused[:12]}"
-    if strict:
-      raise ValueError(message + " (pass strict=False to ignore them)")
-    warnings.warn(message, stacklevel=3)
-  return config, params
-
-
-def load_pretrained(path: str, *, strict: bool = True, **overrides):
-  """`(config, params)` from a diffusers `WanTransformer3DModel` or two-expert pipeline directory.
-
-  overrides: `DiTConfig` fields not stored by diffusers or chosen per run (dtype, param_dtype,
-    text_len (default 512), remat, attention, scan_layers). Parameters are stored in param_dtype.
-  A pipeline directory with `transformer/` and `transformer_2/` returns params
-  `{"high": ..., "low": ...}` and a config with experts ("high", "low") and boundary
-  `1000 * boundary_ratio` (from model_index.json).
-  """
-  path = os.fspath(path)
-  index = os.path.join(path, "model_index.json")
-  if not os.path.exists(index):
-    return _load_one(path, overrides, strict)
-  with open(index) as f:
-    pipeline = json.load(f)
-  ratio = pipeline.get("boundary_ratio")
-  subdirs = [os.path.join(path, d) for d in ("transformer", "transformer_2")]
-  if ratio is None or not all(os.path.isdir(d) for d in subdirs):
-    if os.path.isdir(subdirs[0]) and ratio is None:
-      return _load_one(subdirs[0], overrides, strict)
-    raise ValueError(f"{index}: expected a two-expert pipeline (boundary_ratio and transformer/, "
-                     f"transformer_2/), got boundary_ratio={ratio!r}")
-  overrides = {**overrides, "experts": ("high", "low"), "boundary": 1000.0 * float(ratio)}
-  (config, high), (config_low, low) = (_load_one(d, overrides, strict) for d in subdirs)
-  if config_low != config:
-    raise ValueError(f"{subdirs[1]}/config.json: expected the same architecture as {subdirs[0]}")
-  return config, {"high": high, "low": low}
 
 
 def num_parameters(params) -> int:

@@ -93,13 +93,18 @@ def _fresh(job: Job, key, backbone=None):
 def _load_backbone(job: Job, path: str):
   from hydra0_jax.convert import load_pretrained  # noqa: PLC0415
 
-  config, params = load_pretrained(path)
   want = job.model.backbone
-  if (config.dim, config.num_layers, config.in_channels, config.out_channels) != (
-      want.dim, want.num_layers, want.in_channels, want.out_channels):
-    raise ValueError(f"model.pretrained: {path}: expected a backbone with dim {want.dim}, {want.num_layers} "
-                     f"layers, {want.in_channels} -> {want.out_channels} channels (model.backbone), got dim "
-                     f"{config.dim}, {config.num_layers} layers, {config.in_channels} -> {config.out_channels}")
+  # Any directory convert.load_pretrained reads (diffusers, official Wan, `python -m hydra0_jax.convert`
+  # output), in the run's param_dtype, so the state matches its abstract twin (and later restores).
+  config, params = load_pretrained(path, param_dtype=want.param_dtype)
+  if config.experts:
+    raise ValueError(f"model.pretrained: {path}: expected one expert's directory (the trainer tunes one at a "
+                     f"time: <converted>/high or /low, high_noise_model/, transformer/), got experts {config.experts}")
+  fields = ("dim", "num_layers", "in_channels", "out_channels", "ffn_dim", "num_heads", "text_dim", "patch")
+  if any(getattr(config, f) != getattr(want, f) for f in fields):
+    describe = lambda c: ", ".join(f"{f} {getattr(c, f)}" for f in fields)  # noqa: E731
+    raise ValueError(f"model.pretrained: {path}: expected a backbone with {describe(want)} (model.backbone), got "
+                     f"{describe(config)}")
   return params
 
 

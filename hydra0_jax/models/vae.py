@@ -1,0 +1,433 @@
+"""The Wan2.1 and Wan2.2 causal video VAEs in JAX (Flax NNX, tree mode) and their `Codec` wrapper.
+
+Paper §4.1 and appendix "Wan2.2": the backbones work in these VAEs' latent spaces (Wan2.1: 16 channels,
+stride 4x8x8, for I2V-A14B; Wan2.2: 48 channels, stride 4x16x16 with a 2x2 input patchify, for TI2V-5B);
+notes motion_conditioning.md §3.5 (official code) and §4.2 (diffusers' `AutoencoderKLWan`, which this
+matches: `is_residual`, `patch_size`, `decoder_base_dim`). Building blocks in models/vae_blocks.py.
+
+Public contract (channels-last, DESIGN §3 "Latent time"):
+- `encode(config, params, video[B, T, H, W, 3] in [-1, 1]) -> latents[B, K, h, w, z]`: the raw posterior
+  mean (diffusers' `latent_dist.mean`), T = 1 + 4 (K - 1); latent 0 <- frame 0, latent k <- 4k-3..4k.
+- `decode(config, params, latents) -> video[B, T, H, W, 3]`: raw latents in, clamped to [-1, 1].
+- `encode_tiled` / `decode_tiled`: diffusers' spatial tiling (overlapping tiles, linear blends) for memory.
+- `WanVAECodec`: the `models.codec.Codec` protocol with the per-channel normalisation (mu - mean) / std.
+
+Time runs chunk by chunk as in Wan (encode: frame 0, then 4-frame chunks; decode: one latent frame at
+a time) with the explicit feature cache of vae_blocks.py: the first chunk runs alone (it has its own
+shape and returns the cache), the rest under one `jax.lax.scan`, so a config compiles once per
+input shape and activation memory does not grow with T.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from hydra0_jax.models import vae_blocks as blocks
+
+# Wan2_1_VAE / diffusers' AutoencoderKLWan defaults; Wan2_2_VAE / diffusers' `vae22_diffusers_config`.
+WAN21_MEAN = (-0.7571, -0.7089, -0.9113, 0.1075, -0.1745, 0.9653, -0.1517, 1.5508, 0.4134, -0.0715,
+              0.5517, -0.3632, -0.1922, -0.9497, 0.2503, -0.2921)
+WAN21_STD = (2.8184, 1.4541, 2.3275, 2.6558, 1.2196, 1.7708, 2.6052, 2.0743, 3.2687, 2.1526, 2.8652,
+             1.5579, 1.6382, 1.1253, 2.8251, 1.9160)
+WAN22_MEAN = (-0.2289, -0.0052, -0.1323, -0.2339, -0.2799, 0.0174, 0.1838, 0.1557, -0.1382, 0.0542,
+              0.2813, 0.0891, 0.1570, -0.0098, 0.0375, -0.1825, -0.2246, -0.1207, -0.0698, 0.5109,
+              0.2665, -0.2108, -0.2158, 0.2502, -0.2055, -0.0322, 0.1109, 0.1567, -0.0729, 0.0899,
+              -0.2799, -0.1230, -0.0313, -0.1649, 0.0117, 0.0723, -0.2839, -0.2083, -0.0520, 0.3748,
+              0.0152, 0.1957, 0.1433, -0.2944, 0.3573, -0.0548, -0.1681, -0.0667)
+WAN22_STD = (0.4765, 1.0364, 0.4514, 1.1677, 0.5313, 0.4990, 0.4818, 0.5013, 0.8158, 1.0344, 0.5894,
+             1.0901, 0.6885, 0.6165, 0.8454, 0.4978, 0.5759, 0.3523, 0.7135, 0.6804, 0.5833, 1.4146,
+             0.8986, 0.5659, 0.7069, 0.5338, 0.4889, 0.4917, 0.4069, 0.4999, 0.6866, 0.4093, 0.5709,
+             0.6065, 0.6415, 0.4944, 0.5726, 1.2042, 0.5458, 1.6887, 0.3971, 1.0600, 0.3943, 0.5537,
+             0.5444, 0.4089, 0.7468, 0.7744)
+_PRECISIONS = {"default": None, "highest": jax.lax.Precision.HIGHEST}
+
+
+@dataclasses.dataclass(frozen=True)
+class VAEConfig:
+  """Static description of a Wan VAE (hashable: it keys the cached graph and the jitted functions).
+
+  base_dim / decoder_base_dim (0: = base_dim): widths of the first encoder / last decoder stage, times
+  `dim_mult` per stage; temporal_downsample: per downsampling stage (the decoder mirrors it);
+  is_residual: Wan2.2's residual stages (avg-down / dup-up shortcuts, width-keeping upsamplers);
+  patch_size: 2x2 pixel patchify of the input (Wan2.2), 1 for none; latents_mean / latents_std: the
+  per-channel normalisation constants of the codec (`WanVAECodec`); dtype: compute dtype ("bfloat16"
+  for speed), param_dtype: storage; precision: conv / matmul precision ("auto": highest for float32
+  compute, so fp32 matches PyTorch on GPUs too, default otherwise).
+  """
+  name: str = "custom"
+  base_dim: int = 96
+  decoder_base_dim: int = 0
+  z_dim: int = 16
+  dim_mult: tuple[int, ...] = (1, 2, 4, 4)
+  num_res_blocks: int = 2
+  temporal_downsample: tuple[bool, ...] = (False, True, True)
+  is_residual: bool = False
+  patch_size: int = 1
+  latents_mean: tuple[float, ...] = WAN21_MEAN
+  latents_std: tuple[float, ...] = WAN21_STD
+  dtype: str = "float32"
+  param_dtype: str = "float32"
+  precision: str = "auto"
+
+  def __post_init__(self):
+    for name in ("base_dim", "z_dim", "num_res_blocks", "patch_size"):
+      value = getattr(self, name)
+      if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+        raise ValueError(f"VAEConfig.{name}: expected a positive integer, got {value!r}")
+    for name in ("dim_mult", "temporal_downsample", "latents_mean", "latents_std"):
+      object.__setattr__(self, name, tuple(getattr(self, name)))
+    object.__setattr__(self, "temporal_downsample", tuple(bool(t) for t in self.temporal_downsample))
+    if len(self.temporal_downsample) != len(self.dim_mult) - 1:
+      raise ValueError(f"VAEConfig.temporal_downsample: expected {len(self.dim_mult) - 1} flags (one per "
+                       f"downsampling stage of dim_mult {self.dim_mult}), got {self.temporal_downsample}")
+    if self.temporal_stride != 4:
+      raise ValueError(f"VAEConfig.temporal_downsample: expected two temporal stages (stride 4, Wan's "
+                       f"1 + 4 (K - 1) layout), got {self.temporal_downsample}")
+    for name in ("latents_mean", "latents_std"):
+      if len(getattr(self, name)) != self.z_dim:
+        raise ValueError(f"VAEConfig.{name}: expected z_dim = {self.z_dim} values, got "
+                         f"{len(getattr(self, name))}")
+    for name in ("dtype", "param_dtype"):
+      object.__setattr__(self, name, jnp.dtype(getattr(self, name)).name)
+    if self.precision not in ("auto", *_PRECISIONS):
+      raise ValueError(f"VAEConfig.precision: expected 'auto' or one of {tuple(_PRECISIONS)}, got "
+                       f"{self.precision!r}")
+
+  @property
+  def decoder_dim(self) -> int:
+    return self.decoder_base_dim or self.base_dim
+
+  @property
+  def spatial_stride(self) -> int:
+    return self.patch_size * 2 ** (len(self.dim_mult) - 1)
+
+  @property
+  def temporal_stride(self) -> int:
+    return 2 ** sum(self.temporal_downsample)
+
+  @property
+  def pixel_channels(self) -> int:
+    """Channels the encoder reads and the decoder writes: RGB after the patchify."""
+    return 3 * self.patch_size ** 2
+
+  def numerics(self) -> blocks.Numerics:
+    precision = self.precision
+    if precision == "auto":
+      precision = "highest" if self.dtype == "float32" else "default"
+    return blocks.Numerics(jnp.dtype(self.dtype), _PRECISIONS[precision])
+
+
+WAN21 = VAEConfig(name="wan2.1-vae")
+WAN22 = VAEConfig(name="wan2.2-vae", base_dim=160, decoder_base_dim=256, z_dim=48, is_residual=True,
+                  patch_size=2, latents_mean=WAN22_MEAN, latents_std=WAN22_STD)
+CONFIGS = {
+    "wan2.1-vae": WAN21,
+    "wan2.2-vae": WAN22,
+    # Test sizes with the real latent widths (16 / 48 channels) and strides.
+    "tiny-wan2.1-vae": dataclasses.replace(WAN21, name="tiny-wan2.1-vae", base_dim=8, num_res_blocks=1),
+    "tiny-wan2.2-vae": dataclasses.replace(WAN22, name="tiny-wan2.2-vae", base_dim=8, decoder_base_dim=16,
+                                           num_res_blocks=1),
+}
+
+
+# ---------------------------------------------------------------------------------------------------
+# Parameters
+
+
+@functools.lru_cache(maxsize=16)
+def _graphdef(config: VAEConfig):
+  return nnx.graphdef(nnx.eval_shape(lambda: blocks.WanVAE(config, rngs=nnx.Rngs(0))))
+
+
+def init_params(config: VAEConfig, key: jax.Array) -> nnx.State:
+  """Random parameters in `param_dtype`: PyTorch's default conv init (U(+-1/sqrt(fan_in))), zero biases,
+  unit RMS gains. Drawn on the host with numpy seeded from `key`: a jitted init of this many small
+  tensors would spend a minute compiling random-number kernels."""
+  rng = np.random.default_rng(np.asarray(jax.random.key_data(key)).ravel().tolist())
+  dtype = jnp.dtype(config.param_dtype)
+
+  def draw(path, var):
+    name, shape = str(path[-1]), var.shape
+    if name == "kernel":
+      bound = 1.0 / np.sqrt(np.prod(shape[:-1]))
+      value = rng.uniform(-bound, bound, shape)
+    else:
+      value = np.full(shape, 1.0 if name == "gamma" else 0.0)
+    return var.replace(value=jnp.asarray(value, dtype))
+
+  return nnx.from_flat_state([(path, draw(path, var)) for path, var in nnx.to_flat_state(abstract_params(config))])
+
+
+@functools.lru_cache(maxsize=16)
+def _abstract_leaves(config: VAEConfig):
+  return tuple(nnx.to_flat_state(nnx.state(nnx.eval_shape(lambda: blocks.WanVAE(config, rngs=nnx.Rngs(0))))))
+
+
+def abstract_params(config: VAEConfig) -> nnx.State:
+  """The parameter tree as `jax.ShapeDtypeStruct`s (no memory): the target of the weight importers.
+  A fresh tree each call (fresh Variables) from one cached trace of the module."""
+  return nnx.from_flat_state([(path, var.replace(value=var.get_value())) for path, var in _abstract_leaves(config)])
+
+
+def _model(config: VAEConfig, params: nnx.State) -> blocks.WanVAE:
+  return nnx.merge(_graphdef(config), params)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Encode / decode
+
+
+def patchify(video: jax.Array, p: int) -> jax.Array:
+  """`[B, T, H, W, C]` -> `[B, T, H/p, W/p, C p p]`, channel order (c, col offset, row offset) as Wan's
+  `b c f (h q) (w r) -> b (c r q) f h w`."""
+  if p == 1:
+    return video
+  b, t, h, w, c = video.shape
+  x = video.reshape(b, t, h // p, p, w // p, p, c).transpose(0, 1, 2, 4, 6, 5, 3)
+  return x.reshape(b, t, h // p, w // p, c * p * p)
+
+
+def unpatchify(x: jax.Array, p: int) -> jax.Array:
+  """The inverse of `patchify`."""
+  if p == 1:
+    return x
+  b, t, h, w, cpp = x.shape
+  x = x.reshape(b, t, h, w, cpp // (p * p), p, p).transpose(0, 1, 2, 6, 3, 5, 4)
+  return x.reshape(b, t, h * p, w * p, cpp // (p * p))
+
+
+def run_chunks(step, first: jax.Array, rest: jax.Array, chunk: int) -> jax.Array:
+  """`step(x, cache) -> (y, cache)` over `first` (no history), then `rest` in `chunk`-frame pieces
+  under one `lax.scan` carrying the cache; the outputs concatenated along time."""
+  y_first, cache = step(first, None)
+  b, t = rest.shape[:2]
+  if t == 0:
+    return y_first
+  pieces = rest.reshape(b, t // chunk, chunk, *rest.shape[2:]).swapaxes(0, 1)
+  _, ys = jax.lax.scan(lambda c, x: step(x, c)[::-1], cache, pieces)
+  ys = ys.swapaxes(0, 1)
+  return jnp.concatenate([y_first, ys.reshape(b, -1, *ys.shape[3:])], axis=1)
+
+
+def _check_video(config: VAEConfig, video):
+  if video.ndim != 5 or video.shape[-1] != 3:
+    raise ValueError(f"video: expected shape [B, T, H, W, 3], got {tuple(video.shape)}")
+  t, h, w, s = *video.shape[1:4], config.spatial_stride
+  if (t - 1) % config.temporal_stride:
+    raise ValueError(f"video: expected T = 1 + 4 (K - 1) frames, got T = {t}")
+  if h % s or w % s:
+    raise ValueError(f"video: expected H and W multiples of the spatial stride {s} ({config.name}), "
+                     f"got H = {h}, W = {w}")
+
+
+def _check_latents(config: VAEConfig, latents):
+  if latents.ndim != 5 or latents.shape[-1] != config.z_dim:
+    raise ValueError(f"latents: expected shape [B, K, h, w, {config.z_dim}] ({config.name}), got "
+                     f"{tuple(latents.shape)}")
+
+
+def _encode_patchified(config: VAEConfig, model: blocks.WanVAE, x):
+  """Posterior moments `[B, K, h, w, 2z]` of a patchified video (compute dtype)."""
+  h = run_chunks(model.encoder, x[:, :1], x[:, 1:], config.temporal_stride)
+  return model.quant_conv(h)
+
+
+def _decode_patchified(config: VAEConfig, model: blocks.WanVAE, latents):
+  """Unclamped decoder output `[B, T, H/p, W/p, 3 p^2]` of raw latents (compute dtype)."""
+  x = model.post_quant_conv(latents)
+  return run_chunks(model.decoder, x[:, :1], x[:, 1:], 1)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def encode(config: VAEConfig, params: nnx.State, video: jax.Array) -> jax.Array:
+  """video `[B, T, H, W, 3]` in [-1, 1] -> posterior mean `[B, K, H/s, W/s, z]` (float32, raw)."""
+  _check_video(config, video)
+  x = patchify(jnp.asarray(video, config.dtype), config.patch_size)
+  moments = _encode_patchified(config, _model(config, params), x)
+  return moments[..., :config.z_dim].astype(jnp.float32)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def decode(config: VAEConfig, params: nnx.State, latents: jax.Array) -> jax.Array:
+  """raw latents `[B, K, h, w, z]` -> video `[B, 1 + 4 (K - 1), h s, w s, 3]` in [-1, 1] (float32)."""
+  _check_latents(config, latents)
+  out = _decode_patchified(config, _model(config, params), jnp.asarray(latents, config.dtype))
+  return jnp.clip(unpatchify(out, config.patch_size).astype(jnp.float32), -1.0, 1.0)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Spatial tiling (diffusers' `tiled_encode` / `tiled_decode`)
+
+
+def _blend(a, b, extent: int, axis: int):
+  """b with its first `extent` rows (along axis) ramped linearly in from a's last ones."""
+  extent = min(a.shape[axis], b.shape[axis], extent)
+  if extent <= 0:
+    return b
+  shape = [1] * b.ndim
+  shape[axis] = extent
+  ramp = (jnp.arange(extent, dtype=jnp.float32) / extent).reshape(shape).astype(b.dtype)
+  head = jax.lax.slice_in_dim(a, a.shape[axis] - extent, a.shape[axis], axis=axis) * (1 - ramp) \
+      + jax.lax.slice_in_dim(b, 0, extent, axis=axis) * ramp
+  return jnp.concatenate([head, jax.lax.slice_in_dim(b, extent, b.shape[axis], axis=axis)], axis=axis)
+
+
+def _tiled(fn, x, *, tile, stride, out_stride, blend, out_size, tile_batch):
+  """diffusers' tiling over axes (2, 3) of `x`: tiles `x[.., i:i+tile, j:j+tile, :]` every `stride`;
+  `fn` maps each (tiles of one shape go through one `lax.map`, `tile_batch` at a time); each output
+  tile is blended with the already-blended tiles above and to its left, cropped to `out_stride` and
+  the mosaic to `out_size`."""
+  rows = range(0, x.shape[2], stride[0])
+  cols = range(0, x.shape[3], stride[1])
+  groups: dict[tuple[int, int], list[tuple[int, int]]] = {}
+  for i in rows:
+    for j in cols:
+      shape = (min(tile[0], x.shape[2] - i), min(tile[1], x.shape[3] - j))
+      groups.setdefault(shape, []).append((i, j))
+  outputs = {}
+  for (th, tw), starts in groups.items():
+    stacked = jnp.stack([x[:, :, i:i + th, j:j + tw] for i, j in starts])
+    mapped = jax.lax.map(fn, stacked, batch_size=min(tile_batch, len(starts)))
+    outputs.update({start: mapped[n] for n, start in enumerate(starts)})
+  blended: dict[tuple[int, int], jax.Array] = {}
+  mosaic_rows = []
+  for r, i in enumerate(rows):
+    row = []
+    for c, j in enumerate(cols):
+      out = outputs[(i, j)]
+      if r > 0:
+        out = _blend(blended[(rows[r - 1], j)], out, blend[0], axis=2)
+      if c > 0:
+        out = _blend(blended[(i, cols[c - 1])], out, blend[1], axis=3)
+      blended[(i, j)] = out
+      row.append(out[:, :, :out_stride[0], :out_stride[1]])
+    mosaic_rows.append(jnp.concatenate(row, axis=3))
+  return jnp.concatenate(mosaic_rows, axis=2)[:, :, :out_size[0], :out_size[1]]
+
+
+def _pair(v) -> tuple[int, int]:
+  return (int(v), int(v)) if np.ndim(v) == 0 else (int(v[0]), int(v[1]))
+
+
+def decode_layout(config: VAEConfig, latent_hw, tile_size=(256, 256), tile_stride=(192, 192)):
+  """diffusers' `tiled_decode` geometry for latents of spatial size `latent_hw`: the `_tiled` keyword
+  arguments (tiles in latent cells, strides / blends / sizes in patchified output pixels), or None when
+  the latents fit one tile (diffusers then decodes without tiling)."""
+  (th, tw), (sh, sw) = _pair(tile_size), _pair(tile_stride)
+  s, p = config.spatial_stride, config.patch_size
+  tile = (th // s, tw // s)
+  if not (latent_hw[0] > tile[0] or latent_hw[1] > tile[1]):
+    return None
+  out_stride = (sh // p, sw // p)
+  return dict(tile=tile, stride=(sh // s, sw // s), out_stride=out_stride,
+              blend=(th // p - out_stride[0], tw // p - out_stride[1]),
+              out_size=(latent_hw[0] * s // p, latent_hw[1] * s // p))
+
+
+def encode_layout(config: VAEConfig, video_hw, tile_size=(256, 256), tile_stride=(192, 192)):
+  """diffusers' `tiled_encode` geometry for a video of spatial size `video_hw` (its tiles and strides
+  count *patchified* pixels: a 256 tile spans 512 input pixels of Wan2.2), or None for one tile."""
+  tile, stride = _pair(tile_size), _pair(tile_stride)
+  if not (video_hw[0] > tile[0] or video_hw[1] > tile[1]):
+    return None
+  ratio = config.spatial_stride // config.patch_size  # patchified pixels per latent cell
+  latent_tile = (tile[0] // ratio, tile[1] // ratio)
+  latent_stride = (stride[0] // ratio, stride[1] // ratio)
+  p = config.patch_size
+  return dict(tile=tile, stride=stride, out_stride=latent_stride,
+              blend=(latent_tile[0] - latent_stride[0], latent_tile[1] - latent_stride[1]),
+              out_size=(video_hw[0] // p // ratio, video_hw[1] // p // ratio))
+
+
+@functools.partial(jax.jit, static_argnums=0, static_argnames=("tile_size", "tile_stride", "tile_batch"))
+def decode_tiled(config: VAEConfig, params: nnx.State, latents: jax.Array, *, tile_size=(256, 256),
+                 tile_stride=(192, 192), tile_batch: int = 1) -> jax.Array:
+  """`decode` through overlapping spatial tiles, as diffusers' `tiled_decode`: `tile_size` / `tile_stride`
+  are in output pixels, (height, width) (diffusers' `tile_sample_min_*` / `tile_sample_stride_*`); each
+  tile blends linearly into the ones above and to its left. Plain `decode` when the latents fit a tile.
+
+  Tiles are independent: the tiles of one shape run through one `lax.map`, `tile_batch` at a time
+  (vmapped; 1 keeps the peak at one tile's activations). Each distinct tile shape (at most 4 when the
+  borders are partial) compiles its own decoder.
+  """
+  _check_latents(config, latents)
+  layout = decode_layout(config, latents.shape[2:4], tile_size, tile_stride)
+  if layout is None:
+    return decode(config, params, latents)
+  model = _model(config, params)
+  out = _tiled(lambda z: _decode_patchified(config, model, z), jnp.asarray(latents, config.dtype),
+               tile_batch=tile_batch, **layout)
+  return jnp.clip(unpatchify(out, config.patch_size).astype(jnp.float32), -1.0, 1.0)
+
+
+@functools.partial(jax.jit, static_argnums=0, static_argnames=("tile_size", "tile_stride", "tile_batch"))
+def encode_tiled(config: VAEConfig, params: nnx.State, video: jax.Array, *, tile_size=(256, 256),
+                 tile_stride=(192, 192), tile_batch: int = 1) -> jax.Array:
+  """`encode` through overlapping spatial tiles, as diffusers' `tiled_encode` (`encode_layout`);
+  the posterior moments blend in latent space. Plain `encode` when the video fits a tile."""
+  _check_video(config, video)
+  layout = encode_layout(config, video.shape[2:4], tile_size, tile_stride)
+  if layout is None:
+    return encode(config, params, video)
+  x = patchify(jnp.asarray(video, config.dtype), config.patch_size)
+  model = _model(config, params)
+  moments = _tiled(lambda v: _encode_patchified(config, model, v), x, tile_batch=tile_batch, **layout)
+  return moments[..., :config.z_dim].astype(jnp.float32)
+
+
+# ---------------------------------------------------------------------------------------------------
+# The codec
+
+
+class WanVAECodec:
+  """A Wan VAE as a `models.codec.Codec`: `encode` returns normalised latents `(mu - mean) / std`, and
+  `decode` inverts the normalisation before the VAE (the constants Wan's pipelines use: notes
+  motion_conditioning.md §3.5, §4.2). `tiled`: decode (and encode) through `decode_tiled` /
+  `encode_tiled` with `tile_size` / `tile_stride` pixels."""
+
+  def __init__(self, config: VAEConfig, params: nnx.State, mean=None, std=None, *, tiled: bool = False,
+               tile_size=(256, 256), tile_stride=(192, 192)):
+    self.config, self.params = config, params
+    mean = config.latents_mean if mean is None else mean
+    std = config.latents_std if std is None else std
+    for name, value in (("mean", mean), ("std", std)):
+      if np.shape(value) != (config.z_dim,):
+        raise ValueError(f"WanVAECodec {name}: expected {config.z_dim} values, got shape {np.shape(value)}")
+    if np.any(np.asarray(std) <= 0):
+      raise ValueError(f"WanVAECodec std: expected positive values, got min {np.min(std)}")
+    self.mean = jnp.asarray(mean, jnp.float32)
+    self.std = jnp.asarray(std, jnp.float32)
+    self.tiled, self.tile_size, self.tile_stride = tiled, _pair(tile_size), _pair(tile_stride)
+
+  @property
+  def channels(self) -> int:
+    return self.config.z_dim
+
+  @property
+  def temporal_stride(self) -> int:
+    return self.config.temporal_stride
+
+  @property
+  def spatial_stride(self) -> int:
+    return self.config.spatial_stride
+
+  def encode(self, video: jax.Array) -> jax.Array:
+    """video `[B, T, H, W, 3]` in [-1, 1] -> normalised latents `[B, K, h, w, z]` (float32)."""
+    if self.tiled:
+      mu = encode_tiled(self.config, self.params, video, tile_size=self.tile_size, tile_stride=self.tile_stride)
+    else:
+      mu = encode(self.config, self.params, video)
+    return (mu - self.mean) / self.std
+
+  def decode(self, latents: jax.Array) -> jax.Array:
+    """normalised latents `[B, K, h, w, z]` -> video `[B, T, H, W, 3]` in [-1, 1] (float32)."""
+    raw = jnp.asarray(latents, jnp.float32) * self.std + self.mean
+    if self.tiled:
+      return decode_tiled(self.config, self.params, raw, tile_size=self.tile_size, tile_stride=self.tile_stride)
+    return decode(self.config, self.params, raw)

@@ -276,11 +276,11 @@ class CommandRollout:
                                                               scene.height, spec, visibility="ray")
     except NotImplementedError as err:  # a feature of the scene MJX lacks
       raise ValueError(f"{scene.record['episode_id']}: scene: expected a model MJX can simulate, got {err}") from None
-    model, codec = loaded.job.model, loaded.job.codec
+    model = loaded.job.model
     size, target = (scene.width, scene.height), tuple(loaded.config.data.resolution) or None
     self.size = tuple(target or size)
 
-    def command_rollout(params, data0, commands, first_frame, context, key):
+    def command_rollout(params, data0, commands, first_frame, context, key, codec):
       self.traces += 1  # runs only while tracing
       tracks, visible, _ = self.command_to_flow.jitted(data0, commands)  # inlined into this jit
       tracks, visible = _fit_tracks(tracks, visible, size, target)
@@ -299,7 +299,7 @@ class CommandRollout:
     data0 = self.command_to_flow.initial_data(state0)
     args = replicated(self.loaded.job.mesh, (data0, jnp.asarray(commands, jnp.float32), jnp.asarray(first_frame),
                                               jnp.asarray(context, jnp.float32)))
-    return self.jitted(params, *args, key)
+    return self.jitted(params, *args, key, self.loaded.job.codec)  # the codec (a pytree) is an argument
 
 
 def first_frame_of(scene: Scene, rgb: np.ndarray, loaded: Loaded, source: str = "render") -> np.ndarray:

@@ -120,8 +120,10 @@ def rollout(model: world.WorldModel, codec, settings: SampleSettings, params, fi
 
 def make_rollout(model: world.WorldModel, codec, settings: SampleSettings = SampleSettings()):
   """`jax.jit` of `rollout` with the static configuration bound: f(params, first_frame, tracks_px,
-  visible, context, key, actions=None) -> video."""
-  return jax.jit(functools.partial(rollout, model, codec, settings))
+  visible, context, key, actions=None) -> video. The codec is a pytree argument of the jitted function
+  (a VAE's weights are inputs, not constants of the program)."""
+  jitted = jax.jit(lambda codec_, *args, **kwargs: rollout(model, codec_, settings, *args, **kwargs))
+  return functools.partial(jitted, codec)
 
 
 def to_uint8(video) -> jax.Array:

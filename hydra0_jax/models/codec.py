@@ -187,3 +187,10 @@ class DCTCodec:
     b, scale = self.basis()
     blocks = jnp.einsum("...c,pc->...p", latents / scale, b, precision=jax.lax.Precision.HIGHEST)
     return self._shuffle.decode(blocks)
+
+
+# Weight-free codecs are static pytrees (no leaves, hashed by their fields): passed to `jax.jit` as
+# arguments like the weight-carrying WanVAECodec (models/vae.py), whose parameters must be jit inputs
+# rather than constants baked into every compiled step.
+jax.tree_util.register_static(PixelShuffleCodec)
+jax.tree_util.register_static(DCTCodec)

@@ -385,6 +385,7 @@ def encode_tiled(config: VAEConfig, params: nnx.State, video: jax.Array, *, tile
 # The codec
 
 
+@jax.tree_util.register_pytree_node_class
 class WanVAECodec:
   """A Wan VAE as a `models.codec.Codec`: `encode` returns normalised latents `(mu - mean) / std`, and
   `decode` inverts the normalisation before the VAE (the constants Wan's pipelines use: notes
@@ -424,6 +425,18 @@ class WanVAECodec:
     else:
       mu = encode(self.config, self.params, video)
     return (mu - self.mean) / self.std
+
+  def tree_flatten(self):
+    """A pytree: the parameters and constants are leaves, so a jitted step takes them as arguments
+    (hundreds of MB baked into each compiled program as constants otherwise)."""
+    return (self.params, self.mean, self.std), (self.config, self.tiled, self.tile_size, self.tile_stride)
+
+  @classmethod
+  def tree_unflatten(cls, aux, children):
+    codec = object.__new__(cls)  # no validation: the leaves may be tracers
+    codec.params, codec.mean, codec.std = children
+    codec.config, codec.tiled, codec.tile_size, codec.tile_stride = aux
+    return codec
 
   def decode(self, latents: jax.Array) -> jax.Array:
     """normalised latents `[B, K, h, w, z]` -> video `[B, T, H, W, 3]` in [-1, 1] (float32)."""

@@ -69,7 +69,7 @@ def base_config() -> ml_collections.ConfigDict:
   c.model.remat = "none"
   c.model.attention = "auto"
   c.model.condition = "side_input"  # models.world.CONDITIONS
-  c.model.pretrained = ""  # a diffusers WanTransformer3DModel directory (convert.load_pretrained)
+  c.model.pretrained = ""  # any directory convert.load_pretrained reads (diffusers, official Wan, converted; one expert)
   c.model.lora_rank = 0  # 0: no LoRA (train the `trainable` set fully)
   c.model.lora_alpha = 0.0  # 0: = rank
   c.model.lora_targets = "backbone"  # backbone (q, k, v, o, FFN) | self_attn
@@ -78,7 +78,7 @@ def base_config() -> ml_collections.ConfigDict:
   c.model.beta, c.model.top_k = 220.0, 2
   c.model.action_dim = 20  # native action: 10 per end effector, two end effectors at most
   c.model.codec = "dct"  # dct (lossy, Wan-like rate) | pixel_shuffle (lossless) | wan2.1-vae | wan2.2-vae
-  c.model.codec_path = ""  # wan2.x-vae: a diffusers AutoencoderKLWan dir or an official .safetensors file
+  c.model.codec_path = ""  # wan2.x-vae: a diffusers AutoencoderKLWan dir, an official .safetensors or a converted dir
   c.model.codec_stride = 4
   c.model.codec_channels = 16  # dct: kept coefficients per latent cell
   c.model.text_encoder = "hashed"  # hashed | stored
@@ -153,19 +153,23 @@ def make_codec(c: ml_collections.ConfigDict):
   if c.model.codec == "dct":
     return codec_lib.DCTCodec(spatial_stride=int(c.model.codec_stride), channels=int(c.model.codec_channels))
   codec_channels(c)  # validates the name
-  from hydra0_jax.convert.wan_vae import load_pretrained_vae  # noqa: PLC0415 (only the VAE codecs need it)
+  from hydra0_jax.convert import load_pretrained  # noqa: PLC0415 (only the VAE codecs need it)
   from hydra0_jax.models import vae  # noqa: PLC0415
 
   channels, stride = VAE_CODECS[c.model.codec]
   path = str(c.model.codec_path)
   if not path:
     raise ValueError(f"model.codec_path: expected the checkpoint of model.codec {c.model.codec!r} (a diffusers "
-                     f"AutoencoderKLWan directory or an official Wan VAE .safetensors file), got ''")
+                     f"AutoencoderKLWan directory, an official Wan VAE .safetensors file or a "
+                     f"`python -m hydra0_jax.convert` output), got ''")
   try:
     # The VAE computes in the model's dtype (bf16 for speed on accelerators); its parameters stay fp32.
-    config, params = load_pretrained_vae(path, compute_dtype=c.model.dtype)
+    # No architecture check by name (a small VAE of the same family is fine): z and stride are checked below.
+    config, params = load_pretrained(path, model=None, dtype=c.model.dtype)
   except (OSError, ValueError) as err:
     raise ValueError(f"model.codec_path: could not load a Wan VAE from {path!r}: {err}") from err
+  if not isinstance(config, vae.VAEConfig):
+    raise ValueError(f"model.codec_path: expected a Wan VAE checkpoint, got a {type(config).__name__} in {path}")
   if (config.z_dim, config.spatial_stride) != (channels, stride):
     raise ValueError(f"model.codec_path: expected a {c.model.codec} checkpoint ({channels} latent channels, "
                      f"spatial stride {stride}), got {config.z_dim} channels, stride {config.spatial_stride} "

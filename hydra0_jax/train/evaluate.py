@@ -24,6 +24,7 @@ rollout; process 0 writes.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import os
 
 import jax
@@ -50,6 +51,9 @@ def held_out_embodiments(root: str) -> set[str]:
   """Embodiments the manifest marks as held out (description "held_out: ..."; data/synth's convention)."""
   manifest = layout.read_manifest(root)
   return {name for name, text in manifest.embodiments.items() if str(text).startswith("held_out")}
+
+
+_ENCODE = jax.jit(lambda codec, video: codec.encode(video))  # the codec (a pytree) is an argument
 
 
 class Evaluator:
@@ -86,7 +90,7 @@ class Evaluator:
           flows.append(windows.load_window(root, record, load_video=False, load_extras=False)
                        .cameras[record["camera"]].flow)
       if samples:
-        out[tag] = {"batch": pipeline.collate(samples, pcfg, encode=jax.jit(job.codec.encode)), "flows": flows}
+        out[tag] = {"batch": pipeline.collate(samples, pcfg, encode=functools.partial(_ENCODE, job.codec)), "flows": flows}
     self._windows = out
     return out
 

@@ -213,10 +213,14 @@ def run(c) -> dict:
   if jax.tree.leaves(frozen):  # written once; every checkpoint refers to it by its fingerprint
     fingerprint = checkpoint.save_frozen(checkpoint.frozen_dir(workdir), frozen)
   # 5. step
-  train_step = step_lib.make_train_step(job.model, config_lib.make_objective(c), job.tx, job.optim,
-                                        num_datasets=len(c.data.roots), codec=job.codec)
+  objective = config_lib.make_objective(c)
+
+  def train_step(state, frozen, batch, codec):  # the codec is an argument: a VAE's weights are inputs
+    return step_lib.make_train_step(job.model, objective, job.tx, job.optim, num_datasets=len(c.data.roots),
+                                    codec=codec)(state, frozen, batch)
+
   with parallel.use_rules(job.mesh, job.rules):
-    jitted = jax.jit(train_step, in_shardings=(job.state_shardings, job.frozen_shardings, None),
+    jitted = jax.jit(train_step, in_shardings=(job.state_shardings, job.frozen_shardings, None, None),
                      out_shardings=(job.state_shardings, None), donate_argnums=(0,))
   # 7. loop
   total = int(c.train.steps)
@@ -235,7 +239,7 @@ def run(c) -> dict:
       arrays, info = data_lib.model_inputs(next(iterator), job.text_encoder)
       batch = parallel.global_batch_from_local(arrays, job.mesh, job.rules)
       with parallel.use_rules(job.mesh, job.rules):
-        state, metrics = jitted(state, frozen, batch)
+        state, metrics = jitted(state, frozen, batch, job.codec)
       step += 1
       history.append(metrics)
       infos.append(info)

@@ -201,6 +201,12 @@ def test_codec_normalises_like_the_pipelines(models):
   assert rel_err(fast_jit(codec.decode)(normalised), ref_video) < 1e-5
   with pytest.raises(ValueError, match="WanVAECodec std: expected 16 values, got shape"):
     vae.WanVAECodec(config, params, std=np.ones(3))
+  # A pytree: passed to jit, its weights are inputs of the program, not constants baked into it.
+  leaves = jax.tree.leaves(codec)
+  assert sum(np.size(x) for x in leaves) == sum(np.size(x) for x in jax.tree.leaves(params)) + 2 * 16
+  jaxpr = jax.make_jaxpr(lambda c, v: c.encode(v))(codec, video)
+  assert sum(np.size(x) for x in jaxpr.consts) < 0.01 * sum(np.size(x) for x in leaves)
+  assert jax.tree.structure(jax.tree.map(lambda x: x, codec)) == jax.tree.structure(codec)
 
 
 def test_chunk_loop_compiles_one_chunk_whatever_the_length():

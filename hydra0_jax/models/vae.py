@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 
 import jax
 import jax.numpy as jnp
@@ -278,11 +279,12 @@ def _blend(a, b, extent: int, axis: int):
   return jnp.concatenate([head, jax.lax.slice_in_dim(b, extent, b.shape[axis], axis=axis)], axis=axis)
 
 
-def _tiled(fn, x, *, tile, stride, out_stride, blend, out_size, tile_batch):
+def _tiled(fn, x, *, tile, stride, out_stride, blend, out_size, tile_batch, tile_sharding=None):
   """diffusers' tiling over axes (2, 3) of `x`: tiles `x[.., i:i+tile, j:j+tile, :]` every `stride`;
-  `fn` maps each (tiles of one shape go through one `lax.map`, `tile_batch` at a time); each output
-  tile is blended with the already-blended tiles above and to its left, cropped to `out_stride` and
-  the mosaic to `out_size`."""
+  `fn` maps each (tiles of one shape go through one `lax.map`, `tile_batch` at a time; or, with
+  `tile_sharding` (a sharding of the stacked tiles' leading axis), all at once, vmapped and split over
+  its devices, the tile count padded to a multiple of them); each output tile is blended with the
+  already-blended tiles above and to its left, cropped to `out_stride` and the mosaic to `out_size`."""
   rows = range(0, x.shape[2], stride[0])
   cols = range(0, x.shape[3], stride[1])
   groups: dict[tuple[int, int], list[tuple[int, int]]] = {}
@@ -293,7 +295,15 @@ def _tiled(fn, x, *, tile, stride, out_stride, blend, out_size, tile_batch):
   outputs = {}
   for (th, tw), starts in groups.items():
     stacked = jnp.stack([x[:, :, i:i + th, j:j + tw] for i, j in starts])
-    mapped = jax.lax.map(fn, stacked, batch_size=min(tile_batch, len(starts)))
+    if tile_sharding is None:
+      mapped = jax.lax.map(fn, stacked, batch_size=min(tile_batch, len(starts)))
+    else:
+      parts = tile_sharding.mesh.size // math.prod(tile_sharding.mesh.shape[a] for a in tile_sharding.mesh.axis_names
+                                                   if a not in _spec_axes(tile_sharding.spec))
+      padded = -len(starts) % parts
+      stacked = jnp.concatenate([stacked, jnp.repeat(stacked[:1], padded, axis=0)]) if padded else stacked
+      stacked = jax.lax.with_sharding_constraint(stacked, tile_sharding)
+      mapped = jax.lax.with_sharding_constraint(jax.vmap(fn)(stacked), tile_sharding)
     outputs.update({start: mapped[n] for n, start in enumerate(starts)})
   blended: dict[tuple[int, int], jax.Array] = {}
   mosaic_rows = []
@@ -309,6 +319,12 @@ def _tiled(fn, x, *, tile, stride, out_stride, blend, out_size, tile_batch):
       row.append(out[:, :, :out_stride[0], :out_stride[1]])
     mosaic_rows.append(jnp.concatenate(row, axis=3))
   return jnp.concatenate(mosaic_rows, axis=2)[:, :, :out_size[0], :out_size[1]]
+
+
+def _spec_axes(spec) -> set[str]:
+  """Mesh axes named by the leading entry of a PartitionSpec (a name or a tuple of names)."""
+  lead = spec[0] if len(spec) else None
+  return set() if lead is None else ({lead} if isinstance(lead, str) else set(lead))
 
 
 def _pair(v) -> tuple[int, int]:
@@ -345,16 +361,18 @@ def encode_layout(config: VAEConfig, video_hw, tile_size=(256, 256), tile_stride
               out_size=(video_hw[0] // p // ratio, video_hw[1] // p // ratio))
 
 
-@functools.partial(jax.jit, static_argnums=0, static_argnames=("tile_size", "tile_stride", "tile_batch"))
+@functools.partial(jax.jit, static_argnums=0,
+                   static_argnames=("tile_size", "tile_stride", "tile_batch", "tile_sharding"))
 def decode_tiled(config: VAEConfig, params: nnx.State, latents: jax.Array, *, tile_size=(256, 256),
-                 tile_stride=(192, 192), tile_batch: int = 1) -> jax.Array:
+                 tile_stride=(192, 192), tile_batch: int = 1, tile_sharding=None) -> jax.Array:
   """`decode` through overlapping spatial tiles, as diffusers' `tiled_decode`: `tile_size` / `tile_stride`
   are in output pixels, (height, width) (diffusers' `tile_sample_min_*` / `tile_sample_stride_*`); each
   tile blends linearly into the ones above and to its left. Plain `decode` when the latents fit a tile.
 
   Tiles are independent: the tiles of one shape run through one `lax.map`, `tile_batch` at a time
-  (vmapped; 1 keeps the peak at one tile's activations). Each distinct tile shape (at most 4 when the
-  borders are partial) compiles its own decoder.
+  (vmapped; 1 keeps the peak at one tile's activations), or with `tile_sharding` (e.g.
+  `NamedSharding(mesh, P("data"))`) split over devices, each decoding its share of the tiles. Each
+  distinct tile shape (at most 4 when the borders are partial) compiles its own decoder.
   """
   _check_latents(config, latents)
   layout = decode_layout(config, latents.shape[2:4], tile_size, tile_stride)
@@ -362,13 +380,14 @@ def decode_tiled(config: VAEConfig, params: nnx.State, latents: jax.Array, *, ti
     return decode(config, params, latents)
   model = _model(config, params)
   out = _tiled(lambda z: _decode_patchified(config, model, z), jnp.asarray(latents, config.dtype),
-               tile_batch=tile_batch, **layout)
+               tile_batch=tile_batch, tile_sharding=tile_sharding, **layout)
   return jnp.clip(unpatchify(out, config.patch_size).astype(jnp.float32), -1.0, 1.0)
 
 
-@functools.partial(jax.jit, static_argnums=0, static_argnames=("tile_size", "tile_stride", "tile_batch"))
+@functools.partial(jax.jit, static_argnums=0,
+                   static_argnames=("tile_size", "tile_stride", "tile_batch", "tile_sharding"))
 def encode_tiled(config: VAEConfig, params: nnx.State, video: jax.Array, *, tile_size=(256, 256),
-                 tile_stride=(192, 192), tile_batch: int = 1) -> jax.Array:
+                 tile_stride=(192, 192), tile_batch: int = 1, tile_sharding=None) -> jax.Array:
   """`encode` through overlapping spatial tiles, as diffusers' `tiled_encode` (`encode_layout`);
   the posterior moments blend in latent space. Plain `encode` when the video fits a tile."""
   _check_video(config, video)
@@ -377,7 +396,8 @@ def encode_tiled(config: VAEConfig, params: nnx.State, video: jax.Array, *, tile
     return encode(config, params, video)
   x = patchify(jnp.asarray(video, config.dtype), config.patch_size)
   model = _model(config, params)
-  moments = _tiled(lambda v: _encode_patchified(config, model, v), x, tile_batch=tile_batch, **layout)
+  moments = _tiled(lambda v: _encode_patchified(config, model, v), x, tile_batch=tile_batch,
+                   tile_sharding=tile_sharding, **layout)
   return moments[..., :config.z_dim].astype(jnp.float32)
 
 

@@ -120,6 +120,12 @@ def test_tiled_decode_matches_diffusers(models):
     model.disable_tiling()
   tiled = fast_jit(lambda p, z: vae.decode_tiled(config, p, z, tile_size=64, tile_stride=32))(params, latents)
   assert tiled.shape == (1, 1, 32, 96, 3) and rel_err(tiled, ref) < 1e-5
+  # Split over 2 (fake CPU) devices: the two full tiles one each, the border tile padded to two.
+  mesh = jax.make_mesh((2,), ("data",), devices=jax.devices()[:2], axis_types=(jax.sharding.AxisType.Auto,))
+  sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("data"))
+  sharded = fast_jit(lambda p, z: vae.decode_tiled(config, p, z, tile_size=64, tile_stride=32,
+                                                   tile_sharding=sharding))(params, latents)
+  assert rel_err(sharded, ref) < 1e-5
 
 
 def test_tiled_encode_matches_diffusers(models):

@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from hydra0_jax.models import codec as codec_lib
-from hydra0_jax.models import vae
+from hydra0_jax.models import vae, vae_tiling
 
 torch = pytest.importorskip("torch")
 diffusers = pytest.importorskip("diffusers")
@@ -187,7 +187,8 @@ def test_tiling_blends_like_diffusers_2d(name):
     ref = to_jax(model.decode(to_torch(latents)).sample)
   layout = vae.decode_layout(config, (7, 9), tile, stride)
   fake = _fake_decode_jax(s // p, 3 * p * p)
-  ours = fast_jit(lambda z: jnp.clip(vae.unpatchify(vae._tiled(fake, z, tile_batch=2, **layout), p), -1, 1))(latents)
+  tiled = lambda z: vae_tiling._tiled(fake, z, tile_batch=2, **layout)
+  ours = fast_jit(lambda z: jnp.clip(vae.unpatchify(tiled(z), p), -1, 1))(latents)
   assert ours.shape == ref.shape and rel_err(ours, ref) < 1e-6
 
 

@@ -19,9 +19,10 @@ def get_config():
   c.data.generate_episodes = 400
   c.data.generate_workers = 8
   c.data.window = 81
-  # The static filter (p90 over *all* tracks) rejects nearly every fixed-camera window of the built-in
-  # corpus (a static scene; the robot covers < 10% of the image); the frozen-gripper filter keeps the
-  # intent (drop windows in which the robot does not move).
+  # The static filter over *all* tracks (the paper's) rejects nearly every fixed-camera window of the
+  # built-in corpus (a static scene; the robot covers < 10% of the image); the frozen-gripper filter keeps
+  # the intent (drop windows in which the robot does not move). data.static_tracks = "foreground" is the
+  # static filter for such scenes (embodiment + object tracks; data/windows.py).
   c.data.filters = ("frozen_gripper", "caption")
   c.data.batch_size = 8
   c.data.num_threads = 8

@@ -23,7 +23,6 @@ import argparse
 import sys
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from hydra0_jax import parallel
@@ -106,10 +105,7 @@ def run(argv: list[str] | None = None) -> dict:
   from hydra0_jax.train import step as step_lib  # noqa: PLC0415
 
   grid = latent_grid(c)
-  # The loop's job (build_job) without its codec and text encoder: latents and context come in ready.
-  mesh = parallel.make_mesh({a: int(c.mesh[a]) for a in parallel.MESH_AXES})
-  model, optim = config_lib.make_world_model(c), config_lib.make_optim(c)
-  job = loop.Job(c, mesh, parallel.resolve_rules(c.mesh.preset), None, model, None, step_lib.make_tx(optim), optim)
+  job = loop.build_job(c, inputs=False)  # latents and context come in ready: no codec, no text encoder
   loop._abstract(job)  # noqa: SLF001 (the loop's own shardings)
   state, frozen = loop._fresh(job, jax.random.key(int(c.seed)))  # noqa: SLF001
   batch_size = int(args.batch) or jax.device_count()

@@ -240,6 +240,20 @@ def dup_up(x, out_dim, factor_t, factor_s, *, first_chunk):
   return x[:, factor_t - 1:] if first_chunk else x
 
 
+def _run_stage(resnets, resample, x, cache):
+  """A stage's residual blocks, then its optional resample, each with its slot of the chunk cache
+  (`None`: the first chunk); the resample's slot is () when there is none."""
+  caches = [None] * (len(resnets) + 1) if cache is None else list(cache)
+  h = x
+  for i, resnet in enumerate(resnets):
+    h, caches[i] = resnet(h, caches[i])
+  if resample is not None:
+    h, caches[-1] = resample(h, caches[-1])
+  else:
+    caches[-1] = ()
+  return h, tuple(caches)
+
+
 class DownBlock(nnx.Module):
   """One encoder stage: `num_res_blocks` residual blocks, then an optional `Resample` (downsampler).
 
@@ -255,17 +269,10 @@ class DownBlock(nnx.Module):
     self.factors = (2 if down_mode == "downsample3d" else 1, 2 if down_mode else 1)
 
   def __call__(self, x, cache=None):
-    caches = [None] * (len(self.resnets) + 1) if cache is None else list(cache)
-    h = x
-    for i, resnet in enumerate(self.resnets):
-      h, caches[i] = resnet(h, caches[i])
-    if self.downsampler is not None:
-      h, caches[-1] = self.downsampler(h, caches[-1])
-    else:
-      caches[-1] = ()
+    h, caches = _run_stage(self.resnets, self.downsampler, x, cache)
     if self.residual:
       h = h + avg_down(x, self.out_dim, *self.factors).astype(h.dtype)
-    return h, tuple(caches)
+    return h, caches
 
 
 class UpBlock(nnx.Module):
@@ -287,17 +294,10 @@ class UpBlock(nnx.Module):
 
   def __call__(self, x, cache=None):
     first_chunk = cache is None
-    caches = [None] * (len(self.resnets) + 1) if cache is None else list(cache)
-    h = x
-    for i, resnet in enumerate(self.resnets):
-      h, caches[i] = resnet(h, caches[i])
-    if self.upsampler is not None:
-      h, caches[-1] = self.upsampler(h, caches[-1])
-    else:
-      caches[-1] = ()
+    h, caches = _run_stage(self.resnets, self.upsampler, x, cache)
     if self.residual:
       h = h + dup_up(x, self.out_dim, *self.factors, first_chunk=first_chunk).astype(h.dtype)
-    return h, tuple(caches)
+    return h, caches
 
 
 class MidBlock(nnx.Module):

@@ -51,8 +51,7 @@ def _tiled(fn, x, *, tile, stride, out_stride, blend, out_size, tile_batch, tile
     if tile_sharding is None:
       mapped = jax.lax.map(fn, stacked, batch_size=min(tile_batch, len(starts)))
     else:
-      parts = tile_sharding.mesh.size // math.prod(tile_sharding.mesh.shape[a] for a in tile_sharding.mesh.axis_names
-                                                   if a not in _spec_axes(tile_sharding.spec))
+      parts = math.prod(tile_sharding.mesh.shape[a] for a in _spec_axes(tile_sharding.spec))  # devices per tile axis
       padded = -len(starts) % parts
       stacked = jnp.concatenate([stacked, jnp.repeat(stacked[:1], padded, axis=0)]) if padded else stacked
       stacked = jax.lax.with_sharding_constraint(stacked, tile_sharding)

@@ -60,15 +60,17 @@ def _log0(*args):
     print(*args, flush=True)
 
 
-def build_job(c) -> Job:
-  """Phases 1 and 3: mesh, model, optimizer (no data, no parameters yet)."""
+def build_job(c, *, inputs: bool = True) -> Job:
+  """Phases 1 and 3: mesh, model, optimizer (no data, no parameters yet); `inputs=False` leaves out the
+  codec and text encoder (callers that feed latents and context, e.g. bench train_step)."""
   mesh_shape = {a: int(c.mesh[a]) for a in ("data", "fsdp", "tensor", "context")}
   mesh = parallel.make_mesh(mesh_shape)
   rules = parallel.resolve_rules(c.mesh.preset)
-  codec = config_lib.make_codec(c)
+  codec = config_lib.make_codec(c) if inputs else None
   model = config_lib.make_world_model(c)
   optim = config_lib.make_optim(c)
-  return Job(c, mesh, rules, codec, model, config_lib.make_text_encoder(c, model), step_lib.make_tx(optim), optim)
+  text_encoder = config_lib.make_text_encoder(c, model) if inputs else None
+  return Job(c, mesh, rules, codec, model, text_encoder, step_lib.make_tx(optim), optim)
 
 
 def _init_fn(job: Job):

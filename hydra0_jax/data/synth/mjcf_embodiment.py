@@ -290,8 +290,8 @@ def _match_options(child: mujoco.MjSpec, parent: mujoco.MjSpec) -> None:
     if hasattr(parent.option, field):
       try:
         setattr(child.option, field, getattr(parent.option, field))
-      except (AttributeError, TypeError):
-        pass
+      except (AttributeError, TypeError):  # read-only or differently typed in this MuJoCo build:
+        pass  # the robot keeps its own value, and attaching reports that field alone
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

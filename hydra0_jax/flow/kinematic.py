@@ -214,13 +214,16 @@ def _recorded_mjx(mjx_model, qpos, mocap_pos, mocap_quat, points: SurfacePoints,
 def recorded_flow(model: mujoco.MjModel, qpos, points: SurfacePoints, camera, width: int, height: int, *,
                   backend: str = "cpu", depth: str | None = "render", mocap_pos=None, mocap_quat=None,
                   tol: float = 0.012, window: int = 3, geomgroup: Sequence[int] = (),
-                  mjx_model: mjx.Model | None = None, batching: str | None = None) -> ActionFlow:
+                  mjx_model: mjx.Model | None = None, batching: str | None = None,
+                  depth_buffer=None) -> ActionFlow:
   """The recorded-data path: states qpos[T, nq] -> body poses -> world points -> per-frame T_CW (cameras
   on bodies follow them) -> projection -> visibility, as an ActionFlow of `points`' N tracks.
 
   backend: "cpu" (C API) or "mjx" (jit-compiled MJX; pass `mjx_model` to reuse one). depth: "render"
   (a `mujoco.Renderer` depth buffer per frame, the paper's test), "ray" (ray casts camera -> point,
   `mj_multiRay` on "cpu", MJX on "mjx"), or None (depth > 0 and inside the image only).
+  depth_buffer: for depth="render", the z-depth frames [T, H, W] (metres) when they are already rendered
+  (the corpus generator renders them for its depth stream); rendered here when None.
   """
   if backend not in ("cpu", "mjx"):
     raise ValueError(f"backend: expected 'cpu' or 'mjx', got {backend!r}")
@@ -244,9 +247,13 @@ def recorded_flow(model: mujoco.MjModel, qpos, points: SurfacePoints, camera, wi
     T_CW = camera_poses_cpu(model, qpos, cid, mocap_pos, mocap_quat)
     if depth == "ray":
       ray_seen = _ray_visible_cpu_frames(model, qpos, mocap_pos, mocap_quat, T_CW, world, points, tol, geomgroup)
-  depth_buffer = None
-  if depth == "render":
+  if depth != "render":
+    depth_buffer = None
+  elif depth_buffer is None:
     depth_buffer = visibility.render_depth(model, qpos, cid, width, height, mocap_pos=mocap_pos, mocap_quat=mocap_quat)
+  elif np.shape(depth_buffer) != (qpos.shape[0], height, width):
+    raise ValueError(f"depth_buffer: expected shape {(qpos.shape[0], height, width)} (frames, height, width), "
+                     f"got {np.shape(depth_buffer)}")
   return kinematic_flow(K, T_CW, world, np.asarray(points.category), width=width, height=height,
                         depth_buffer=depth_buffer, tol=tol, window=window, ray_visible=ray_seen)
 

@@ -135,6 +135,10 @@ def test_recorded_flow_on_the_arm_scene():
   qpos[2, block:block + 3] = cam_pos + 0.35 * direction / np.linalg.norm(direction)
   flow = kinematic.recorded_flow(model, qpos, points, cam, width, height)
   tracks, visible = np.asarray(flow.tracks), np.asarray(flow.visible)
+  # A depth stream rendered beforehand (the corpus generator's) gives the same visibility.
+  given = kinematic.recorded_flow(model, qpos, points, cam, width, height,
+                                  depth_buffer=visibility.render_depth(model, qpos, cam, width, height))
+  assert (np.asarray(given.visible) == visible).all()
   seg = visibility.render_segmentation(model, qpos, cam, width, height)
   on_robot = [np.isin(seg[t][_pixels(tracks[t], width, height)], robot_geoms) for t in range(3)]
   assert visible[0].all() and on_robot[0].mean() > 0.9
@@ -173,6 +177,8 @@ def test_bad_inputs():
     kinematic.recorded_flow(model, qpos, points, "front", 32, 24, backend="gpu")
   with pytest.raises(ValueError, match="depth"):
     kinematic.recorded_flow(model, qpos, points, "front", 32, 24, depth="zbuffer")
+  with pytest.raises(ValueError, match=r"depth_buffer: expected shape \(2, 24, 32\).*got \(2, 32, 24\)"):
+    kinematic.recorded_flow(model, qpos, points, "front", 32, 24, depth_buffer=np.ones((2, 32, 24)))
   K = camera.intrinsics_from_fovy(60, 32, 24)
   world = np.zeros((2, 8, 3))
   with pytest.raises(ValueError, match=r"world_points: expected shape \[T, N, 3\]"):

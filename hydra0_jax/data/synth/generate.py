@@ -273,7 +273,8 @@ def make_episode(preset: Preset | str, seed: int, index: int, *, embodiment: str
       points = surface.points_from_depth(model, frame0, cam, preset.width, preset.height, query, depth[0], seg[0],
                                          roots=list(emb.roots), body_category=categories)
       flow = kinematic.recorded_flow(model, result["qpos"], points, cam, preset.width, preset.height,
-                                     backend="cpu", depth="render", mocap_pos=mocap[0], mocap_quat=mocap[1])
+                                     backend="cpu", depth="render", mocap_pos=mocap[0], mocap_quat=mocap[1],
+                                     depth_buffer=depth)
       K = camera_lib.intrinsics_from_mujoco(model, cam, preset.width, preset.height)
       T_CW = camera_lib.extrinsics_sequence(model, cam, result["qpos"], *mocap)
       if model.nflex:

@@ -12,6 +12,7 @@ import pytest
 from hydra0_jax.data import layout
 from hydra0_jax.data.synth import deformables as dfm
 from hydra0_jax.data.synth import embodiments as emb_lib
+from hydra0_jax.data.synth import flex_tracks
 from hydra0_jax.data.synth import generate as gen
 from hydra0_jax.data.synth import tasks as task_lib
 from hydra0_jax.flow import kinematic
@@ -240,7 +241,7 @@ def test_cloth_tracks_follow_the_flex_vertices_and_the_renderer(episodes):
     for cam, stream in episode.cameras.items():
       tracks, visible = np.asarray(stream.flow.tracks), np.asarray(stream.flow.visible)
       category = np.asarray(stream.flow.category)
-      flex_pixels = np.stack([dfm.render_flex_map(renderer, model, data, cam) for data in frames])
+      flex_pixels = np.stack([flex_tracks.render_flex_map(renderer, model, data, cam) for data in frames])
       query = stream.query_points
       row, col = np.floor(query[:, 1]).astype(int), np.floor(query[:, 0]).astype(int)
       on_cloth = flex_pixels[0, row, col] >= 0
@@ -340,13 +341,13 @@ def test_bad_input():
   with pytest.raises(ValueError, match="rope"):
     dfm.rope_bodies(model, dataclasses.replace(specs[0], kind="rope", name="obj7"))
   with pytest.raises(ValueError, match="depth"):
-    dfm.flex_points_from_depth(model, data, "ext0", 64, 64, np.zeros((3, 2)), np.zeros((32, 32)), np.zeros((64, 64)))
+    flex_tracks.flex_points_from_depth(model, data, "ext0", 64, 64, np.zeros((3, 2)), np.zeros((32, 32)), np.zeros((64, 64)))
   with pytest.raises(ValueError, match="query_uv"):
-    dfm.flex_points_from_depth(model, data, "ext0", 64, 64, np.zeros((3, 3)), np.zeros((64, 64)), np.zeros((64, 64)))
+    flex_tracks.flex_points_from_depth(model, data, "ext0", 64, 64, np.zeros((3, 3)), np.zeros((64, 64)), np.zeros((64, 64)))
   flow = ActionFlow.create(np.zeros((2, 4, 2), np.float32), np.ones((2, 4), bool), np.zeros(4, np.int8),
                            width=64, height=64)
-  occupied = dfm.FlexPoints(np.array([1]), np.zeros((1, 3), int), np.zeros((1, 3, 3)), np.full((1, 3), 1 / 3),
+  occupied = flex_tracks.FlexPoints(np.array([1]), np.zeros((1, 3), int), np.zeros((1, 3, 3)), np.full((1, 3), 1 / 3),
                             np.zeros((1, 3)))
   with pytest.raises(ValueError, match="padding"):
-    dfm.add_flex_tracks(flow, occupied, np.zeros((2, model.nbody, 3)), np.zeros((2, model.nbody, 3, 3)),
+    flex_tracks.add_flex_tracks(flow, occupied, np.zeros((2, model.nbody, 3)), np.zeros((2, model.nbody, 3, 3)),
                         np.eye(3), np.eye(4), np.ones((2, 64, 64), np.float32))

@@ -8,7 +8,7 @@ query-grid pixels of frame 0 are unprojected with the rendered depth and attache
 segmentation shows (`surface.points_from_depth`; category robot 1, objects 2, scene 0), then moved by
 recorded-state forward kinematics and depth-tested per frame (`kinematic.recorded_flow`, C API, depth
 buffer). Cloth pixels show a flex, not a geom: they attach to its triangles instead
-(`deformables.flex_points_from_depth`).
+(`flex_tracks.flex_points_from_depth`).
 
 Episode i of a run with seed S draws everything from `np.random.default_rng([S, i])`, so it is the same
 whatever the worker count or order; `write_episode` is atomic, so a rerun skips finished episodes. Whether
@@ -26,6 +26,7 @@ import numpy as np
 
 from hydra0_jax.data.synth import deformables
 from hydra0_jax.data.synth import embodiments as emb_lib
+from hydra0_jax.data.synth import flex_tracks
 from hydra0_jax.data.synth import objects as obj_lib
 from hydra0_jax.data.synth import real_robots
 from hydra0_jax.data.synth import tasks as task_lib
@@ -278,10 +279,10 @@ def make_episode(preset: Preset | str, seed: int, index: int, *, embodiment: str
       K = camera_lib.intrinsics_from_mujoco(model, cam, preset.width, preset.height)
       T_CW = camera_lib.extrinsics_sequence(model, cam, result["qpos"], *mocap)
       if model.nflex:
-        flex_map = deformables.render_flex_map(renderer, model, frame0, cam)
-        flex_points = deformables.flex_points_from_depth(model, frame0, cam, preset.width, preset.height, query,
+        flex_map = flex_tracks.render_flex_map(renderer, model, frame0, cam)
+        flex_points = flex_tracks.flex_points_from_depth(model, frame0, cam, preset.width, preset.height, query,
                                                          depth[0], flex_map)
-        flow = deformables.add_flex_tracks(flow, flex_points, xpos, xmat, K, T_CW, depth)
+        flow = flex_tracks.add_flex_tracks(flow, flex_points, xpos, xmat, K, T_CW, depth)
       moving = cam == emb_lib.WRIST_CAMERA
       streams[cam] = layout.CameraData(K=K, T_CW=T_CW if moving else T_CW[0], flow=flow, query_points=query,
                                        video=rgb, query_grid=(preset.grid, preset.grid), depth=depth,

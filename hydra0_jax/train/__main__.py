@@ -46,7 +46,8 @@ def main(argv=None) -> int:
   if jax.process_index() == 0:
     print(json.dumps({k: summary[k] for k in ("workdir", "steps", "wall_s", "checkpoints", "samples", "metrics")},
                      indent=1))
-    print("eval: " + json.dumps(summary["eval"], indent=1))
+    headline = {k: v for k, v in summary["eval"].items() if not isinstance(v, list)}  # per window: summary.json
+    print("eval: " + json.dumps(headline, indent=1))
   return 0
 
 

@@ -110,12 +110,15 @@ class Evaluator:
       gt = np.asarray(video, np.uint8)
       psnr = metrics.psnr(generated[:, 1:], gt[:, 1:], data_range=255.0).mean
       ssim = metrics.ssim(generated[:, 1:], gt[:, 1:], data_range=255.0).mean
-      results[f"{split}/psnr"] = float(np.mean(psnr))
-      results[f"{split}/ssim"] = float(np.mean(ssim))
       # The reference a world model must beat: the first frame held still.
       still = np.broadcast_to(gt[:, :1], gt[:, 1:].shape)
-      results[f"{split}/psnr_still"] = float(np.mean(metrics.psnr(still, gt[:, 1:], data_range=255.0).mean))
-      results[f"{split}/ssim_still"] = float(np.mean(metrics.ssim(still, gt[:, 1:], data_range=255.0).mean))
+      scores = {"psnr": psnr, "ssim": ssim, "psnr_still": metrics.psnr(still, gt[:, 1:], data_range=255.0).mean,
+                "ssim_still": metrics.ssim(still, gt[:, 1:], data_range=255.0).mean}
+      for name, per_window in scores.items():
+        per_window = np.asarray(per_window, np.float64).reshape(-1)
+        results[f"{split}/{name}"] = float(np.mean(per_window))
+        # Per window (the same windows for every run of a corpus: two runs compare pair by pair).
+        results[f"{split}/{name}_windows"] = [float(v) for v in per_window]
       results[f"{split}/windows"] = int(len(gt))
       if final and c.eval.flow_epe:
         results.update(_flow_epe(split, generated, gt, flows))

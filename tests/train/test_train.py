@@ -200,6 +200,10 @@ def test_cli_kill_and_resume_continue_like_an_uninterrupted_run(tmp_path):
   videos = [v for k, v in summary["eval"].items() if k.endswith("/video")]
   assert videos and all(os.path.getsize(v) > 0 for v in videos), summary["eval"]
   assert all(np.isfinite(v) for k, v in summary["eval"].items() if k.endswith(("/psnr", "/ssim")))
+  for split in {k.split("/")[0] for k in summary["eval"]}:  # per-window scores, their mean the headline
+    windows = summary["eval"][f"{split}/psnr_windows"]
+    assert len(windows) == summary["eval"][f"{split}/windows"]
+    np.testing.assert_allclose(np.mean(windows), summary["eval"][f"{split}/psnr"], rtol=1e-6)
   reference = _losses(straight)
   assert sorted(reference) == list(range(1, 11))
 

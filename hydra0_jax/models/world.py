@@ -157,7 +157,10 @@ def velocity(model: WorldModel, params: nnx.State, noisy, timesteps, context, co
   """The conditioned DiT: `v[B, K, h, w, C]` for `noisy[B, K, h, w, C]` at `timesteps[B]` or `[B, K]`.
 
   cond: "motion" (M, g) for the motion conditions ((0, 0) means no tracks: mode "none"), "pristine"
-  `[B, K, h, w, C]` for i2v, "latent_actions" `[B, K, action_dim]` for the native-action baseline.
+  `[B, K, h, w, C]` for i2v, "latent_actions" `[B, K, action_dim]` for the native-action baseline. For
+  i2v, "i2v_condition" `[B, K, h, w, 4 + C]` (`conditioning.i2v_motion_condition`), when given, replaces
+  motion + pristine: a chunk of a window (the causal rollout) slices the window's condition, whose
+  frame 0 differs from the other frames.
   """
   c = model.condition
   if c == "none":
@@ -165,13 +168,14 @@ def velocity(model: WorldModel, params: nnx.State, noisy, timesteps, context, co
   if c == "native_action":
     return conditioning.apply(model.dit_config, model.adapter, params, noisy, timesteps, context,
                               latent_actions=_need(cond, "latent_actions", c), **dit_kwargs)
-  m, g = _need(cond, "motion", c)
   if c == "i2v":
-    condition = conditioning.i2v_motion_condition(_need(cond, "pristine", c), m, g)
+    condition = cond.get("i2v_condition")
+    if condition is None:  # frame 0 of `noisy` is the window's first frame
+      condition = conditioning.i2v_motion_condition(_need(cond, "pristine", c), *_need(cond, "motion", c))
     return dit.apply(model.dit_config, params, conditioning.i2v_input(noisy, condition), timesteps, context,
                      **dit_kwargs)
   return conditioning.apply(model.dit_config, model.adapter, params, noisy, timesteps, context,
-                            motion=(m, g), **dit_kwargs)
+                            motion=_need(cond, "motion", c), **dit_kwargs)
 
 
 def _need(cond: Mapping[str, jax.Array], name: str, condition: str):

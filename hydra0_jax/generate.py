@@ -52,6 +52,7 @@ from hydra0_jax.data.video_io import write_mp4  # noqa: E402
 from hydra0_jax.eval import panels  # noqa: E402
 from hydra0_jax.flow import draw  # noqa: E402
 from hydra0_jax.flow.tracks import EMBODIMENT  # noqa: E402
+from hydra0_jax.train import config as config_lib  # noqa: E402
 # The recorded-window route and the run loader live in train/inference.py (re-exported for callers).
 from hydra0_jax.train.inference import (DEFAULT_TRACKS, EpisodeSpec, Loaded, episode_batch,  # noqa: E402, F401
                                         find_window, forward_episode, load_run, parse_episode_spec,
@@ -364,8 +365,7 @@ def main(argv=None) -> int:
       raise ValueError(f"--out: expected a path ending in .mp4, got {args.out!r}")
     loaded = load_run(args.checkpoint, step=args.step, use_ema=not args.no_ema, devices=args.devices)
     c = loaded.config
-    settings = rollout_lib.SampleSettings(num_steps=args.num_steps, shift=float(c.eval.shift), sampler=c.eval.sampler,
-                                          guidance=float(args.guidance))
+    settings = config_lib.make_sample_settings(c, num_steps=args.num_steps, guidance=float(args.guidance))
     key = jax.random.key(args.seed)
     fps = float(c.data.fps)
     summary = {"checkpoint": c.workdir, "step": loaded.step, "out": os.path.abspath(args.out)}

@@ -14,7 +14,8 @@ bidirectional world model denoises the whole window at once:
 `rollout(...)` is one pure function of (params, first frame, tracks, visible, context, key); jit it with
 the static configuration (`jax.jit(functools.partial(rollout, model, codec, settings))`, or use
 `make_rollout`). The command route composes it with `flow.command.make_command_to_flow` in
-`hydra0_jax.generate`. The causal (chunk-by-chunk, KV-cache) rollout of §2.3 builds on the same pieces.
+`hydra0_jax.generate`. The causal model of §2.3 samples chunk by chunk through the KV cache instead
+(`SampleSettings(chunk_frames=7)`, `causal/rollout.py`); everything else is shared.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ import functools
 import jax
 import jax.numpy as jnp
 
+from hydra0_jax.causal import rollout as causal_rollout
 from hydra0_jax.diffusion import samplers, schedule
 from hydra0_jax.flow.motion import pool_to_latent
 from hydra0_jax.flow.tracks import to_normalized
@@ -34,24 +36,41 @@ from hydra0_jax.models import world
 @dataclasses.dataclass(frozen=True)
 class SampleSettings:
   """num_steps / shift / grid: the inference schedule (Wan: 50 steps, shift 5); sampler "unipc" or
-  "euler"; guidance: classifier-free guidance scale on the text (0 or 1: no unconditional pass)."""
+  "euler"; guidance: classifier-free guidance scale on the text (0 or 1: no unconditional pass).
+  chunk_frames: None for the bidirectional model (the whole window at once), else the causal model's
+  chunk in latent frames (7), sampled chunk by chunk through the KV cache (`causal/rollout.py`) with
+  max_frames the attention cap in latent frames, sink chunk included (24; None: the whole window)."""
   num_steps: int = 50
   shift: float = schedule.DEFAULT_SHIFT
   sampler: str = "unipc"
   guidance: float = 0.0
   grid: str = "wan"
+  chunk_frames: int | None = None
+  max_frames: int | None = 24
 
   def __post_init__(self):
     if self.sampler not in ("unipc", "euler"):
       raise ValueError(f"SampleSettings.sampler: expected 'unipc' or 'euler', got {self.sampler!r}")
     if isinstance(self.num_steps, bool) or not isinstance(self.num_steps, int) or self.num_steps < 1:
       raise ValueError(f"SampleSettings.num_steps: expected an integer >= 1, got {self.num_steps!r}")
+    if self.chunk_frames is not None:
+      if self.chunk_frames < 1:
+        raise ValueError(f"SampleSettings.chunk_frames: expected None or >= 1, got {self.chunk_frames}")
+      if self.max_frames is not None and self.max_frames < 2 * self.chunk_frames:
+        raise ValueError(f"SampleSettings.max_frames: expected >= 2 * chunk_frames = {2 * self.chunk_frames} "
+                         f"(the sink chunk + the chunk being generated), got {self.max_frames}")
+      if self.guidance not in (0.0, 1.0):
+        raise ValueError(f"SampleSettings.guidance: the causal rollout samples without guidance (0), got "
+                         f"{self.guidance}: an unconditional pass would need its own KV cache")
 
 
 def sample_latents(model: world.WorldModel, settings: SampleSettings, params, first_latent, cond, context, key,
                    *, num_frames: int) -> jax.Array:
   """Latents `[B, K, h, w, C]` (float32) for the clean first latent `[B, h, w, C]` and a `cond` of
-  `world.velocity` (K = num_frames latent frames)."""
+  `world.velocity` (K = num_frames latent frames); chunk by chunk when `settings.chunk_frames` is set."""
+  if settings.chunk_frames is not None:
+    return causal_rollout.sample_latents(model, settings, params, first_latent, cond, context, key,
+                                         num_frames=num_frames)
   first = jnp.asarray(first_latent, jnp.float32)
   b = first.shape[0]
   noise = jax.random.normal(key, (b, num_frames) + first.shape[1:], jnp.float32)

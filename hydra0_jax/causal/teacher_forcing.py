@@ -22,14 +22,13 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from hydra0_jax.models import attention, conditioning, masks, world
+from hydra0_jax.models import attention, masks, world
 
 
 def two_stream_condition(model: world.WorldModel, cond: Mapping[str, jax.Array]) -> dict:
   """The window's `cond` for the [clean ; noisy] input: every per-frame array repeated along frames (the
   I2V condition built over the window first: its frame 0 differs from the rest)."""
-  if model.condition == "i2v" and "i2v_condition" not in cond:
-    cond = {"i2v_condition": conditioning.i2v_motion_condition(cond["pristine"], *cond["motion"])}
+  cond = world.window_condition(model, cond)
   twice = lambda a: jnp.concatenate([a, a], axis=1)  # noqa: E731
   return {name: (tuple(twice(a) for a in value) if isinstance(value, tuple) else twice(value))
           for name, value in cond.items()}

@@ -178,6 +178,15 @@ def velocity(model: WorldModel, params: nnx.State, noisy, timesteps, context, co
                             motion=_need(cond, "motion", c), **dit_kwargs)
 
 
+def window_condition(model: WorldModel, cond: Mapping[str, jax.Array]) -> Mapping[str, jax.Array]:
+  """`cond` ready to be sliced or repeated along frames: for i2v the condition built over the whole window
+  ("i2v_condition"; its frame 0 differs from the rest); the other conditions are per frame already."""
+  if model.condition != "i2v" or "i2v_condition" in cond:
+    return cond
+  return {"i2v_condition": conditioning.i2v_motion_condition(_need(cond, "pristine", "i2v"),
+                                                             *_need(cond, "motion", "i2v"))}
+
+
 def _need(cond: Mapping[str, jax.Array], name: str, condition: str):
   if name not in cond or cond[name] is None:
     raise ValueError(f"cond: the {condition!r} condition needs {name!r}, got keys {sorted(cond)}")

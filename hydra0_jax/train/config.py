@@ -90,6 +90,10 @@ def base_config() -> ml_collections.ConfigDict:
   c.objective.chunk_frames = 0  # 0: one noise level per sample
   c.objective.text_dropout = 0.0
   c.objective.t_min, c.objective.t_max = 0.0, 1000.0  # timestep range (A14B high-noise expert: 900, 1000)
+  # The causal model (§2.3): [clean ; noisy] teacher forcing, one noise level per chunk_frames (7), attention
+  # capped to max_frames latent frames (24); its evaluation and generation then sample chunk by chunk.
+  c.objective.teacher_forcing = False
+  c.objective.max_frames = 24
 
   c.optim = ml_collections.ConfigDict(dataclasses.asdict(OptimConfig()))
   c.optim.clip_norm = 1.0
@@ -208,7 +212,8 @@ def make_objective(c: ml_collections.ConfigDict) -> Objective:
   o = c.objective
   t_range = None if (float(o.t_min), float(o.t_max)) == (0.0, 1000.0) else (float(o.t_min), float(o.t_max))
   return Objective(timestep_method=o.timestep_method, shift=float(o.shift), chunk_frames=int(o.chunk_frames) or None,
-                   text_dropout=float(o.text_dropout), t_range=t_range)
+                   text_dropout=float(o.text_dropout), t_range=t_range, teacher_forcing=bool(o.teacher_forcing),
+                   max_frames=int(o.max_frames) or None)
 
 
 def make_optim(c: ml_collections.ConfigDict) -> OptimConfig:
@@ -230,6 +235,12 @@ def make_pipeline_config(c: ml_collections.ConfigDict, codec, model: world.World
       num_threads=int(d.num_threads), prefetch=int(d.prefetch), **overrides)
 
 
-def make_sample_settings(c: ml_collections.ConfigDict) -> SampleSettings:
-  e = c.eval
-  return SampleSettings(num_steps=int(e.num_steps), shift=float(e.shift), sampler=e.sampler, guidance=float(e.guidance))
+def make_sample_settings(c: ml_collections.ConfigDict, **overrides) -> SampleSettings:
+  """The evaluation's sampler; a teacher-forced (causal) run samples chunk by chunk with its chunk and cap."""
+  e, o = c.eval, c.objective
+  causal = {}
+  if o.teacher_forcing:
+    causal = dict(chunk_frames=int(o.chunk_frames), max_frames=int(o.max_frames) or None)
+  values = dict(num_steps=int(e.num_steps), shift=float(e.shift), sampler=e.sampler, guidance=float(e.guidance),
+                **causal)
+  return SampleSettings(**{**values, **overrides})

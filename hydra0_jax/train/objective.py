@@ -10,7 +10,9 @@ actions (`models/world.py`).
 
 Noise levels: `sample_sigmas` (diffusion/schedule.py) per sample, or per chunk of latent frames for the
 block-causal stages (`chunk_frames`); with a pinned first frame (every condition but i2v) latent frame 0
-gets sigma = 0 and t = 0 and is left out of the loss. Metrics come per sample, so the loop can report the
+gets sigma = 0 and t = 0 and is left out of the loss. With `teacher_forcing` the causal model of §2.3
+is trained: the clean latents ride along as a second stream that the noisy chunks attend to causally
+(`causal/teacher_forcing.py`). Metrics come per sample, so the loop can report the
 loss per flow mode and per dataset without host work in the step.
 """
 
@@ -22,6 +24,7 @@ from collections.abc import Mapping
 import jax
 import jax.numpy as jnp
 
+from hydra0_jax.causal import teacher_forcing
 from hydra0_jax.diffusion import schedule
 from hydra0_jax.models import world
 
@@ -33,7 +36,10 @@ class Objective:
   """timestep_method / shift / logit_mean / logit_std: the training noise distribution (`sample_sigmas`;
   default Wan's: uniform on the shift-5 grid). chunk_frames: one sigma per chunk of latent frames (None:
   per sample). text_dropout: probability of an empty caption (classifier-free guidance training).
-  t_range: (t_lo, t_hi) truncation of the timesteps, e.g. (900, 1000) for A14B's high-noise expert."""
+  t_range: (t_lo, t_hi) truncation of the timesteps, e.g. (900, 1000) for A14B's high-noise expert.
+  teacher_forcing: train the causal model (§2.3): the [clean ; noisy] two-stream forward under the
+  teacher-forcing mask (`causal/teacher_forcing.py`), one noise level per chunk of chunk_frames (7), the
+  attention capped to max_frames latent frames (24; 0 / None: no cap) as in the KV-cache rollout."""
   timestep_method: str = "shifted"
   shift: float = schedule.DEFAULT_SHIFT
   logit_mean: float = 0.0
@@ -41,6 +47,8 @@ class Objective:
   chunk_frames: int | None = None
   text_dropout: float = 0.0
   t_range: tuple[float, float] | None = None
+  teacher_forcing: bool = False
+  max_frames: int | None = 24
 
   def __post_init__(self):
     if self.timestep_method not in schedule.METHODS:
@@ -48,6 +56,12 @@ class Objective:
                        f"{self.timestep_method!r}")
     if not 0.0 <= float(self.text_dropout) < 1.0:
       raise ValueError(f"Objective.text_dropout: expected a probability in [0, 1), got {self.text_dropout!r}")
+    if self.teacher_forcing and not self.chunk_frames:
+      raise ValueError("Objective.chunk_frames: teacher forcing needs the chunk in latent frames (7), got "
+                       f"{self.chunk_frames!r}")
+    if self.teacher_forcing and self.max_frames and self.max_frames < 2 * self.chunk_frames:
+      raise ValueError(f"Objective.max_frames: expected >= 2 * chunk_frames = {2 * self.chunk_frames} or None, "
+                       f"got {self.max_frames}")
 
 
 def training_sigmas(objective: Objective, key, batch_size: int, num_frames: int) -> jax.Array:
@@ -81,7 +95,12 @@ def loss_terms(model: world.WorldModel, objective: Objective, params, batch: Map
     context = jnp.where(keep[:, None, None], context, jnp.zeros_like(context))
   cond = world.conditions(model, x0, batch)
   dtype = model.dit_config.compute_dtype
-  v = world.velocity(model, params, noisy.astype(dtype), schedule.sigma_to_t(sigma), context.astype(dtype), cond)
+  t = schedule.sigma_to_t(sigma)
+  if objective.teacher_forcing:
+    v = teacher_forcing.velocity(model, params, x0.astype(dtype), noisy.astype(dtype), t, context.astype(dtype), cond,
+                                 chunk_frames=objective.chunk_frames, max_frames=objective.max_frames or None)
+  else:
+    v = world.velocity(model, params, noisy.astype(dtype), t, context.astype(dtype), cond)
 
   predicted = jnp.arange(k) >= (1 if model.pins_first_frame else 0)  # [K]
   err = jnp.square(v.astype(jnp.float32) - schedule.velocity_target(x0, eps))

@@ -13,13 +13,12 @@ import numpy as np
 import pytest
 from causal_helpers import CHUNK, MAX_FRAMES, C, K, window_cond, tiny_inputs, tiny_model, live_params
 
+from hydra0_jax import rollout
 from hydra0_jax.causal import rollout as causal
 from hydra0_jax.diffusion import samplers, schedule
 from hydra0_jax.models import masks, world
-from hydra0_jax.rollout import SampleSettings
 
-SETTINGS = SampleSettings(num_steps=3, sampler="unipc")
-CAUSAL = causal.CausalSettings(chunk_frames=CHUNK, max_frames=MAX_FRAMES)
+SETTINGS = rollout.SampleSettings(num_steps=3, sampler="unipc", chunk_frames=CHUNK, max_frames=MAX_FRAMES)
 
 
 def _reference(model, params, first, cond, context, key):
@@ -54,8 +53,8 @@ def test_cached_rollout_equals_the_masked_full_sequence_reference(condition):
   first, batch, context = tiny_inputs()
   cond = window_cond(model, first, batch)
   key = jax.random.key(7)
-  sample = jax.jit(lambda p, f, cd, ctx, k: causal.causal_sample_latents(model, SETTINGS, CAUSAL, p, f, cd, ctx, k,
-                                                                         num_frames=K))
+  # Through rollout.sample_latents: SampleSettings.chunk_frames selects the causal sampler.
+  sample = jax.jit(lambda p, f, cd, ctx, k: rollout.sample_latents(model, SETTINGS, p, f, cd, ctx, k, num_frames=K))
   got = np.asarray(sample(params, first, cond, context, key))
   want = _reference(model, params, first, cond, context, key)
   assert got.shape == (2, K, 4, 4, C) and np.isfinite(got).all()
@@ -70,8 +69,8 @@ def test_a_later_condition_never_changes_an_earlier_chunk():
   first, batch, context = tiny_inputs(seed=1)
   moved = dict(batch, latent_tracks=batch["latent_tracks"].at[:, 2 * CHUNK:].add(0.3))  # chunks 2, 3 only
   key = jax.random.key(0)
-  runs = [np.asarray(causal.causal_sample_latents(model, SETTINGS, CAUSAL, params, first, window_cond(model, first, b),
-                                                  context, key, num_frames=K)) for b in (batch, moved)]
+  runs = [np.asarray(causal.sample_latents(model, SETTINGS, params, first, window_cond(model, first, b), context,
+                                           key, num_frames=K)) for b in (batch, moved)]
   np.testing.assert_array_equal(runs[0][:, :2 * CHUNK], runs[1][:, :2 * CHUNK])
   assert not np.allclose(runs[0][:, 2 * CHUNK:], runs[1][:, 2 * CHUNK:], atol=1e-4)
 
@@ -82,10 +81,9 @@ def test_bad_settings_name_the_field():
   first, batch, context = tiny_inputs()
   cond = window_cond(model, first, batch)
   with pytest.raises(ValueError, match=r"num_frames: expected a multiple of chunk_frames = 3 latent frames, got 8"):
-    causal.causal_sample_latents(model, SETTINGS, causal.CausalSettings(chunk_frames=3, max_frames=6), params,
-                                 first, cond, context, jax.random.key(0), num_frames=K)
+    causal.sample_latents(model, dataclasses.replace(SETTINGS, chunk_frames=3), params, first, cond, context,
+                          jax.random.key(0), num_frames=K)
   with pytest.raises(ValueError, match=r"guidance: the causal rollout samples without guidance"):
-    causal.causal_sample_latents(model, dataclasses.replace(SETTINGS, guidance=3.0), CAUSAL, params, first, cond,
-                                 context, jax.random.key(0), num_frames=K)
+    dataclasses.replace(SETTINGS, guidance=3.0)
   with pytest.raises(ValueError, match=r"max_frames: expected >= 2 \* chunk_frames = 14"):
-    causal.CausalSettings(chunk_frames=7, max_frames=10)
+    rollout.SampleSettings(chunk_frames=7, max_frames=10)

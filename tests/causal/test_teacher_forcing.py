@@ -4,14 +4,19 @@ the computation the KV-cache rollout makes (tests/causal/test_causal_rollout.py 
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from causal_helpers import CHUNK, MAX_FRAMES, K, window_cond, tiny_inputs, tiny_model, live_params
+from causal_helpers import CHUNK, MAX_FRAMES, K, live_params, tiny_inputs, tiny_model, window_cond
 
 from hydra0_jax.causal import teacher_forcing
 from hydra0_jax.models import masks, world
+from hydra0_jax.train import config as config_lib
+from hydra0_jax.train import objective as objective_lib
+from hydra0_jax.train import step as step_lib
 
 
 @pytest.mark.parametrize("condition", ["side_input", "i2v"])
@@ -47,3 +52,36 @@ def test_bad_shapes_name_the_field():
     teacher_forcing.velocity(model, params, x, x, jnp.zeros(2), context, cond, chunk_frames=CHUNK, max_frames=None)
   with pytest.raises(ValueError, match=r"latents: expected a multiple of chunk_frames = 3 latent frames, got 8"):
     teacher_forcing.velocity(model, params, x, x, jnp.zeros((2, K)), context, cond, chunk_frames=3, max_frames=None)
+
+
+def test_teacher_forced_training_step_learns_and_configures_causal_sampling():
+  model = dataclasses.replace(tiny_model("side_input"), trainable=(".*",))
+  optim = step_lib.OptimConfig(learning_rate=1e-2, warmup_steps=0)
+  tx = step_lib.make_tx(optim)
+  state, frozen = step_lib.split_params(model, live_params(model, seed=4))  # live: the zero head would hide it
+  state = step_lib.init_state(state, tx, jax.random.key(1), ema=False)
+  first, batch, context = tiny_inputs(seed=3)
+  code = jnp.linspace(-1, 1, 2)[:, None, None, None, None]  # learnable latents: a smooth per-sample code
+  batch = dict(batch, latents=jnp.broadcast_to(code * jnp.linspace(-1, 1, 6), (2, K, 4, 4, 6)), context=context,
+               mode=jnp.array([1, 3]), dataset=jnp.zeros((2,), jnp.int32))
+  causal = objective_lib.Objective(chunk_frames=CHUNK, teacher_forcing=True, max_frames=MAX_FRAMES)
+  params = step_lib.merge_params(state["params"], frozen)
+  loss_tf, _ = objective_lib.loss_terms(model, causal, params, batch, jax.random.key(2))
+  loss_bi, _ = objective_lib.loss_terms(model, objective_lib.Objective(chunk_frames=CHUNK), params, batch,
+                                        jax.random.key(2))
+  assert np.isfinite(float(loss_tf)) and not np.isclose(float(loss_tf), float(loss_bi))  # the two-stream forward
+  step = jax.jit(step_lib.make_train_step(model, causal, tx, optim))
+  losses = []
+  for _ in range(30):
+    state, metrics = step(state, frozen, batch)
+    losses.append(float(metrics["loss"]))
+  assert np.mean(losses[-5:]) < 0.8 * np.mean(losses[:5]), losses
+  with pytest.raises(ValueError, match=r"Objective.chunk_frames: teacher forcing needs the chunk"):
+    objective_lib.Objective(teacher_forcing=True)
+  with pytest.raises(ValueError, match=r"Objective.max_frames: expected >= 2 \* chunk_frames = 14 or None, got 10"):
+    objective_lib.Objective(teacher_forcing=True, chunk_frames=7, max_frames=10)
+  c = config_lib.base_config()
+  c.objective.teacher_forcing, c.objective.chunk_frames = True, 7
+  settings = config_lib.make_sample_settings(c)
+  assert (settings.chunk_frames, settings.max_frames) == (7, 24)
+  assert config_lib.make_objective(c).teacher_forcing

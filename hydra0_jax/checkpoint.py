@@ -16,6 +16,9 @@ Resume order (`resume_plan`; the first that applies wins):
       restarted or preempted job continues itself; `resume` and `pretrained` are then ignored);
   (b) "resume": `resume` names another run's checkpoint directory, a step directory inside it, or that
       run's workdir -> start from that step: params, optimizer state, EMA, step, key and data state;
+  (b') "init": `init_from` names another run (as for `resume`) -> its trained parameters (its EMA when
+      asked) and frozen base only; optimizer state, step, key and data start fresh (a new training
+      stage, e.g. the causal conversion of the bidirectional model, paper §2.3);
   (c) "pretrained": `pretrained` names a directory `hydra0_jax.convert.load_pretrained` reads (diffusers,
       official Wan, or converted by `python -m hydra0_jax.convert`) or a frozen/ directory
       (`restore_frozen`) -> the backbone from it, the trainable part fresh;
@@ -407,7 +410,7 @@ def restore_frozen(directory, abstract, *, expect: dict | None = None):
 
 
 class ResumePlan(NamedTuple):
-  """source: "workdir" | "resume" | "pretrained" | "scratch"; path: the checkpoint directory (restore
+  """source: "workdir" | "resume" | "init" | "pretrained" | "scratch"; path: the checkpoint directory (restore
   `step` from it with `Checkpointer`), the pretrained directory, or None; step: int or None."""
   source: str
   path: str | None
@@ -440,7 +443,7 @@ def _committed_steps(directory: str) -> list[int]:
     return reader.all_steps()
 
 
-def _resolve_resume(resume: str) -> ResumePlan:
+def _resolve_resume(resume: str, field: str = "resume") -> ResumePlan:
   for candidate in (resume, checkpoint_dir(resume)):
     steps = _committed_steps(candidate)
     if steps:
@@ -452,7 +455,7 @@ def _resolve_resume(resume: str) -> ResumePlan:
       return ResumePlan("resume", parent, int(name))
     if steps:
       fail(parent, "step", f"one of the committed steps {steps}", int(name))
-  fail("resume", resume, "a checkpoint directory with a committed step, a step directory inside one, "
+  fail(field, resume, "a checkpoint directory with a committed step, a step directory inside one, "
        "or a run's workdir", "none of these" if os.path.exists(resume) else "no such path")
 
 
@@ -467,11 +470,14 @@ def _resolve_pretrained(pretrained: str) -> ResumePlan:
        f"({FINGERPRINT})", "none of these" if os.path.exists(pretrained) else "no such path")
 
 
-def resume_plan(workdir, *, resume=None, pretrained=None) -> ResumePlan:
+def resume_plan(workdir, *, resume=None, pretrained=None, init_from=None) -> ResumePlan:
   """Where a run starts, in this order (the first that applies wins):
   (a) `<workdir>/checkpoints` holds a committed step -> ("workdir", that directory, latest step);
   (b) `resume` (another run's checkpoint directory, a step directory inside it, or its workdir) ->
       ("resume", its checkpoint directory, that step or its latest): params, optimizer, step, data;
+  (b') `init_from` (the same kinds of path) -> ("init", its checkpoint directory, step): that run's
+      trained parameters (and frozen base) only; optimizer, step, key and data start fresh (a new
+      stage from a trained model: the causal conversion of §2.3 from the bidirectional run);
   (c) `pretrained` (a diffusers, official or converted directory, a frozen/ directory, or a workdir
       holding frozen/) ->
       ("pretrained", the directory, None): initialise the backbone from it;
@@ -484,6 +490,9 @@ def resume_plan(workdir, *, resume=None, pretrained=None) -> ResumePlan:
     return ResumePlan("workdir", own, steps[-1])
   if resume is not None:
     return _resolve_resume(os.path.abspath(os.fspath(resume)))
+  if init_from is not None:
+    plan = _resolve_resume(os.path.abspath(os.fspath(init_from)), field="init_from")
+    return ResumePlan("init", plan.path, plan.step)
   if pretrained is not None:
     return _resolve_pretrained(os.path.abspath(os.fspath(pretrained)))
   return ResumePlan("scratch", None, None)

@@ -284,6 +284,12 @@ def test_resume_plan_order(tmp_path):
     plan = checkpoint.resume_plan(work, resume=given, pretrained=diffusers)  # (b) before (c)
     assert plan == ("resume", other_ck, step) and plan.format == "orbax"
     assert plan.frozen == checkpoint.frozen_dir(other)
+    # (b') a new stage from that run's parameters: after resume, before pretrained
+    plan = checkpoint.resume_plan(work, init_from=given, pretrained=diffusers)
+    assert plan == ("init", other_ck, step) and plan.format == "orbax" and plan.frozen == checkpoint.frozen_dir(other)
+    assert checkpoint.resume_plan(work, resume=given, init_from=given).source == "resume"
+  with pytest.raises(ValueError, match=r"init_from.*a checkpoint directory with a committed step"):
+    checkpoint.resume_plan(work, init_from=diffusers)
   with checkpoint.Checkpointer(checkpoint.checkpoint_dir(work), async_save=False) as ckpt:
     ckpt.save(2, small)
   plan = checkpoint.resume_plan(work, resume=other_ck, pretrained=diffusers)  # (a) before all

@@ -30,6 +30,10 @@ def base_config() -> ml_collections.ConfigDict:
   c.workdir = "runs/train"
   c.seed = 0
   c.resume = ""  # another run's checkpoint directory (or a step inside it): start from its state
+  # Another run (as for resume): start a new stage from its trained parameters only (fresh optimizer, step 0,
+  # fresh data order), its EMA when init_from_ema and it kept one: the causal stage from the bidirectional run.
+  c.init_from = ""
+  c.init_from_ema = True
   c.distributed = "auto"  # parallel.initialize_distributed mode: auto | none | slurm | tpu | explicit
 
   c.mesh = ml_collections.ConfigDict()

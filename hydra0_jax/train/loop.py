@@ -92,6 +92,16 @@ def _fresh(job: Job, key, backbone=None):
   return jax.jit(_init_fn(job), out_shardings=(job.state_shardings, job.frozen_shardings))(key, backbone)
 
 
+def _new_stage(job: Job, restored: dict, key) -> dict:
+  """A step-0 train state from another run's trained parameters (`init_from`): its EMA when asked for and
+  kept, fresh optimizer state, EMA copy and key."""
+  params = restored["params"]
+  if bool(job.config.init_from_ema) and restored.get("ema") is not None:
+    params = restored["ema"]
+  init = lambda p, k: step_lib.init_state(p, job.tx, k, ema=job.optim.ema_decay is not None)  # noqa: E731
+  return jax.jit(init, out_shardings=job.state_shardings)(params, key)
+
+
 def _load_backbone(job: Job, path: str):
   from hydra0_jax.convert import load_pretrained  # noqa: PLC0415
 
@@ -114,7 +124,8 @@ def restore_or_init(job: Job, workdir: str):
   """Phase 6: (state, frozen, data_state, source) by the resume order of checkpoint.resume_plan."""
   c = job.config
   abstract_state, abstract_frozen = _abstract(job)
-  plan = checkpoint.resume_plan(workdir, resume=c.resume or None, pretrained=c.model.pretrained or None)
+  plan = checkpoint.resume_plan(workdir, resume=c.resume or None, pretrained=c.model.pretrained or None,
+                                init_from=c.init_from or None)
   key = jax.random.key(int(c.seed))
   if plan.format == "orbax":
     with checkpoint.Checkpointer(plan.path, read_only=True) as reader:
@@ -125,6 +136,8 @@ def restore_or_init(job: Job, workdir: str):
       frozen = checkpoint.restore_frozen(plan.frozen or checkpoint.frozen_dir(workdir), abstract_frozen,
                                          expect=expect)
     _log0(f"restored step {restored.step} from {plan.path} ({plan.source})")
+    if plan.source == "init":
+      return _new_stage(job, restored.state, key), frozen, None, plan
     return restored.state, frozen, restored.data_state, plan
   if plan.format == "frozen":
     backbone = checkpoint.restore_frozen(plan.path, abstract_frozen)

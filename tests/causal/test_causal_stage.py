@@ -1,0 +1,53 @@
+"""The causal stage as a user runs it (paper §2.3): a bidirectional run, then a teacher-forced run started
+from its parameters (`init_from`: its EMA, a fresh optimizer at step 0), whose evaluation samples chunk
+by chunk through the KV cache."""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+
+from hydra0_jax import checkpoint
+from hydra0_jax.train import loop
+from hydra0_jax.train.config import base_config
+
+
+def _config(workdir, root, **changes):
+  c = base_config()
+  c.workdir, c.data.roots = str(workdir), (str(root),)
+  c.data.generate_preset, c.data.generate_episodes, c.data.generate_workers = "tiny", 8, 1
+  c.data.batch_size, c.data.num_threads, c.mesh.data = 2, 1, 1
+  c.model.dim, c.model.ffn_dim, c.model.num_heads, c.model.num_layers = 32, 64, 2, 1
+  c.model.text_dim, c.model.text_len, c.model.codec_stride = 16, 8, 8
+  c.model.trainable, c.model.splat_impl = (".*",), "dense"
+  c.optim.warmup_steps, c.optim.learning_rate, c.optim.ema_decay = 2, 1e-3, 0.5
+  c.train.steps, c.train.log_every, c.train.checkpoint_every = 3, 1, 3
+  c.train.progress, c.train.async_checkpoint = False, False
+  c.eval.num_windows, c.eval.num_steps, c.eval.flow_epe = 0, 1, False
+  for key, value in changes.items():
+    section, name = key.split("__")
+    c[section][name] = value
+  return c.lock()
+
+
+def test_teacher_forced_stage_from_a_bidirectional_run(tmp_path):
+  root, first, causal = tmp_path / "data", tmp_path / "bidirectional", tmp_path / "causal"
+  assert loop.run(_config(first, root))["steps"] == 3
+  c = _config(causal, root, objective__teacher_forcing=True, objective__chunk_frames=1, objective__max_frames=0,
+              train__steps=2, eval__num_windows=1)
+  c.unlock()
+  c.init_from = str(first)
+  c.lock()
+  job = loop.build_job(c)
+  state, _, data_state, plan = loop.restore_or_init(job, str(causal))
+  assert plan.source == "init" and int(state["step"]) == 0 and data_state is None
+  with checkpoint.Checkpointer(checkpoint.checkpoint_dir(first), read_only=True) as reader:
+    source = reader.restore(loop._abstract(job)[0], 3).state
+  for got, want in zip(jax.tree.leaves(state["params"]), jax.tree.leaves(source["ema"])):
+    np.testing.assert_array_equal(np.asarray(got), np.asarray(want))  # the EMA, not the raw parameters
+  assert any(not np.array_equal(np.asarray(a), np.asarray(b))
+             for a, b in zip(jax.tree.leaves(source["ema"]), jax.tree.leaves(source["params"])))
+  summary = loop.run(c)
+  assert (summary["start"], summary["start_step"], summary["steps"]) == ("init", 0, 2)
+  scores = {k: v for k, v in summary["eval"].items() if k.endswith("/psnr")}
+  assert scores and all(np.isfinite(v) for v in scores.values()), summary["eval"]

@@ -1,0 +1,28 @@
+"""GPU experiment: the causal stage (paper §2.3) of configs/small_flow.py.
+
+Starts from the trained bidirectional run (`init_from = runs/small_flow`: its EMA parameters, a fresh
+optimizer) and trains the same model with block-causal teacher forcing: the clean window rides along as
+a second stream, each chunk of 7 latent frames gets its own noise level and attends to the clean chunks
+before it (causal/teacher_forcing.py); attention is capped to 24 latent frames (sink chunk + window). Its
+evaluation, and `python -m hydra0_jax.generate` on it, sample chunk by chunk through the KV cache
+(causal/rollout.py). 81-frame windows are 21 latent frames: 3 chunks.
+"""
+
+import importlib.util
+import os
+
+
+def get_config():
+  path = os.path.join(os.path.dirname(os.path.abspath(__file__)), "small_flow.py")
+  spec = importlib.util.spec_from_file_location("small_flow", path)
+  module = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(module)
+  c = module.get_config()
+  c.workdir = "runs/small_causal"
+  c.init_from = "runs/small_flow"
+  c.objective.teacher_forcing = True
+  c.objective.chunk_frames = 7
+  c.objective.max_frames = 24
+  c.optim.warmup_steps = 100
+  c.optim.total_steps = c.train.steps = 3000
+  return c

@@ -4,7 +4,8 @@
 #   2. train configs/small_flow.py and configs/small_native.py *concurrently* on the one GPU (each gets
 #      half the memory and half the CPU threads), with the same step budget and wall-clock limit, so the
 #      comparison of action flow against the native-action baseline has equal compute;
-#   3. each run ends with its held-out evaluation (PSNR, SSIM, gripper / object EPE vs the tracker floor).
+#   3. each run ends with its held-out evaluation (PSNR, SSIM, gripper / object EPE vs the tracker floor);
+#   4. the paired comparison of the two over the same windows (python -m hydra0_jax.eval.compare).
 # Results (summaries, metrics, sample videos, logs) are copied into $RESULTS.
 # Usage: RESULTS=DIR [EPISODES=240] [STEPS=3000] [MINUTES=4] [WORKERS=...] bash launch/gpu_small_comparison.sh
 set -euo pipefail
@@ -46,5 +47,7 @@ for name in small_flow small_native; do
     [ -f "$v" ] && cp "$v" "$RESULTS/$name.$(basename "$v")"
   done
 done
+# The paired difference over the shared held-out windows (mean, 95% interval, wins).
+python3 -m hydra0_jax.eval.compare runs/small_flow runs/small_native | tee "$RESULTS/compare.jsonl" || true
 echo "total: $(( $(date +%s) - start )) s, status $status" | tee -a "$RESULTS/generate.log"
 exit "$status"

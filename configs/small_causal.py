@@ -8,16 +8,13 @@ evaluation, and `python -m hydra0_jax.generate` on it, sample chunk by chunk thr
 (causal/rollout.py). 81-frame windows are 21 latent frames: 3 chunks.
 """
 
-import importlib.util
 import os
+
+from hydra0_jax.train.config import from_file
 
 
 def get_config():
-  path = os.path.join(os.path.dirname(os.path.abspath(__file__)), "small_flow.py")
-  spec = importlib.util.spec_from_file_location("small_flow", path)
-  module = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(module)
-  c = module.get_config()
+  c = from_file(os.path.join(os.path.dirname(os.path.abspath(__file__)), "small_flow.py"))
   c.workdir = "runs/small_causal"
   c.init_from = "runs/small_flow"
   c.objective.teacher_forcing = True

@@ -6,16 +6,13 @@ the time modulation (Cosmos-Predict 2.5's action conditioning; models/conditioni
 data and budget, so the difference between the two runs is the condition.
 """
 
-import importlib.util
 import os
+
+from hydra0_jax.train.config import from_file
 
 
 def get_config():
-  path = os.path.join(os.path.dirname(os.path.abspath(__file__)), "small_flow.py")
-  spec = importlib.util.spec_from_file_location("small_flow", path)
-  module = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(module)
-  c = module.get_config()
+  c = from_file(os.path.join(os.path.dirname(os.path.abspath(__file__)), "small_flow.py"))
   c.workdir = "runs/small_native"
   c.model.condition = "native_action"
   return c

@@ -10,6 +10,8 @@ optim, train (loop cadence), eval (held-out sampling and metrics).
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
+import os
 
 import ml_collections
 
@@ -210,6 +212,14 @@ def make_text_encoder(c: ml_collections.ConfigDict, model: world.WorldModel):
                        f"{encoder.dim} in {m.text_embeddings}")
     return encoder
   raise ValueError(f"model.text_encoder: expected 'hashed' or 'stored', got {m.text_encoder!r}")
+
+
+def from_file(path: str) -> ml_collections.ConfigDict:
+  """`get_config()` of a config file: for an experiment built on another (configs/small_native.py)."""
+  spec = importlib.util.spec_from_file_location(os.path.splitext(os.path.basename(path))[0], path)
+  module = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(module)
+  return module.get_config()
 
 
 def make_objective(c: ml_collections.ConfigDict) -> Objective:

@@ -1,0 +1,93 @@
+"""`python -m hydra0_jax.bench rollout [--config wan2.2-ti2v-5b|wan2.1-1.3b|cosmos2.5-2b|tiny] [--frames 21
+--height 30 --width 52] [--steps 4] [--modes bidirectional,causal] [--chunk-frames 7 --max-frames 24]`:
+the world model's sampling time, the whole window at once against chunk by chunk through the KV cache.
+
+Paper §4's inference protocol (bf16, batch 1, 81 frames at 480 x 832 = 21 x 30 x 52 latents for the
+Wan2.2 VAE, median of `--iters` after 3 warm-ups), here for the DiT part: `rollout.sample_latents` from
+the first latent, the motion condition (side input, 128 random tracks) and a random text context, with
+random-init parameters (timing does not depend on their values). `--steps` is the number of denoising
+steps (50 for the bidirectional model, 4 for the distilled causal one). One JSON line per mode (bench/
+common): median_s, latent_frames_per_s, peak_device_bytes (null on CPU), compiled_bytes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+from hydra0_jax import rollout
+from hydra0_jax.bench.common import emit, peak_device_bytes, time_fn
+from hydra0_jax.models import configs, world
+
+MODES = ("bidirectional", "causal")
+
+
+def _parse(argv):
+  parser = argparse.ArgumentParser(prog="python -m hydra0_jax.bench rollout")
+  parser.add_argument("--config", default="wan2.2-ti2v-5b")
+  parser.add_argument("--frames", type=int, default=21, help="latent frames")
+  parser.add_argument("--height", type=int, default=30, help="latent rows")
+  parser.add_argument("--width", type=int, default=52, help="latent columns")
+  parser.add_argument("--steps", type=int, default=4)
+  parser.add_argument("--modes", default=",".join(MODES))
+  parser.add_argument("--chunk-frames", type=int, default=7)
+  parser.add_argument("--max-frames", type=int, default=24)
+  parser.add_argument("--tracks", type=int, default=128)
+  parser.add_argument("--dtype", default=None, help="compute dtype (default: the config's; float32 on CPU)")
+  parser.add_argument("--iters", type=int, default=5)
+  args = parser.parse_args(argv)
+  if args.config not in configs.CONFIGS:
+    raise SystemExit(f"bench rollout: --config expected one of {sorted(configs.CONFIGS)}, got {args.config!r}")
+  modes = tuple(m for m in args.modes.split(",") if m)
+  if not modes or any(m not in MODES for m in modes):
+    raise SystemExit(f"bench rollout: --modes expected a comma list of {MODES}, got {args.modes!r}")
+  if "causal" in modes and args.frames % args.chunk_frames:
+    raise SystemExit(f"bench rollout: --frames expected a multiple of --chunk-frames = {args.chunk_frames}, "
+                     f"got {args.frames}")
+  return args, modes
+
+
+def run(argv) -> list[dict]:
+  args, modes = _parse(argv)
+  cfg = configs.CONFIGS[args.config]
+  if cfg.experts:
+    raise SystemExit(f"bench rollout: --config {args.config} has two experts; the world model runs one")
+  dtype = args.dtype or ("float32" if jax.devices()[0].platform == "cpu" else cfg.dtype)
+  cfg = dataclasses.replace(cfg, dtype=dtype)
+  model = world.WorldModel(cfg, condition="side_input", latent_channels=cfg.in_channels, lora_spec=None)
+  params = world.init_params(model, jax.random.key(0))
+  keys = jax.random.split(jax.random.key(1), 4)
+  b, k, h, w, c = 1, args.frames, args.height, args.width, cfg.in_channels
+  first = jax.random.normal(keys[0], (b, h, w, c))
+  batch = dict(latent_tracks=jax.random.uniform(keys[1], (b, k, args.tracks, 2), minval=-0.9, maxval=0.9),
+               latent_visible=jnp.ones((b, k, args.tracks), bool))
+  context = jax.random.normal(keys[2], (b, cfg.text_len, cfg.text_dim))
+  records = []
+  for mode in modes:
+    causal = dict(chunk_frames=args.chunk_frames, max_frames=args.max_frames) if mode == "causal" else {}
+    settings = rollout.SampleSettings(num_steps=args.steps, **causal)
+
+    def sample(params, first, batch, context, key, settings=settings):
+      x0_like = jnp.broadcast_to(first[:, None], (b, k) + first.shape[1:])
+      cond = world.conditions(model, x0_like, batch)
+      return rollout.sample_latents(model, settings, params, first, cond, context, key, num_frames=k)
+
+    compiled = jax.jit(sample).lower(params, first, batch, context, keys[3]).compile()
+    try:
+      analysis = compiled.memory_analysis()
+      compiled_bytes = int(analysis.temp_size_in_bytes + analysis.output_size_in_bytes)
+    except Exception:  # noqa: BLE001 - not every backend implements it
+      compiled_bytes = None
+    timing = time_fn(lambda: compiled(params, first, batch, context, keys[3]), warmup=3, iters=args.iters)
+    config = dict(model=args.config, mode=mode, latents=[b, k, h, w, c], steps=args.steps, dtype=dtype,
+                  tokens=k * (h // cfg.patch[1]) * (w // cfg.patch[2]), **causal)
+    records.append(emit("rollout.sample_latents", config, timing, latent_frames_per_s=b * k / timing["median_s"],
+                        peak_device_bytes=peak_device_bytes(), compiled_bytes=compiled_bytes))
+  return records
+
+
+def main(argv) -> None:
+  run(argv)

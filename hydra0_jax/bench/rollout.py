@@ -38,6 +38,8 @@ def _parse(argv):
   parser.add_argument("--tracks", type=int, default=128)
   parser.add_argument("--dtype", default=None, help="compute dtype (default: the config's; float32 on CPU)")
   parser.add_argument("--iters", type=int, default=5)
+  parser.add_argument("--set", action="append", default=[], metavar="FIELD=INT",
+                      help="override an integer DiTConfig field, e.g. --set num_layers=8 (repeatable)")
   args = parser.parse_args(argv)
   if args.config not in configs.CONFIGS:
     raise SystemExit(f"bench rollout: --config expected one of {sorted(configs.CONFIGS)}, got {args.config!r}")
@@ -47,12 +49,18 @@ def _parse(argv):
   if "causal" in modes and args.frames % args.chunk_frames:
     raise SystemExit(f"bench rollout: --frames expected a multiple of --chunk-frames = {args.chunk_frames}, "
                      f"got {args.frames}")
-  return args, modes
+  overrides = {}
+  for item in args.set:
+    name, _, value = item.partition("=")
+    if name not in {f.name for f in dataclasses.fields(configs.DiTConfig)} or not value.lstrip("-").isdigit():
+      raise SystemExit(f"bench rollout: --set expected FIELD=INT with FIELD a DiTConfig field, got {item!r}")
+    overrides[name] = int(value)
+  return args, modes, overrides
 
 
 def run(argv) -> list[dict]:
-  args, modes = _parse(argv)
-  cfg = configs.CONFIGS[args.config]
+  args, modes, overrides = _parse(argv)
+  cfg = dataclasses.replace(configs.CONFIGS[args.config], **overrides)
   if cfg.experts:
     raise SystemExit(f"bench rollout: --config {args.config} has two experts; the world model runs one")
   dtype = args.dtype or ("float32" if jax.devices()[0].platform == "cpu" else cfg.dtype)
@@ -82,7 +90,7 @@ def run(argv) -> list[dict]:
     except Exception:  # noqa: BLE001 - not every backend implements it
       compiled_bytes = None
     timing = time_fn(lambda: compiled(params, first, batch, context, keys[3]), warmup=3, iters=args.iters)
-    config = dict(model=args.config, mode=mode, latents=[b, k, h, w, c], steps=args.steps, dtype=dtype,
+    config = dict(model=args.config, overrides=overrides, mode=mode, latents=[b, k, h, w, c], steps=args.steps, dtype=dtype,
                   tokens=k * (h // cfg.patch[1]) * (w // cfg.patch[2]), **causal)
     records.append(emit("rollout.sample_latents", config, timing, latent_frames_per_s=b * k / timing["median_s"],
                         peak_device_bytes=peak_device_bytes(), compiled_bytes=compiled_bytes))

@@ -6,7 +6,7 @@ import pytest
 
 from hydra0_jax.bench import rollout as bench_rollout
 
-TINY = ["--config", "tiny", "--frames", "4", "--height", "4", "--width", "4", "--steps", "2", "--chunk-frames", "2",
+TINY = ["--config", "tiny", "--set", "num_layers=1", "--frames", "4", "--height", "4", "--width", "4", "--steps", "2", "--chunk-frames", "2",
         "--max-frames", "4", "--tracks", "8", "--iters", "1"]
 
 
@@ -16,7 +16,7 @@ def test_tiny_run_emits_both_modes():
   for r in records:
     assert r["config"]["latents"] == [1, 4, 4, 4, 4] and r["config"]["tokens"] == 16
     assert 0 < r["median_s"] and r["latent_frames_per_s"] == pytest.approx(4 / r["median_s"])
-  assert records[1]["config"]["chunk_frames"] == 2
+  assert records[1]["config"]["chunk_frames"] == 2 and records[0]["config"]["overrides"] == {"num_layers": 1}
 
 
 def test_bad_arguments_are_named():
@@ -24,5 +24,7 @@ def test_bad_arguments_are_named():
     bench_rollout.run(["--config", "wan9"])
   with pytest.raises(SystemExit, match="--frames expected a multiple of --chunk-frames = 7, got 20"):
     bench_rollout.run(["--config", "tiny", "--frames", "20"])
+  with pytest.raises(SystemExit, match=r"--set expected FIELD=INT with FIELD a DiTConfig field, got 'layers=2'"):
+    bench_rollout.run(["--config", "tiny", "--set", "layers=2"])
   with pytest.raises(SystemExit, match="two experts"):
     bench_rollout.run(["--config", "wan2.2-i2v-a14b"])

@@ -45,15 +45,25 @@ def peak_device_bytes() -> int | None:
   return int(stats.get("peak_bytes_in_use", stats.get("bytes_in_use", 0)))
 
 
-def compiled_temp_bytes(jitted, *args) -> int | None:
-  """XLA's scratch + output size of a compiled function: the memory it needs beyond its inputs."""
+def executable_bytes(compiled) -> int | None:
+  """XLA's scratch + output size of a compiled executable: the memory it needs beyond its inputs (None
+  where the backend has no memory analysis)."""
   try:
-    analysis = jitted.lower(*args).compile().memory_analysis()
+    analysis = compiled.memory_analysis()
   except Exception:  # noqa: BLE001 - not every backend implements it
     return None
   if analysis is None:
     return None
   return int(analysis.temp_size_in_bytes + analysis.output_size_in_bytes)
+
+
+def compiled_temp_bytes(jitted, *args) -> int | None:
+  """`executable_bytes` of a jitted function compiled for `args` (compiles it once more)."""
+  try:
+    compiled = jitted.lower(*args).compile()
+  except Exception:  # noqa: BLE001 - not every backend implements it
+    return None
+  return executable_bytes(compiled)
 
 
 def emit(name: str, config: dict[str, Any], timing: dict[str, float] | None = None, **derived: Any) -> dict:

@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 
 from hydra0_jax import rollout
-from hydra0_jax.bench.common import emit, peak_device_bytes, time_fn
+from hydra0_jax.bench.common import emit, executable_bytes, peak_device_bytes, time_fn
 from hydra0_jax.models import configs, world
 
 MODES = ("bidirectional", "causal")
@@ -84,16 +84,11 @@ def run(argv) -> list[dict]:
       return rollout.sample_latents(model, settings, params, first, cond, context, key, num_frames=k)
 
     compiled = jax.jit(sample).lower(params, first, batch, context, keys[3]).compile()
-    try:
-      analysis = compiled.memory_analysis()
-      compiled_bytes = int(analysis.temp_size_in_bytes + analysis.output_size_in_bytes)
-    except Exception:  # noqa: BLE001 - not every backend implements it
-      compiled_bytes = None
     timing = time_fn(lambda: compiled(params, first, batch, context, keys[3]), warmup=3, iters=args.iters)
     config = dict(model=args.config, overrides=overrides, mode=mode, latents=[b, k, h, w, c], steps=args.steps, dtype=dtype,
                   tokens=k * (h // cfg.patch[1]) * (w // cfg.patch[2]), **causal)
     records.append(emit("rollout.sample_latents", config, timing, latent_frames_per_s=b * k / timing["median_s"],
-                        peak_device_bytes=peak_device_bytes(), compiled_bytes=compiled_bytes))
+                        peak_device_bytes=peak_device_bytes(), compiled_bytes=executable_bytes(compiled)))
   return records
 
 

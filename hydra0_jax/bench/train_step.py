@@ -26,7 +26,7 @@ import jax
 import numpy as np
 
 from hydra0_jax import parallel
-from hydra0_jax.bench.common import emit, peak_device_bytes, time_fn
+from hydra0_jax.bench.common import emit, executable_bytes, peak_device_bytes, time_fn
 from hydra0_jax.bench.dit import dit_flops, matmul_rate
 from hydra0_jax.models import codec as codec_lib
 from hydra0_jax.models import world
@@ -117,8 +117,7 @@ def run(argv: list[str] | None = None) -> dict:
                      out_shardings=(job.state_shardings, None), donate_argnums=(0,))
     batch = parallel.global_batch_from_local(arrays, job.mesh, job.rules)
     compiled = jitted.lower(state, frozen, batch).compile()  # once: its memory analysis, then the steps
-    analysis = compiled.memory_analysis()
-    temp = None if analysis is None else int(analysis.temp_size_in_bytes + analysis.output_size_in_bytes)
+    temp = executable_bytes(compiled)
     holder = {"state": state, "loss": None}
 
     def one_step():

@@ -18,7 +18,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from hydra0_jax.bench.common import emit, peak_device_bytes, time_fn
+from hydra0_jax.bench.common import emit, executable_bytes, peak_device_bytes, time_fn
 from hydra0_jax.models import vae
 
 ALIASES = {"tiny": "tiny-wan2.2-vae"}
@@ -27,11 +27,7 @@ ALIASES = {"tiny": "tiny-wan2.2-vae"}
 def _measure(name, cfg, mode, shape, fn, args, *, iters, compiler_options, **extra):
   """Compiles `fn` once, times the executable and emits the record."""
   compiled = jax.jit(fn).lower(*args).compile(compiler_options or None)
-  try:
-    analysis = compiled.memory_analysis()
-    compiled_bytes = int(analysis.temp_size_in_bytes + analysis.output_size_in_bytes)
-  except Exception:  # noqa: BLE001 - not every backend implements it
-    compiled_bytes = None
+  compiled_bytes = executable_bytes(compiled)
   timing = time_fn(lambda: compiled(*args), warmup=3, iters=iters)
   b, t, h, w, _ = shape
   config = dict(model=cfg.name, mode=mode, frames=t, height=h, width=w, batch=b, dtype=cfg.dtype,

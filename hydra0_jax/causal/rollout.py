@@ -30,11 +30,6 @@ from hydra0_jax.diffusion import samplers, schedule
 from hydra0_jax.models import dit, world
 
 
-def _chunk_slice(x, start, size: int):
-  """x[:, start:start + size] for a traced start (every condition array is [B, K, ...])."""
-  return jax.lax.dynamic_slice_in_dim(x, start, size, axis=1)
-
-
 def _check(model: world.WorldModel, settings, num_frames: int):
   if settings.chunk_frames is None:
     raise ValueError("settings.chunk_frames: expected the causal model's chunk in latent frames, got None")
@@ -71,8 +66,7 @@ def sample_latents(model: world.WorldModel, settings, params, first_latent, cond
   def chunk_step(cache, xs):
     index, chunk_noise = xs
     start = index * cf
-    chunk_cond = {name: (tuple(_chunk_slice(a, start, cf) for a in value) if isinstance(value, tuple)
-                         else _chunk_slice(value, start, cf)) for name, value in cond.items()}
+    chunk_cond = jax.tree.map(lambda a: jax.lax.dynamic_slice_in_dim(a, start, cf, axis=1), cond)
 
     def call(x, t, cache):
       return world.velocity(model, params, x.astype(dtype), t, ctx, chunk_cond, cache=cache, cache_write=index)

@@ -28,10 +28,7 @@ from hydra0_jax.models import attention, masks, world
 def two_stream_condition(model: world.WorldModel, cond: Mapping[str, jax.Array]) -> dict:
   """The window's `cond` for the [clean ; noisy] input: every per-frame array repeated along frames (the
   I2V condition built over the window first: its frame 0 differs from the rest)."""
-  cond = world.window_condition(model, cond)
-  twice = lambda a: jnp.concatenate([a, a], axis=1)  # noqa: E731
-  return {name: (tuple(twice(a) for a in value) if isinstance(value, tuple) else twice(value))
-          for name, value in cond.items()}
+  return jax.tree.map(lambda a: jnp.concatenate([a, a], axis=1), dict(world.window_condition(model, cond)))
 
 
 def velocity(model: world.WorldModel, params: nnx.State, clean, noisy, timesteps, context,

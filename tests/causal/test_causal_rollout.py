@@ -31,7 +31,7 @@ def _reference(model, params, first, cond, context, key):
   for c in range(K // CHUNK):
     frames = (c + 1) * CHUNK
     mask = masks.BlockCausalMask(frames=frames, tokens_per_frame=4, chunk_frames=CHUNK, max_frames=MAX_FRAMES)
-    sub = {k: (tuple(a[:, :frames] for a in v) if isinstance(v, tuple) else v[:, :frames]) for k, v in cond.items()}
+    sub = jax.tree.map(lambda a: a[:, :frames], cond)
     history = jnp.concatenate(done, axis=1) if done else jnp.zeros((b, 0, 4, 4, C))
 
     def velocity_fn(x, t, history=history, mask=mask, sub=sub):

@@ -35,7 +35,7 @@ def test_noisy_stream_equals_the_per_chunk_block_causal_forward(condition):
   for c in range(K // CHUNK):
     lo, hi = c * CHUNK, (c + 1) * CHUNK
     mask = masks.BlockCausalMask(frames=hi, tokens_per_frame=4, chunk_frames=CHUNK, max_frames=MAX_FRAMES)
-    sub = {k: (tuple(a[:, :hi] for a in v) if isinstance(v, tuple) else v[:, :hi]) for k, v in cond.items()}
+    sub = jax.tree.map(lambda a: a[:, :hi], cond)
     x = jnp.concatenate([clean[:, :lo], noisy[:, lo:hi]], axis=1)
     tt = jnp.concatenate([jnp.zeros((2, lo)), t[:, lo:hi]], axis=1)
     want = np.asarray(world.velocity(model, params, x, tt, context, sub, mask=mask))[:, lo:]

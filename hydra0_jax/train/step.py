@@ -32,7 +32,8 @@ from hydra0_jax.train import objective as objective_lib
 
 @dataclasses.dataclass(frozen=True)
 class OptimConfig:
-  """AdamW with linear warm-up then constant or cosine decay, global-norm clipping, optional EMA."""
+  """AdamW with linear warm-up then constant or cosine decay, global-norm clipping, optional EMA (its decay
+  warmed up as min(ema_decay, (1 + t) / (10 + t)) at step t)."""
   learning_rate: float = 1e-4
   warmup_steps: int = 100
   decay: str = "constant"  # "constant" | "cosine"
@@ -136,7 +137,11 @@ def make_train_step(model: world.WorldModel, objective: objective_lib.Objective,
     params = optax.apply_updates(state["params"], updates)
     ema = state["ema"]
     if ema is not None:
-      d = config.ema_decay
+      # Warmed-up decay (DESIGN §1.5): min(decay, (1 + t) / (10 + t)). A fixed decay from a copy of the
+      # random init leaves decay^t of it in the evaluated weights (5% at step 3000 for 0.999); the warm-up
+      # lets the EMA follow the live weights early and reach the configured decay later.
+      t = state["step"].astype(jnp.float32)
+      d = jnp.minimum(config.ema_decay, (1.0 + t) / (10.0 + t))
       ema = jax.tree.map(lambda e, p: (d * e.astype(jnp.float32) + (1 - d) * p.astype(jnp.float32)).astype(e.dtype),
                          ema, params)
     keep = lambda new, old: jax.tree.map(lambda n, o: jnp.where(finite, n, o), new, old)  # noqa: E731

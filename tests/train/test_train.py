@@ -52,7 +52,7 @@ def _setup(condition="side_input", lora_rank=None, trainable=(".*",), ema=None, 
 
 def test_frozen_part_and_optimizer_state_follow_the_filter():
   # A pretrained-like backbone: a non-zero head, so LoRA gets gradients (Wan's zero head gives none).
-  model, state, frozen, step = _setup(lora_rank=4, trainable=world.lora.DEFAULT_TRAINABLE, ema=0.5)
+  model, state, frozen, step = _setup(lora_rank=4, trainable=world.lora.DEFAULT_TRAINABLE, ema=0.15)
   frozen = nnx.from_flat_state([
       (p, v.replace(v.get_value() + 0.05 * jax.random.normal(jax.random.key(3), v.shape)) if isinstance(v, nnx.Param)
        else v) for p, v in nnx.to_flat_state(frozen)])
@@ -63,8 +63,12 @@ def test_frozen_part_and_optimizer_state_follow_the_filter():
   assert opt_leaves == 2 * world.count_params(state["params"])  # Adam's mu and nu over the trainable part only
   before = jax.tree.map(np.asarray, state["params"])
   batch = _batch(jax.random.key(4))
-  for _ in range(3):
+  ema_ref = [np.asarray(x, np.float64) for x in jax.tree.leaves(before)]
+  for t in range(3):
     state, metrics = step(state, frozen, batch)
+    # The warmed-up EMA, in float64: decay_t = min(0.15, (1 + t) / (10 + t)) (0.1, then capped at 0.15).
+    d = min(0.15, (1 + t) / (10 + t))
+    ema_ref = [d * e + (1 - d) * np.asarray(p, np.float64) for e, p in zip(ema_ref, jax.tree.leaves(state["params"]))]
   assert int(state["step"]) == 3 and bool(metrics["finite"])
   changed = [not np.allclose(a, np.asarray(b)) for a, b in zip(jax.tree.leaves(before), jax.tree.leaves(state["params"]))]
   assert any(changed)
@@ -72,6 +76,8 @@ def test_frozen_part_and_optimizer_state_follow_the_filter():
   assert any(np.abs(b).max() > 0 for b in lora_b)  # B left zero-init: LoRA learns
   ema = jax.tree.leaves(state["ema"])
   assert all(e.shape == p.shape for e, p in zip(ema, jax.tree.leaves(state["params"])))
+  for e, ref in zip(ema, ema_ref):
+    np.testing.assert_allclose(np.asarray(e, np.float64), ref, rtol=1e-5, atol=1e-6)
 
 
 @pytest.fixture(scope="module")

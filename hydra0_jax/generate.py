@@ -2,7 +2,7 @@
 
   python -m hydra0_jax.generate --checkpoint WORKDIR [--step N] --out OUT.mp4 [--num-steps 50] [--seed 0]
       [--guidance 0] --episode ROOT:EPISODE_ID[:CAMERA[:WINDOW]] [--command FILE.json] [--num-tracks 128]
-      [--first-frame render|video] [--no-ema] [--devices N]
+      [--first-frame render|video] [--no-ema] [--devices N] [--json PATH]
 
 Two routes, both through `rollout.rollout` (first frame + action flow + caption -> video):
 
@@ -10,7 +10,12 @@ Two routes, both through `rollout.rollout` (first frame + action flow + caption 
   to the episode's first), conditioned as at deployment on the robot's own action flow (embodiment
   tracks only, up to `--num-tracks`, the most training drew) or, for the native-action baseline, on the
   recorded actions. Writes the paper's panel (action-flow overlay / generated / ground truth) and prints
-  PSNR / SSIM of frames 1.. against the ground truth (eval/metrics.py); `train/inference.forward_episode`.
+  PSNR / SSIM of frames 1.. against the ground truth (eval/metrics.py; `train/inference.forward_episode`)
+  with their still-frame references (`psnr_still`, `ssim_still`: the first frame held), and the paper's
+  gripper / object EPE and the whole robot's (§4 "Metrics"; `epe_<pool>` pixels, `epe480_<pool>` at
+  480p, pools gripper / robot / object, None when empty) with the tracker's floor (`floor_`) and the
+  static video (`static_`) as references, as train/evaluate.py scores its windows (eval/tracking.py
+  `window_epe`; a corpus without end-effector flags has no gripper pool).
 - `--command FILE.json` with `--episode` naming the scene: the built-in corpus' scene is rebuilt from the
   episode's (seed, index) (data/synth/generate.py `episode_scene`) at the state of the window's first
   frame; the first frame is rendered there (or taken from the video, `--first-frame video`); the robot's
@@ -27,7 +32,9 @@ Two routes, both through `rollout.rollout` (first frame + action flow + caption 
   simulation starts at the recorded qpos, servo targets and mocap poses with zero velocities; MJX has no
   cylinder-box contact, so colliding cylinders are simulated as their bounding boxes (`mjx_compatible`).
 
-Every output is written atomically (data/video_io.write_mp4). Bad specs raise ValueError naming the field.
+`--json PATH` also writes the printed summary (the metrics above, or the command route's counts) as JSON.
+Every output is written atomically (data/video_io.write_mp4; the JSON through a temporary file and
+os.replace). Bad specs raise ValueError naming the field.
 """
 
 from __future__ import annotations
@@ -47,12 +54,13 @@ import numpy as np  # noqa: E402
 
 from hydra0_jax import rollout as rollout_lib  # noqa: E402
 from hydra0_jax.data import layout, pipeline, windows  # noqa: E402
-from hydra0_jax.data.files import read_json  # noqa: E402
+from hydra0_jax.data.files import read_json, write_json  # noqa: E402
 from hydra0_jax.data.video_io import write_mp4  # noqa: E402
-from hydra0_jax.eval import panels  # noqa: E402
+from hydra0_jax.eval import metrics, panels, tracking  # noqa: E402
 from hydra0_jax.flow import draw  # noqa: E402
 from hydra0_jax.flow.tracks import EMBODIMENT  # noqa: E402
 from hydra0_jax.train import config as config_lib  # noqa: E402
+from hydra0_jax.train.evaluate import reference_flow  # noqa: E402
 # The recorded-window route and the run loader live in train/inference.py (re-exported for callers).
 from hydra0_jax.train.inference import (DEFAULT_TRACKS, EpisodeSpec, Loaded, episode_batch,  # noqa: E402, F401
                                         find_window, forward_episode, load_run, parse_episode_spec,
@@ -341,6 +349,36 @@ def command_panel(video, tracks, visible, category) -> np.ndarray:
   return panels.grid(rows, gap=2)
 
 
+# ----------------------------------------------------------------------------------- scores
+
+
+def episode_scores(result: dict, root: str) -> dict:
+  """The recorded-window route's metrics: PSNR / SSIM (from `forward_episode`), their still-frame
+  references, and the EPE of every pool with its floor and static references (`tracking.window_epe` on
+  the window's full ground-truth flow, fitted to the generated frames' size as train/evaluate.py does)."""
+  generated, gt = result["generated"], result["ground_truth"]
+  still = np.broadcast_to(gt[:1], gt[1:].shape)
+  scores = {"psnr": result["psnr"], "ssim": result["ssim"],
+            "psnr_still": float(metrics.psnr(still, gt[1:], data_range=255.0).mean),
+            "ssim_still": float(metrics.ssim(still, gt[1:], data_range=255.0).mean)}
+  flow = reference_flow(root, result["record"], (gt.shape[2], gt.shape[1]))
+  if flow["end_effector"] is None:
+    print(f"python -m hydra0_jax.generate: warning: {root}: tracks.npz has no per-track end_effector flags (a "
+          f"corpus written before they were recorded): no gripper EPE, the robot and object EPE only",
+          file=sys.stderr)
+  scores.update(tracking.window_epe(generated, gt, flow["tracks"], flow["visible"], flow["category"],
+                                    end_effector=flow["end_effector"]))
+  return scores
+
+
+def _check_json_path(path: str | None) -> None:
+  if path is None:
+    return
+  folder = os.path.dirname(os.path.abspath(path))
+  if not str(path).endswith(".json") or not os.path.isdir(folder):
+    raise ValueError(f"--json: expected a path ending in .json in an existing folder, got {path!r}")
+
+
 # ----------------------------------------------------------------------------------- CLI
 
 
@@ -358,11 +396,13 @@ def main(argv=None) -> int:
   parser.add_argument("--first-frame", choices=("render", "video"), default="render")
   parser.add_argument("--no-ema", action="store_true", help="the live weights even when the run kept an EMA")
   parser.add_argument("--devices", type=int, default=None, help="local devices of the mesh (default: all)")
+  parser.add_argument("--json", default=None, help="also write the printed summary (metrics) to this .json")
   args = parser.parse_args(argv)
   try:
     spec = parse_episode_spec(args.episode)
     if not str(args.out).endswith(".mp4"):
       raise ValueError(f"--out: expected a path ending in .mp4, got {args.out!r}")
+    _check_json_path(args.json)
     loaded = load_run(args.checkpoint, step=args.step, use_ema=not args.no_ema, devices=args.devices)
     c = loaded.config
     settings = config_lib.make_sample_settings(c, num_steps=args.num_steps, guidance=float(args.guidance))
@@ -373,7 +413,7 @@ def main(argv=None) -> int:
       result = forward_episode(loaded, spec, settings=settings, key=key, num_tracks=args.num_tracks)
       write_mp4(args.out, panels.panel(result["ground_truth"], result["generated"], result["tracks"], result["visible"],
                                        result["category"], labels=panels.ROW_LABELS), fps)
-      summary.update(psnr=result["psnr"], ssim=result["ssim"], frames=int(result["generated"].shape[0]))
+      summary.update(episode_scores(result, spec.root), frames=int(result["generated"].shape[0]))
     else:
       result = run_command(loaded, spec, args.command, settings=settings, key=key, num_tracks=args.num_tracks,
                            first_frame=args.first_frame, seed=args.seed)
@@ -386,6 +426,8 @@ def main(argv=None) -> int:
   summary.update(caption=result["caption"], window=f"{result['record']['episode_id']}/{result['record']['camera']}"
                  f"#{result['record']['window_index']}")
   print(json.dumps(summary, indent=1))
+  if args.json is not None:
+    write_json(args.json, summary)  # atomic: a temporary file in the same folder, then os.replace
   return 0
 
 

@@ -95,10 +95,16 @@ def _summary(stdout: str) -> dict:
   return json.loads(stdout[stdout.index("{"):])
 
 
+def _with_gripper(root, record) -> bool:
+  """Whether the window has end-effector tracks visible at its first frame (a gripper EPE to report)."""
+  window = windows.load_window(root, record, load_video=False, load_extras=False).cameras[record["camera"]]
+  return bool(np.any(window.end_effector & np.asarray(window.flow.visible)[0]))
+
+
 def test_episode_cli_writes_the_panel_and_scores(trained_run, tmp_path):
-  record = windows.read_index(trained_run["root"])[0]
-  out = tmp_path / "episode.mp4"
-  done = _generate(trained_run, "--out", str(out), "--episode",
+  record = next(r for r in windows.read_index(trained_run["root"]) if _with_gripper(trained_run["root"], r))
+  out, scores = tmp_path / "episode.mp4", tmp_path / "scores.json"
+  done = _generate(trained_run, "--out", str(out), "--json", str(scores), "--episode",
                    f"{trained_run['root']}:{record['episode_id']}:{record['camera']}:0")
   assert done.returncode == 0, done.stderr[-3000:]
   summary = _summary(done.stdout)
@@ -109,9 +115,27 @@ def test_episode_cli_writes_the_panel_and_scores(trained_run, tmp_path):
   assert summary["frames"] == record["length"] and summary["step"] == STEPS
   assert np.isfinite(summary["psnr"]) and -1.0 <= summary["ssim"] <= 1.0
   # The ground-truth row is the window itself (H.264 twice: close, not equal), below its burned-in label.
-  gt = windows.load_window(trained_run["root"], record).cameras[record["camera"]].video
-  row = frames[:, 2 * record["height"]:]
+  window = windows.load_window(trained_run["root"], record).cameras[record["camera"]]
+  gt, row = window.video, frames[:, 2 * record["height"]:]
   assert float(metrics.psnr(row[:, 24:], gt[:, 24:], data_range=255.0).mean) > 30.0
+  # --json: exactly the printed summary (written atomically: no temporary left beside it), with every metric.
+  assert json.loads(scores.read_text()) == summary and sorted(os.listdir(tmp_path)) == ["episode.mp4", "scores.json"]
+  epe = {f"{tag}{kind}_{pool}" for tag in ("", "floor_", "static_") for kind in ("epe", "epe480")
+         for pool in ("gripper", "robot", "object")}  # this corpus flags its end-effector tracks
+  assert {"psnr", "ssim", "psnr_still", "ssim_still"} | epe <= set(summary)
+  # The still-frame references, recomputed from the window (the run keeps the stored size: the same frames).
+  still = np.broadcast_to(gt[:1], gt[1:].shape)
+  assert summary["psnr_still"] == pytest.approx(float(metrics.psnr(still, gt[1:], data_range=255.0).mean), rel=1e-6)
+  assert summary["ssim_still"] == pytest.approx(float(metrics.ssim(still, gt[1:], data_range=255.0).mean), rel=1e-6)
+  # The static EPE reference, in a loop: every point kept at frame 0, over the pool's tracks visible at
+  # frame 0 and the point-frames visible after it (the gripper: the robot tracks flagged end_effector).
+  tracks, visible = np.asarray(window.flow.tracks), np.asarray(window.flow.visible)
+  robot = (np.asarray(window.flow.category) == 1) & visible[0]
+  for pool, members in (("robot", robot), ("gripper", robot & window.end_effector)):
+    moved = [np.hypot(*(tracks[t, n] - tracks[0, n])) for t in range(1, len(tracks)) for n in np.flatnonzero(members)
+             if visible[t, n]]
+    assert moved and summary[f"static_epe_{pool}"] == pytest.approx(float(np.mean(moved)), rel=1e-4, abs=1e-6)
+    assert summary[f"epe_{pool}"] >= 0.0 and summary[f"floor_epe_{pool}"] >= 0.0
 
 
 def test_command_cli_runs_mjx_and_writes_the_overlay(trained_run, tmp_path):

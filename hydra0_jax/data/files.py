@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import os
 import tempfile
+import threading
 import zipfile
 import zlib
 from typing import Sequence
@@ -56,12 +57,19 @@ def read_json(path: str):
     fail(path, "json", "valid JSON", f"{type(err).__name__}: {err}")
 
 
+# numpy parses .npy headers with ast.literal_eval, which CPython 3.11 (before 3.11.8) does not make thread-safe:
+# two grain reader threads parsing at once raised "SystemError: AST constructor recursion depth mismatch"
+# (seen here, Python 3.11.7, two data threads). Reads of the small track / depth archives are serialised;
+# video decoding, the costly part of loading a window, is not under the lock.
+NPY_LOCK = threading.Lock()
+
+
 def load_npz(path: str, required: Sequence[str], optional: Sequence[str] = ()) -> dict[str, np.ndarray]:
   """Reads only the named fields of an .npz (never unpickling); missing or corrupt files name the file."""
   if not os.path.isfile(path):
     fail(path, "file", "an .npz file", "no such file")
   try:
-    with np.load(path, allow_pickle=False) as archive:
+    with NPY_LOCK, np.load(path, allow_pickle=False) as archive:
       for key in required:
         if key not in archive.files:
           fail(path, key, "a field of this name", f"fields {sorted(archive.files)}")

@@ -32,10 +32,10 @@ import av
 import numpy as np
 
 from hydra0_jax.data import actions, video_io
-from hydra0_jax.data.files import fail, fsync_dir, fsync_tree, load_npz, read_json, require_keys, write_json
+from hydra0_jax.data.files import NPY_LOCK, fail, fsync_dir, fsync_tree, load_npz, read_json, require_keys, write_json
 from hydra0_jax.flow import video as flow_video
 from hydra0_jax.flow.camera import check_camera
-from hydra0_jax.flow.tracks import ActionFlow, validate_flow
+from hydra0_jax.flow.tracks import EMBODIMENT, ActionFlow, validate_flow
 
 FORMAT, FORMAT_VERSION = "hydra0_dataset", 1
 EPISODES = "episodes"
@@ -75,6 +75,10 @@ class CameraData:
   depth_encoding: str = "uint16_mm"  # on disk: "uint16_mm" (millimetres) or "float16" (metres)
   segmentation: np.ndarray | None = None  # [T, H, W] int32 labels
   latents: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)  # codec -> channels-last
+  # [N] bool: the track lies on an end effector (gripper / hand / tool; only embodiment tracks), the gripper
+  # EPE's pool (paper §4 "Metrics"). None: not recorded (corpora written before it; the EPE is then the
+  # whole robot's only).
+  end_effector: np.ndarray | None = None
 
   @property
   def size(self) -> tuple[int, int]:
@@ -173,6 +177,14 @@ def check_camera_data(data: CameraData, num_frames: int, where: str) -> None:
     _array(where, "query_frames", data.query_frames, (n,), "[N]", "i")  # may lie outside a window
   if data.query_grid is not None and (len(data.query_grid) != 2 or int(np.prod(data.query_grid)) > n):
     fail(where, "query_grid", f"(rows, cols) with rows * cols <= N = {n}", data.query_grid)
+  if data.end_effector is not None:
+    flags = np.asarray(data.end_effector)
+    if flags.dtype != np.bool_ or flags.shape != (n,):
+      fail(where, "end_effector", f"bool of shape [N] = ({n},)", f"{flags.dtype} {flags.shape}")
+    stray = np.flatnonzero(flags & (np.asarray(data.flow.category) != EMBODIMENT))
+    if stray.size:
+      fail(where, "end_effector", "True only on embodiment tracks (category 1)",
+           f"True on track {int(stray[0])} of category {int(np.asarray(data.flow.category)[stray[0]])}")
   check_camera(data.K, data.T_CW, name=where, frames=t)
   if np.ndim(data.K) != 2:
     fail(where, "K", "shape [3, 3]", np.shape(data.K))
@@ -390,6 +402,8 @@ def _write_files(folder: str, episode: Episode, *, lossless: bool, crf: int) -> 
     video_io.write_mp4(os.path.join(folder, f"{name}.mp4"), data.video, episode.fps, lossless=lossless, crf=crf)
     # flow.video's native track file plus the queries (flow.video's reader ignores the extra keys).
     grid = {} if data.query_grid is None else {"query_grid": np.asarray(data.query_grid, np.int64)}
+    if data.end_effector is not None:
+      grid["end_effector"] = np.asarray(data.end_effector, bool)
     query_frames = np.zeros(flow.num_points, np.int64) if data.query_frames is None else data.query_frames
     np.savez_compressed(os.path.join(sub, "tracks.npz"), tracks=np.asarray(flow.tracks, np.float32),
                         visible=np.asarray(flow.visible, bool), category=np.asarray(flow.category, np.int8),
@@ -485,12 +499,14 @@ def _read_camera(folder: str, name: str, details: dict, t: int, fps: float, load
   flow = flow_video.load_tracks(tracks_path, layout="native", width=size[0], height=size[1])
   if flow.num_frames != t:
     fail(tracks_path, "tracks", f"{t} frames (num_frames in episode.json)", flow.num_frames)
-  queries = load_npz(tracks_path, ("query_points",), ("query_frames", "query_grid"))
+  queries = load_npz(tracks_path, ("query_points",), ("query_frames", "query_grid", "end_effector"))
   _array(tracks_path, "query_points", queries["query_points"], (flow.num_points, 2), "[N, 2]", "f")
   grid = queries.get("query_grid")
+  # end_effector is optional (files written before it have none: None, the robot-only EPE).
   data = CameraData(K=calibration["K"], T_CW=calibration["T_CW"], flow=flow, query_points=queries["query_points"],
                     query_frames=queries.get("query_frames"),
-                    query_grid=None if grid is None else (int(grid[0]), int(grid[1])))
+                    query_grid=None if grid is None else (int(grid[0]), int(grid[1])),
+                    end_effector=queries.get("end_effector"))
   data.video = _read_video_checked(os.path.join(folder, f"{name}.mp4"), t, size, fps, load_video)
   if not load_extras:
     listed = ["depth.npz"] * (details["depth"] is not None) + ["segmentation.npz"] * bool(details["segmentation"])
@@ -515,7 +531,8 @@ def _read_camera(folder: str, name: str, details: dict, t: int, fps: float, load
     if not os.path.isfile(path):
       fail(path, "file", f"the latents listed in episode.json cameras.{name}.latents", "no such file")
     try:
-      data.latents[codec] = np.load(path, allow_pickle=False)
+      with NPY_LOCK:  # the header parse is not thread-safe on Python 3.11 (data/files.py)
+        data.latents[codec] = np.load(path, allow_pickle=False)
     except (ValueError, OSError, EOFError) as err:
       fail(path, "file", "a readable .npy array", f"{type(err).__name__}: {err}")
   check_camera_data(data, t, sub)

@@ -42,7 +42,7 @@ import grain
 import jax
 import numpy as np
 
-from hydra0_jax.data import layout, windows
+from hydra0_jax.data import files, layout, windows
 from hydra0_jax.flow import sampling
 from hydra0_jax.flow.motion import pool_to_latent
 from hydra0_jax.flow.tracks import PADDING, to_normalized
@@ -183,7 +183,8 @@ def _precomputed(spec: DatasetSpec, record: dict, codec: str) -> np.ndarray:
                       f"{codec}.npy")
   if not os.path.isfile(path):
     raise ValueError(f"{path}: file: expected the precomputed latents of codec {codec!r}, got no such file")
-  latents = np.load(path, mmap_mode="r", allow_pickle=False)
+  with files.NPY_LOCK:  # the header parse is not thread-safe on Python 3.11 (data/files.py)
+    latents = np.load(path, mmap_mode="r", allow_pickle=False)
   k = num_latent_frames(record["length"])
   if latents.ndim == 5:  # one encoding per window, in the camera's window order
     if record["window_index"] >= latents.shape[0]:

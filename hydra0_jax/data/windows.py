@@ -161,7 +161,8 @@ def _resample_camera(data: layout.CameraData, position: np.ndarray, span: slice,
       depth=None if data.depth is None else np.asarray(data.depth)[index][:, rows][:, :, cols],
       depth_encoding=data.depth_encoding,
       segmentation=None if data.segmentation is None else np.asarray(data.segmentation)[index][:, rows][:, :, cols],
-      latents=dict(data.latents) if identity else {})
+      latents=dict(data.latents) if identity else {},
+      end_effector=None if data.end_effector is None else np.asarray(data.end_effector))  # per track: unchanged
 
 
 def resample_episode(episode: layout.Episode, *, fps: float | None = None, size=None, states: str = "nearest",

@@ -1,5 +1,5 @@
 """Full-reference video metrics and track end-point error (paper §4 "Metrics" and Table
-tab:checkpoint_eval; DESIGN §1.9): PSNR, SSIM, and the object / embodiment ("gripper") EPE.
+tab:checkpoint_eval; DESIGN §1.9): PSNR, SSIM, and the gripper / robot / object EPE.
 
 Conventions (fixed here because papers differ, notes data_eval.md §3.4 and §2.4):
 - Videos are `[..., T, H, W, C]`: float in [-1, 1] (DESIGN §3, `data_range=2`) or uint8
@@ -24,6 +24,13 @@ Conventions (fixed here because papers differ, notes data_eval.md §3.4 and §2.
   also reports its EPE at 480p: the distance times 480 / min(W, H), i.e. what the error would be after
   the aspect-preserving resize to the paper's 480-pixel short side (DESIGN §1.10, 480x832); for a
   non-uniform resize the short-side factor is an approximation.
+- EPE pools (`DEFAULT_CATEGORIES`): "gripper" is the paper's gripper EPE (§4 "Metrics", Table
+  tab:checkpoint_eval "Grip. EPE"): the embodiment tracks on an end effector, i.e. flagged in the
+  per-track `end_effector` mask (docs/data_format.md, tracks.npz `end_effector`; the built-in corpus
+  flags the gripper / hand / tool subtree of each effector). "robot" is every embodiment track (links,
+  gripper or hand: what the paper's embodiment flow covers, §2.1), "object" every object track. Pools
+  name category ids plus the pseudo-id `END_EFFECTOR` (3, "embodiment and flagged end_effector"); without
+  a mask (data written before the flag existed) the default pools are robot and object only.
 
 All three are jnp functions with static shapes (jit and vmap freely); validation looks only at shapes,
 dtypes and Python arguments, so it also runs under tracing.
@@ -47,8 +54,15 @@ SSIM_TRUNCATE = 3.5  # scipy.ndimage's truncate that gives radius int(3.5 * 1.5 
 SSIM_K1, SSIM_K2 = 0.01, 0.03
 DEFAULT_MAX_DB = 100.0
 EVAL_SHORT_SIDE = 480  # the paper's 480p evaluation resolution (short side)
+# A pool id beside the track categories (never a category itself): embodiment tracks flagged as lying on
+# an end effector (the gripper of paper §4's gripper EPE).
+END_EFFECTOR = 3
+POOL_IDS = {SCENE: "scene", EMBODIMENT: "embodiment", OBJECT: "object", END_EFFECTOR: "end effector"}
 DEFAULT_CATEGORIES: Mapping[str, tuple[int, ...]] = types.MappingProxyType(
-    {"embodiment": (EMBODIMENT,), "object": (OBJECT,)})
+    {"gripper": (END_EFFECTOR,), "robot": (EMBODIMENT,), "object": (OBJECT,)})
+# The default pools when the data carry no end-effector flags: no gripper pool.
+ROBOT_ONLY_CATEGORIES: Mapping[str, tuple[int, ...]] = types.MappingProxyType(
+    {"robot": (EMBODIMENT,), "object": (OBJECT,)})
 
 
 class VideoScore(NamedTuple):
@@ -202,23 +216,41 @@ def _ssim_frames(a, b, *, low: float, data_range: float) -> jax.Array:
 # ------------------------------------------------------------------------------------------- EPE
 
 
+def default_categories(end_effector) -> Mapping[str, tuple[int, ...]]:
+  """The default pools: gripper, robot and object with end-effector flags, robot and object without."""
+  return ROBOT_ONLY_CATEGORIES if end_effector is None else DEFAULT_CATEGORIES
+
+
 def _check_categories(categories) -> dict[str, tuple[int, ...]]:
   if not isinstance(categories, Mapping) or not categories:
     raise ValueError(f"categories: expected a non-empty mapping name -> category ids, got {categories!r}")
   pools = {}
   for name, ids in categories.items():
     ids = (ids,) if isinstance(ids, numbers.Integral) else tuple(ids)
-    if not ids or any(isinstance(i, bool) or not isinstance(i, numbers.Integral)
-                      or not SCENE <= i <= OBJECT for i in ids):
-      raise ValueError(f"categories[{name!r}]: expected category ids in {{0 scene, 1 embodiment, "
-                       f"2 object}}, got {ids!r}")
+    if not ids or any(isinstance(i, bool) or not isinstance(i, numbers.Integral) or int(i) not in POOL_IDS
+                      for i in ids):
+      raise ValueError(f"categories[{name!r}]: expected category ids in {{0 scene, 1 embodiment, 2 object, "
+                       f"3 end effector}}, got {ids!r}")
     pools[str(name)] = tuple(int(i) for i in ids)
   return pools
 
 
-def check_epe_inputs(pred, gt, visible, category, *, width, height, from_frame, categories,
+def pool_mask(category, end_effector, ids: Sequence[int]):
+  """[..., N] bool: the tracks of one pool. category [..., N]; end_effector [..., N] bool (or None when no
+  pool uses END_EFFECTOR); ids: category ids and / or END_EFFECTOR (embodiment tracks flagged end_effector).
+  jnp, so it also traces; numpy inputs give a jax array (np.asarray it on the host)."""
+  category = jnp.asarray(category)
+  categories = [i for i in ids if i != END_EFFECTOR]
+  member = jnp.isin(category, jnp.asarray(categories, category.dtype)) if categories else jnp.zeros_like(category, bool)
+  if END_EFFECTOR in ids:
+    member = member | ((category == EMBODIMENT) & jnp.asarray(end_effector, bool))
+  return member
+
+
+def check_epe_inputs(pred, gt, visible, category, *, width, height, from_frame, categories, end_effector=None,
                      name: str = "track_epe"):
-  """Shape/dtype/argument checks of `track_epe` (shared with eval.tracking); returns the pools."""
+  """Shape/dtype/argument checks of `track_epe` (shared with eval.tracking); returns the pools (None
+  categories: `default_categories(end_effector)`)."""
   pred, gt = jnp.asarray(pred), jnp.asarray(gt)
   visible, category = jnp.asarray(visible), jnp.asarray(category)
   if gt.ndim < 3 or gt.shape[-1] != 2:
@@ -241,37 +273,50 @@ def check_epe_inputs(pred, gt, visible, category, *, width, height, from_frame, 
   t = gt.shape[-3]
   if isinstance(from_frame, bool) or not isinstance(from_frame, numbers.Integral) or not 0 <= from_frame < t:
     raise ValueError(f"{name}: from_frame: expected an int in [0, {t - 1}] (T = {t}), got {from_frame!r}")
-  return _check_categories(categories)
+  if end_effector is not None:
+    end_effector = jnp.asarray(end_effector)
+    if end_effector.shape != expected or end_effector.dtype != jnp.bool_:
+      raise ValueError(f"{name}: end_effector: expected bool of shape {expected} (one flag per track), got "
+                       f"{end_effector.dtype} {end_effector.shape}")
+  pools = _check_categories(default_categories(end_effector) if categories is None else categories)
+  users = [pool for pool, ids in pools.items() if END_EFFECTOR in ids]
+  if users and end_effector is None:
+    raise ValueError(f"{name}: end_effector: expected per-track end-effector flags [..., N] bool for the pools "
+                     f"{users} (id {END_EFFECTOR}, end effector), got None")
+  return pools
 
 
 def track_epe(pred, gt, visible, category, *, width: int, height: int,
-              categories: Mapping[str, int | Sequence[int]] = DEFAULT_CATEGORIES,
+              categories: Mapping[str, int | Sequence[int]] | None = None, end_effector=None,
               from_frame: int = 1) -> dict[str, EPE]:
   """Mean end-point error per category pool: {pool name: EPE}.
 
   pred, gt: tracks `[..., T, N, 2]` in pixels of a `width x height` image; visible `[..., T, N]` bool,
   the reference's visibility (the predicted occlusion is ignored, as TAP-Vid's position accuracy does);
-  category `[..., N]` (DESIGN §3; padding -1 never counts). categories: pool name -> category id(s),
-  by default embodiment (the paper's gripper EPE, here the whole visible embodiment) and object.
+  category `[..., N]` (DESIGN §3; padding -1 never counts); end_effector `[..., N]` bool or None: the
+  tracks on an end effector (module docstring). categories: pool name -> ids (categories, or END_EFFECTOR
+  for the flagged embodiment tracks); None: gripper (paper §4's gripper EPE), robot (every embodiment
+  track) and object, or robot and object when end_effector is None.
   Point-frames of frames >= from_frame are pooled: EPE = sum of distances / count (NaN when empty).
   """
-  pools = check_epe_inputs(pred, gt, visible, category, width=width, height=height,
-                           from_frame=from_frame, categories=categories)
-  scores = _epe(jnp.asarray(pred), jnp.asarray(gt), jnp.asarray(visible), jnp.asarray(category),
+  pools = check_epe_inputs(pred, gt, visible, category, width=width, height=height, from_frame=from_frame,
+                           categories=categories, end_effector=end_effector)
+  category = jnp.asarray(category)
+  flags = jnp.zeros(category.shape, bool) if end_effector is None else jnp.asarray(end_effector)
+  scores = _epe(jnp.asarray(pred), jnp.asarray(gt), jnp.asarray(visible), category, flags,
                 pools=tuple(pools.items()), from_frame=int(from_frame),
                 scale=EVAL_SHORT_SIDE / min(int(width), int(height)))
   return dict(zip(pools, scores))
 
 
 @functools.partial(jax.jit, static_argnames=("pools", "from_frame", "scale"))
-def _epe(pred, gt, visible, category, *, pools, from_frame: int, scale: float) -> list[EPE]:
+def _epe(pred, gt, visible, category, end_effector, *, pools, from_frame: int, scale: float) -> list[EPE]:
   distance = jnp.linalg.norm(pred - gt, axis=-1)  # [..., T, N]
   frames = jnp.arange(gt.shape[-3]) >= from_frame
   counted = visible & frames[:, None]
   out = []
   for _, ids in pools:
-    member = jnp.isin(category, jnp.asarray(ids, category.dtype))[..., None, :]  # [..., 1, N]
-    mask = counted & member
+    mask = counted & pool_mask(category, end_effector, ids)[..., None, :]  # [..., T, N]
     count = jnp.sum(mask, axis=(-2, -1), dtype=jnp.int32)
     total = jnp.sum(jnp.where(mask, distance, 0.0), axis=(-2, -1))
     mean = jnp.where(count > 0, total / jnp.maximum(count, 1), jnp.nan)

@@ -23,6 +23,7 @@ import cv2
 import jax.numpy as jnp
 import numpy as np
 
+from hydra0_jax.data.files import NPY_LOCK
 from hydra0_jax.flow.tracks import (EMBODIMENT, OBJECT, PADDING, SCENE, ActionFlow, inside_image,
                                     validate_flow)
 
@@ -102,14 +103,15 @@ def save_tracks(path, flow: ActionFlow) -> None:
 
 def _read_arrays(source: str) -> dict[str, np.ndarray]:
   """`.npy` -> {"tracks": array}; `.npz` -> its arrays under canonical names. Never unpickles."""
-  try:
-    loaded = np.load(source, allow_pickle=False)
-  except ValueError as err:  # object arrays need pickle, which we refuse
-    raise ValueError(f"{source}: expected plain numeric arrays (no pickle), got: {err}") from None
-  if isinstance(loaded, np.ndarray):
-    return {"tracks": loaded}
-  with loaded:
-    raw = {key: loaded[key] for key in loaded.files}
+  with NPY_LOCK:  # numpy's header parse is not thread-safe on Python 3.11 (data/files.py)
+    try:
+      loaded = np.load(source, allow_pickle=False)
+    except ValueError as err:  # object arrays need pickle, which we refuse
+      raise ValueError(f"{source}: expected plain numeric arrays (no pickle), got: {err}") from None
+    if isinstance(loaded, np.ndarray):
+      return {"tracks": loaded}
+    with loaded:
+      raw = {key: loaded[key] for key in loaded.files}
   arrays = {}
   for key, value in raw.items():
     canonical = next((name for name, aliases in _KEYS.items() if key in aliases), key)

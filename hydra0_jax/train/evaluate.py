@@ -12,10 +12,18 @@ from the window's first frame; frames 1.. are scored:
 
 - PSNR and SSIM (eval/metrics.py) of the generated against the ground-truth frames, and of the first
   frame held still (`*_still`: the reference a world model has to beat);
-- at the end (`final`), the paper's gripper / object EPE: the generated video is tracked from the
-  ground-truth frame-0 positions with the fallback tracker and compared with the exact ground-truth
-  tracks of the corpus (every embodiment and object track of the window, not just the condition's);
-  the same tracker on the ground-truth video gives the floor (eval/tracking.py).
+- at the end (`final`), the paper's gripper / object EPE and the whole robot's: the generated video is
+  tracked from the ground-truth frame-0 positions with the fallback tracker and compared with the exact
+  ground-truth tracks of the corpus (every embodiment and object track of the window, not just the
+  condition's, fitted to the model resolution as the frames are); `<split>/epe480_gripper` pools the
+  tracks flagged `end_effector` (docs/data_format.md), `_robot` every embodiment track, `_object` the
+  objects'; the same tracker on the ground-truth video gives the floor (`floor_`), a still video the
+  static reference (`static_`) (eval/tracking.py `window_epe`). A corpus without end-effector flags gets
+  the robot and object EPE only, with a warning.
+
+Every per-window score is also kept as `<key>_windows` (one entry per window, None where an EPE pool is
+empty), and `<split>/window_ids` names the windows (`window_id`: dataset, episode, camera, frames), so
+that eval/compare.py pairs two runs window by window.
 
 Sample panels go to `<workdir>/samples/<split>_step<step>.mp4`. Every process runs the (sharded)
 rollout; process 0 writes.
@@ -26,6 +34,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import os
+import warnings
 
 import jax
 import numpy as np
@@ -56,6 +65,25 @@ def held_out_embodiments(root: str) -> set[str]:
 _ENCODE = jax.jit(lambda codec, video: codec.encode(video))  # the codec (a pytree) is an argument
 
 
+def window_id(name: str, record: dict) -> str:
+  """A window's id, stable across runs of one corpus: `<dataset>/<episode>/<camera>/<start>:<stop>` (the
+  dataset as the pipeline names it, the root's folder name; frames of the index's resampled stream)."""
+  start = int(record["start"])
+  return f"{name}/{record['episode_id']}/{record['camera']}/{start}:{start + int(record['length'])}"
+
+
+def reference_flow(root: str, record: dict, resolution) -> dict:
+  """The window's full ground-truth flow for the EPE (every track, not the condition's subset), fitted to
+  `resolution` (W, H) as pipeline.load_sample fits the frames (None: the index's size): {"tracks",
+  "visible", "category", "end_effector" (None when the corpus has no flags)}."""
+  data = windows.load_window(root, record, load_video=False, load_extras=False).cameras[record["camera"]]
+  tracks, visible = np.asarray(data.flow.tracks), np.asarray(data.flow.visible)
+  if resolution is not None and tuple(resolution) != tuple(data.size):
+    _, tracks, visible = pipeline.fit_resolution(None, tracks, visible, data.size, tuple(resolution))
+  return {"tracks": tracks, "visible": visible, "category": np.asarray(data.flow.category),
+          "end_effector": None if data.end_effector is None else np.asarray(data.end_effector, bool)}
+
+
 class Evaluator:
   """`run(state, frozen, step, final) -> {metric: value}` over the fixed evaluation windows."""
 
@@ -67,7 +95,8 @@ class Evaluator:
     self._rollout = rollout_lib.make_rollout(job.model, job.codec, self.settings)
 
   def _load(self) -> dict[str, dict]:
-    """split -> {"batch": collated pipeline batch, "flows": the windows' full ground-truth flows}."""
+    """split -> {"batch": collated pipeline batch, "flows": the windows' full ground-truth flows
+    (`reference_flow`; only with eval.flow_epe), "ids": their `window_id`s}."""
     if self._windows is not None:
       return self._windows
     c, job = self.config, self.job
@@ -76,7 +105,7 @@ class Evaluator:
     out = {}
     for tag, splits, held_out in (("val", tuple(c.data.eval_splits), False),
                                   ("heldout", tuple(c.data.heldout_splits), True)):
-      samples, flows = [], []
+      samples, flows, ids = [], [], []
       for dataset, root in enumerate(c.data.roots):
         spec = pipeline.DatasetSpec(root=root, split=None, keep_only=bool(c.data.eval_keep_only))
         name = os.path.basename(os.path.normpath(root))
@@ -87,10 +116,15 @@ class Evaluator:
           if record["split"] not in splits or (record["embodiment_id"] in held) != held_out:
             continue
           samples.append(pipeline.load_sample(spec, name, dataset, line, record, 0, pcfg))
-          flows.append(windows.load_window(root, record, load_video=False, load_extras=False)
-                       .cameras[record["camera"]].flow)
+          ids.append(window_id(name, record))
+          if c.eval.flow_epe:
+            flows.append(reference_flow(root, record, pcfg.resolution))
+            if flows[-1]["end_effector"] is None:
+              warnings.warn(f"{root}: tracks.npz: no per-track end_effector flags (a corpus written before they "
+                            f"were recorded): no gripper EPE, the robot and object EPE only", stacklevel=2)
       if samples:
-        out[tag] = {"batch": pipeline.collate(samples, pcfg, encode=functools.partial(_ENCODE, job.codec)), "flows": flows}
+        out[tag] = {"batch": pipeline.collate(samples, pcfg, encode=functools.partial(_ENCODE, job.codec)),
+                    "flows": flows, "ids": ids}
     self._windows = out
     return out
 
@@ -120,6 +154,7 @@ class Evaluator:
         # Per window (the same windows for every run of a corpus: two runs compare pair by pair).
         results[f"{split}/{name}_windows"] = [float(v) for v in per_window]
       results[f"{split}/windows"] = int(len(gt))
+      results[f"{split}/window_ids"] = list(item["ids"])  # eval/compare.py pairs runs by these
       if final and c.eval.flow_epe:
         results.update(_flow_epe(split, generated, gt, flows))
       if jax.process_index() == 0:
@@ -133,23 +168,21 @@ class Evaluator:
 
 
 def _flow_epe(split: str, generated: np.ndarray, gt: np.ndarray, flows) -> dict:
-  """Mean gripper (embodiment) and object EPE over the windows, with two references: the tracker's floor
-  (the same tracker on the ground-truth video) and the static baseline (every point kept at its frame-0
-  position: what a video that does not move scores; a tracker that loses a point also freezes it)."""
-  sums: dict[str, list[float]] = {}
-
-  def add(tag, scores):
-    for pool, score in scores.items():
-      if int(score.count):
-        sums.setdefault(f"{split}/{tag}epe_{pool}", []).append(float(score.epe))
-        sums.setdefault(f"{split}/{tag}epe480_{pool}", []).append(float(score.epe_480p))
-
+  """Gripper, robot and object EPE (eval/tracking.py `window_epe`) over the windows: the mean over the
+  windows where a pool has counted points, and every window's value (`<key>_windows`, None where the pool
+  is empty) so that two runs compare window by window. Two references beside it: the tracker's floor (the
+  same tracker on the ground-truth video, `floor_`) and the static baseline (every point kept at its
+  frame-0 position: what a video that does not move scores; a tracker that loses a point also freezes it,
+  `static_`). flows: `reference_flow` per window, in the generated video's pixels."""
+  per_window = []
   for i, flow in enumerate(flows):
-    tracks, visible, category = (np.asarray(flow.tracks), np.asarray(flow.visible), np.asarray(flow.category))
-    for tag, video in (("", generated[i]), ("floor_", gt[i])):
-      add(tag, tracking.flow_epe(video, tracks, visible, category).scores)
-    static = np.broadcast_to(tracks[:1], tracks.shape)
-    height, width = gt.shape[2:4]
-    add("static_", jax.tree.map(np.asarray, metrics.track_epe(static, tracks, visible & visible[:1], category,
-                                                               width=width, height=height)))
-  return {k: float(np.mean(v)) for k, v in sums.items()}
+    per_window.append(tracking.window_epe(generated[i], gt[i], flow["tracks"], flow["visible"], flow["category"],
+                                          end_effector=flow["end_effector"]))
+  out = {}
+  for key in dict.fromkeys(k for record in per_window for k in record):  # in order of first appearance
+    values = [record.get(key) for record in per_window]
+    counted = [v for v in values if v is not None]
+    if counted:  # a pool no window has (no flags in any window, or nothing visible) is not reported
+      out[f"{split}/{key}"] = float(np.mean(counted))
+      out[f"{split}/{key}_windows"] = values
+  return out

@@ -46,6 +46,7 @@ def random_camera(rng, t, width, height, *, rows=3, cols=4, extras=True, moving=
     data.depth_encoding = depth_encoding
     data.segmentation = rng.integers(-1, 9, (t, height, width)).astype(np.int32)
     data.latents = {"wan2.1_vae": rng.normal(size=(1 + (t - 1) // 4, 2, 3, 16)).astype(np.float32)}
+    data.end_effector = (category == 1) & (np.arange(n) % 2 == 0)  # every other robot track (no rng draw)
   return data
 
 
@@ -95,8 +96,9 @@ def test_round_trip_is_bit_exact(tmp_path):
     for field in ("tracks", "visible", "category"):
       np.testing.assert_array_equal(np.asarray(getattr(got.flow, field)), np.asarray(getattr(want.flow, field)))
     assert (got.flow.width, got.flow.height, got.query_grid) == (32, 24, (3, 4))
-    for field in ("K", "T_CW", "query_points", "depth", "segmentation"):
+    for field in ("K", "T_CW", "query_points", "depth", "segmentation", "end_effector"):
       np.testing.assert_array_equal(getattr(got, field), getattr(want, field), err_msg=field)
+    assert got.end_effector.dtype == np.bool_ and got.end_effector.any()
     np.testing.assert_array_equal(got.query_frames, np.zeros(want.flow.num_points))
     assert got.depth_encoding == want.depth_encoding and got.depth.dtype == np.float32
     assert sorted(got.latents) == ["wan2.1_vae"]
@@ -115,6 +117,9 @@ def test_lossy_video_and_optional_fields_absent(tmp_path):
   back = layout.read_episode(tmp_path, "ep0")
   camera = back.cameras["front"]
   assert camera.depth is None and camera.segmentation is None and camera.latents == {}
+  # No end-effector flags (as in files written before them): not in tracks.npz, read back as None.
+  tracks_npz = os.path.join(layout.episode_dir(tmp_path, "ep0"), "front", "tracks.npz")
+  assert camera.end_effector is None and "end_effector" not in np.load(tracks_npz).files
   assert back.success is None and back.seed is None and camera.video.shape == (9, 24, 32, 3)
   with pytest.raises(ValueError, match="even width and height"):
     layout.write_episode(tmp_path, random_episode(rng, "odd", width=33, cameras=("front",)))
@@ -274,6 +279,16 @@ def test_bad_in_memory_episodes_and_manifests(tmp_path):
   episode = random_episode(rng)
   episode.cameras["front"].segmentation = episode.cameras["front"].segmentation.astype(np.int64)
   with pytest.raises(ValueError, match=r"camera 'front': segmentation: expected dtype i32"):
+    layout.write_episode(tmp_path, episode)
+  episode = random_episode(rng)
+  flags = episode.cameras["front"].end_effector
+  flags[np.flatnonzero(np.asarray(episode.cameras["front"].flow.category) == 2)[0]] = True
+  with pytest.raises(ValueError, match=r"camera 'front': end_effector: expected True only on embodiment tracks "
+                     r"\(category 1\), got True on track \d+ of category 2"):
+    layout.write_episode(tmp_path, episode)
+  episode.cameras["front"].end_effector = flags[:-1]
+  with pytest.raises(ValueError, match=r"camera 'front': end_effector: expected bool of shape \[N\] = \(14,\), "
+                     r"got bool \(13,\)"):
     layout.write_episode(tmp_path, episode)
   with pytest.raises(ValueError, match=r"episode_id: expected a name"):
     layout.write_episode(tmp_path, random_episode(rng, ".hidden"))

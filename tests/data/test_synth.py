@@ -1,5 +1,6 @@
-"""Built-in MuJoCo corpus generator (hydra0_jax.data.synth): episodes on disk, exact tracks against the
-rendered segmentation, determinism, resume, embodiments, success predicates, bad input."""
+"""Built-in MuJoCo corpus generator (hydra0_jax.data.synth): episodes on disk, exact tracks (and their
+end-effector flags) against the rendered segmentation, determinism, resume, embodiments, success
+predicates, bad input."""
 
 from __future__ import annotations
 
@@ -20,6 +21,8 @@ from hydra0_jax.flow import surface
 SEED = 5
 # One IK arm, one mocap-welded floating gripper, the held-out SCARA (no wrist camera).
 MIX = ["arm7", "handheld", "scara"]
+# The end effector of each by name (hand + fingers; the whole floating gripper; the SCARA's tool).
+GRIPPER_ROOTS = {"arm7": "hand", "handheld": "umi_hand", "scara": "scara_tool"}
 
 
 @pytest.fixture(scope="module")
@@ -64,7 +67,7 @@ def test_embodiment_tracks_land_on_robot_pixels(corpus):
   """Kinematic tracks (frame-0 depth grid + recorded states) against the independent renderer's
   segmentation at every frame: visible robot tracks must mostly fall on robot geoms' pixels."""
   root, _ = corpus
-  checked = 0
+  checked = gripper_tracks = 0
   for index, name in enumerate(MIX):
     robot_geom, model = _robot_geoms(SEED, index, name)
     episode = layout.read_episode(root, gen.episode_id(index))
@@ -87,7 +90,12 @@ def test_embodiment_tracks_land_on_robot_pixels(corpus):
       labels0 = seg[0, np.floor(data.query_points[:, 1]).astype(int), np.floor(data.query_points[:, 0]).astype(int)]
       on_robot0 = (labels0 >= 0) & robot_geom[np.maximum(labels0, 0)]
       assert np.array_equal(on_robot0, robot)
-  assert checked == 5
+      # end_effector flags the robot tracks whose frame-0 geom is on the named gripper subtree.
+      gripper_body = np.isin(np.arange(model.nbody), surface.body_subtree(model, GRIPPER_ROOTS[name]))
+      on_gripper0 = on_robot0 & gripper_body[model.geom_bodyid[np.maximum(labels0, 0)]]
+      assert data.end_effector is not None and np.array_equal(data.end_effector, on_gripper0), (name, cam)
+      gripper_tracks += int(on_gripper0.sum())
+  assert checked == 5 and gripper_tracks > 0
 
 
 def test_determinism_and_resume(corpus, tmp_path):

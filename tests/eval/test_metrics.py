@@ -173,12 +173,14 @@ def test_psnr_ssim_bad_inputs():
 # --- EPE --------------------------------------------------------------------------------------------
 
 
-def ref_epe(pred, gt, visible, category, ids, from_frame, width, height):
-  """Explicit loop: mean distance over reference-visible point-frames t >= from_frame in the pool."""
+def ref_epe(pred, gt, visible, category, ids, from_frame, width, height, end_effector=None):
+  """Explicit loop: mean distance over reference-visible point-frames t >= from_frame in the pool (ids are
+  categories, or 3: an embodiment track flagged in end_effector)."""
   distances, points = [], set()
   for t in range(from_frame, gt.shape[0]):
     for n in range(gt.shape[1]):
-      if visible[t, n] and int(category[n]) in ids:
+      gripper = end_effector is not None and bool(end_effector[n]) and int(category[n]) == 1
+      if visible[t, n] and (int(category[n]) in ids or (3 in ids and gripper)):
         distances.append(float(np.hypot(*(np.float64(pred[t, n]) - np.float64(gt[t, n])))))
         points.add(n)
   mean = np.mean(distances) if distances else np.nan
@@ -197,16 +199,20 @@ def _random_tracks(rng, t=7, n=40, width=96, height=64):
 def test_track_epe_matches_loop(from_frame):
   rng = np.random.default_rng(5)
   pred, gt, visible, category = _random_tracks(rng)
-  pools = {"embodiment": 1, "object": (2,), "all": (0, 1, 2)}
+  # Flags also on some non-embodiment tracks: the gripper pool must still hold embodiment tracks only.
+  end_effector = rng.random(category.shape) > 0.5
+  pools = {"robot": 1, "object": (2,), "all": (0, 1, 2), "gripper": (3,), "gripper_or_object": (3, 2)}
   got = metrics.track_epe(pred, gt, visible, category, width=96, height=64, categories=pools,
-                          from_frame=from_frame)
+                          end_effector=end_effector, from_frame=from_frame)
   assert set(got) == set(pools)
-  for name, ids in (("embodiment", (1,)), ("object", (2,)), ("all", (0, 1, 2))):
-    mean, mean480, count, points = ref_epe(pred, gt, visible, category, ids, from_frame, 96, 64)
+  for name, ids in (("robot", (1,)), ("object", (2,)), ("all", (0, 1, 2)), ("gripper", (3,)),
+                    ("gripper_or_object", (3, 2))):
+    mean, mean480, count, points = ref_epe(pred, gt, visible, category, ids, from_frame, 96, 64, end_effector)
     assert count > 0
     np.testing.assert_allclose(float(got[name].epe), mean, rtol=1e-5)
     np.testing.assert_allclose(float(got[name].epe_480p), mean480, rtol=1e-5)
     assert int(got[name].count) == count and int(got[name].points) == points
+  assert 0 < int(got["gripper"].points) < int(got["robot"].points)  # a strict subset of the robot's tracks
 
 
 def test_track_epe_batched_default_pools_empty_and_jit():
@@ -214,21 +220,27 @@ def test_track_epe_batched_default_pools_empty_and_jit():
   samples = [_random_tracks(rng) for _ in range(3)]
   pred, gt, visible, category = (np.stack(x) for x in zip(*samples))
   category[1] = np.where(category[1] == 2, 0, category[1])  # sample 1 has no object tracks
-  got = metrics.track_epe(pred, gt, visible, category, width=96, height=64)
-  assert set(got) == {"embodiment", "object"}
+  end_effector = rng.random(category.shape) > 0.4
+  end_effector[2] = False  # sample 2 has no gripper track
+  # Without flags (data written before them): robot and object only.
+  assert set(metrics.track_epe(pred, gt, visible, category, width=96, height=64)) == {"robot", "object"}
+  got = metrics.track_epe(pred, gt, visible, category, width=96, height=64, end_effector=end_effector)
+  assert list(got) == ["gripper", "robot", "object"]
   assert got["object"].epe.shape == (3,)
-  mapped = jax.vmap(lambda *x: metrics.track_epe(*x, width=96, height=64))(pred, gt, visible, category)
-  jitted = jax.jit(lambda *x: metrics.track_epe(*x, width=96, height=64))(pred, gt, visible, category)
+  fn = lambda *x: metrics.track_epe(*x[:4], width=96, height=64, end_effector=x[4])  # noqa: E731
+  mapped = jax.vmap(fn)(pred, gt, visible, category, end_effector)
+  jitted = jax.jit(fn)(pred, gt, visible, category, end_effector)
   for b in range(3):
-    for name, ids in (("embodiment", (1,)), ("object", (2,))):
-      mean, _, count, points = ref_epe(pred[b], gt[b], visible[b], category[b], ids, 1, 96, 64)
+    for name, ids in (("gripper", (3,)), ("robot", (1,)), ("object", (2,))):
+      mean, _, count, points = ref_epe(pred[b], gt[b], visible[b], category[b], ids, 1, 96, 64, end_effector[b])
       for result in (got, mapped, jitted):
         assert int(result[name].count[b]) == count and int(result[name].points[b]) == points
         np.testing.assert_allclose(float(result[name].epe[b]), mean, rtol=1e-5)  # NaN == NaN here
   assert int(got["object"].count[1]) == 0 and np.isnan(float(got["object"].epe[1]))
+  assert int(got["gripper"].count[2]) == 0 and np.isnan(float(got["gripper"].epe[2]))
   # Perfect predictions: zero error wherever something is counted.
   perfect = metrics.track_epe(gt, gt, visible, category, width=96, height=64)
-  assert float(perfect["embodiment"].epe.max()) == 0.0
+  assert float(perfect["robot"].epe.max()) == 0.0
 
 
 def test_track_epe_bad_inputs():
@@ -245,8 +257,14 @@ def test_track_epe_bad_inputs():
     metrics.track_epe(pred, gt, visible, category, from_frame=7, **kw)
   with pytest.raises(ValueError, match="height: expected a positive int"):
     metrics.track_epe(pred, gt, visible, category, width=96, height=0)
-  with pytest.raises(ValueError, match=r"categories\['gripper'\]: expected category ids in .* got \(3,\)"):
-    metrics.track_epe(pred, gt, visible, category, categories={"gripper": 3}, **kw)
+  with pytest.raises(ValueError, match=r"categories\['gripper'\]: expected category ids in .* got \(4,\)"):
+    metrics.track_epe(pred, gt, visible, category, categories={"gripper": 4}, end_effector=visible[0], **kw)
+  with pytest.raises(ValueError, match=r"end_effector: expected per-track end-effector flags .* pools \['hand'\] "
+                     r"\(id 3, end effector\), got None"):
+    metrics.track_epe(pred, gt, visible, category, categories={"hand": 3, "object": 2}, **kw)
+  with pytest.raises(ValueError, match=r"end_effector: expected bool of shape \(40,\) \(one flag per track\), "
+                     r"got int8 \(40,\)"):
+    metrics.track_epe(pred, gt, visible, category, end_effector=category, **kw)
   with pytest.raises(ValueError, match="categories: expected a non-empty mapping"):
     metrics.track_epe(pred, gt, visible, category, categories={}, **kw)
   with pytest.raises(ValueError, match="track_epe: gt: expected a floating dtype, got int32"):

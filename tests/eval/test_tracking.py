@@ -1,6 +1,6 @@
 """Tests for hydra0_jax.eval.tracking: a synthetic video of textured squares moving on a static textured
 background, rendered in numpy with known exact (integer) trajectories, tracked by the Lucas-Kanade
-fallback; the EPE of a copy whose object square jumps by a known offset must be that offset."""
+fallback; the EPE of a copy whose object or gripper square jumps by a known offset must be that offset."""
 
 from __future__ import annotations
 
@@ -12,9 +12,12 @@ from hydra0_jax.eval import tracking
 from hydra0_jax.flow.tracks import EMBODIMENT, OBJECT, SCENE
 
 T, H, W, SIDE = 10, 128, 160, 36
-# Top-left corners (x, y) at frame 0 and the per-frame step, in pixels (kept apart, inside the image).
-SQUARES = {EMBODIMENT: ((8, 8), (2, 1)), OBJECT: ((100, 70), (-1, 2))}
+# name: (category, top-left corner (x, y) at frame 0, per-frame step) in pixels (kept apart, inside the
+# image). The robot is two squares: its arm and its gripper (flagged end_effector).
+SQUARES = {"arm": (EMBODIMENT, (8, 8), (2, 1)), "gripper": (EMBODIMENT, (8, 80), (1, 1)),
+           "object": (OBJECT, (100, 70), (-1, 2))}
 INTERIOR = (12, 18, 24)  # query offsets inside a square: its texture fills the 21-pixel LK window
+N_PER = len(INTERIOR) ** 2  # tracks per square, in SQUARES order, then two scene points
 
 
 def _texture(rng, h, w):
@@ -24,10 +27,10 @@ def _texture(rng, h, w):
   return np.rint(tex * 255).astype(np.uint8)
 
 
-def _corners(category, offset=(0, 0)):
+def _corners(name, offset=(0, 0)):
   """[T, 2] integer top-left corners; `offset` is added from frame 1 on (a jump after the query frame)."""
-  start, step = (np.asarray(v) for v in SQUARES[category])
-  corners = start[None] + np.arange(T)[:, None] * step[None]
+  _, start, step = SQUARES[name]
+  corners = np.asarray(start)[None] + np.arange(T)[:, None] * np.asarray(step)[None]
   corners[1:] += np.asarray(offset)
   return corners
 
@@ -35,33 +38,36 @@ def _corners(category, offset=(0, 0)):
 def render(offsets=None, seed=0):
   rng = np.random.default_rng(seed)
   background = _texture(rng, H, W)
-  textures = {c: _texture(rng, SIDE, SIDE) for c in SQUARES}
+  textures = {name: _texture(rng, SIDE, SIDE) for name in SQUARES}
   video = np.repeat(background[None], T, axis=0)
-  for c in SQUARES:
-    for t, (x, y) in enumerate(_corners(c, (offsets or {}).get(c, (0, 0)))):
-      video[t, y:y + SIDE, x:x + SIDE] = textures[c]
+  for name in SQUARES:
+    for t, (x, y) in enumerate(_corners(name, (offsets or {}).get(name, (0, 0)))):
+      video[t, y:y + SIDE, x:x + SIDE] = textures[name]
   return video
 
 
 def ground_truth():
-  """Reference flow: a 3x3 grid inside each square (exact pixel-centre trajectories) plus scene points."""
-  tracks, category = [], []
-  for c in SQUARES:
-    corners = _corners(c)
+  """Reference flow: a 3x3 grid inside each square (exact pixel-centre trajectories) plus scene points;
+  (tracks, visible, category, end_effector: the gripper square's tracks)."""
+  tracks, category, end_effector = [], [], []
+  for name, (c, _, _) in SQUARES.items():
+    corners = _corners(name)
     for dy in INTERIOR:
       for dx in INTERIOR:
         tracks.append(corners + np.asarray([dx + 0.5, dy + 0.5]))
         category.append(c)
-  for u, v in ((140.5, 10.5), (20.5, 110.5)):  # static background points
+        end_effector.append(name == "gripper")
+  for u, v in ((140.5, 10.5), (70.5, 110.5)):  # static background points
     tracks.append(np.tile([u, v], (T, 1)))
     category.append(SCENE)
+    end_effector.append(False)
   tracks = np.stack(tracks, axis=1).astype(np.float32)  # [T, N, 2]
-  return tracks, np.ones(tracks.shape[:2], bool), np.asarray(category, np.int8)
+  return tracks, np.ones(tracks.shape[:2], bool), np.asarray(category, np.int8), np.asarray(end_effector)
 
 
 def test_track_video_follows_known_trajectories():
   video = render()
-  gt_tracks, _, _ = ground_truth()
+  gt_tracks, *_ = ground_truth()
   tracks, visible = tracking.track_video(video, gt_tracks[0])
   assert tracks.shape == gt_tracks.shape and tracks.dtype == np.float32
   assert visible.shape == gt_tracks.shape[:2]
@@ -72,37 +78,47 @@ def test_track_video_follows_known_trajectories():
 
 def test_tracker_floor_is_small_and_counts_exclude_invisible():
   video = render()
-  gt_tracks, gt_visible, category = ground_truth()
-  n_per = len(INTERIOR) ** 2
-  # Point 0 (embodiment) is invisible at frame 0: not tracked, not scored, even with absurd positions.
-  # Point n_per (object) is occluded in the reference from frame 5 on: those point-frames do not count.
+  gt_tracks, gt_visible, category, end_effector = ground_truth()
+  first_object = 2 * N_PER
+  # Point 0 (the arm) is invisible at frame 0: not tracked, not scored, even with absurd positions.
+  # The first object point is occluded in the reference from frame 5 on: those point-frames do not count.
   gt_visible[0, 0] = False
   gt_tracks[1:, 0] += 50.0
-  gt_visible[5:, n_per] = False
-  gt_tracks[5:, n_per] += 50.0
-  floor = tracking.tracker_floor(video, gt_tracks, gt_visible, category)
-  emb, obj = floor.scores["embodiment"], floor.scores["object"]
-  assert float(emb.epe) < 0.1 and float(obj.epe) < 0.1  # the floor: LK is near exact on integer motion
-  assert int(emb.count) == (n_per - 1) * (T - 1) and int(emb.points) == n_per - 1
-  assert int(obj.count) == n_per * (T - 1) - (T - 5) and int(obj.points) == n_per
-  np.testing.assert_allclose(float(emb.epe_480p), float(emb.epe) * 480 / H, rtol=1e-6)
+  gt_visible[5:, first_object] = False
+  gt_tracks[5:, first_object] += 50.0
+  floor = tracking.tracker_floor(video, gt_tracks, gt_visible, category, end_effector=end_effector)
+  assert list(floor.scores) == ["gripper", "robot", "object"]
+  grip, robot, obj = floor.scores["gripper"], floor.scores["robot"], floor.scores["object"]
+  assert max(float(grip.epe), float(robot.epe), float(obj.epe)) < 0.1  # LK is near exact on integer motion
+  assert int(grip.count) == N_PER * (T - 1) and int(grip.points) == N_PER
+  assert int(robot.count) == (2 * N_PER - 1) * (T - 1) and int(robot.points) == 2 * N_PER - 1
+  assert int(obj.count) == N_PER * (T - 1) - (T - 5) and int(obj.points) == N_PER
+  np.testing.assert_allclose(float(robot.epe_480p), float(robot.epe) * 480 / H, rtol=1e-6)
   expected_queried = category != SCENE
   expected_queried[0] = False
   np.testing.assert_array_equal(floor.queried, expected_queried)
   assert not floor.visible[:, ~expected_queried].any()
   # The tracked positions are reported: the occluded point's are real, not the reference's +50.
-  np.testing.assert_allclose(floor.tracks[5:, n_per], gt_tracks[5:, n_per] - 50.0, atol=0.1)
+  np.testing.assert_allclose(floor.tracks[5:, first_object], gt_tracks[5:, first_object] - 50.0, atol=0.1)
 
 
 def test_flow_epe_measures_a_known_offset():
-  offset = np.asarray([3, -2])
+  offset, jump = np.asarray([3, -2]), np.asarray([2, 2])
   gt_video = render()
-  generated = render(offsets={OBJECT: tuple(offset)})  # same frame 0; the object jumps at frame 1
+  # Same frame 0; from frame 1 the object and the gripper jump, the arm moves as commanded.
+  generated = render(offsets={"object": tuple(offset), "gripper": tuple(jump)})
   np.testing.assert_array_equal(generated[0], gt_video[0])
-  gt_tracks, gt_visible, category = ground_truth()
-  result = tracking.flow_epe(generated, gt_tracks, gt_visible, category)
-  assert float(result.scores["embodiment"].epe) < 0.1  # this square moved as commanded
+  gt_tracks, gt_visible, category, end_effector = ground_truth()
+  result = tracking.flow_epe(generated, gt_tracks, gt_visible, category, end_effector=end_effector)
+  assert float(result.scores["gripper"].epe) == pytest.approx(np.hypot(*jump), abs=0.1)
+  # The robot pools the arm (exact) and the gripper: half its points, so half the gripper's error.
+  assert float(result.scores["robot"].epe) == pytest.approx(np.hypot(*jump) / 2, abs=0.1)
   assert float(result.scores["object"].epe) == pytest.approx(np.hypot(*offset), abs=0.1)
+  # Without flags (data written before them): robot and object only, the same values.
+  unflagged = tracking.flow_epe(generated, gt_tracks, gt_visible, category)
+  assert list(unflagged.scores) == ["robot", "object"]
+  for pool in ("robot", "object"):
+    np.testing.assert_allclose(float(unflagged.scores[pool].epe), float(result.scores[pool].epe), rtol=1e-6)
   # The tracker did follow the generated object: its tracks are the reference plus the offset.
   obj = np.flatnonzero(category == OBJECT)
   np.testing.assert_allclose(result.tracks[1:, obj], gt_tracks[1:, obj] + offset, atol=0.1)
@@ -110,20 +126,65 @@ def test_flow_epe_measures_a_known_offset():
   everything = tracking.flow_epe(generated, gt_tracks, gt_visible, category,
                                  categories={"scene": SCENE, "all": (SCENE, EMBODIMENT, OBJECT)})
   assert everything.queried.all() and float(everything.scores["scene"].epe) < 0.1
-  n_obj, n_all = len(obj), len(category)
+  n_all = len(category)
   mean_all = float(everything.scores["all"].epe)
-  assert float(everything.scores["scene"].epe) < mean_all < float(result.scores["object"].epe)
-  assert mean_all == pytest.approx(n_obj / n_all * np.hypot(*offset), abs=0.1)
+  assert mean_all == pytest.approx(N_PER / n_all * (np.hypot(*offset) + np.hypot(*jump)), abs=0.1)
+
+
+def test_window_epe_flat_keys_and_references():
+  offset = np.asarray([3, -2])
+  gt_video = render()
+  generated = render(offsets={"object": tuple(offset)})
+  gt_tracks, gt_visible, category, end_effector = ground_truth()
+  gt_visible[:, N_PER:2 * N_PER] = False  # the gripper is never visible: an empty pool, None
+  record = tracking.window_epe(generated, gt_video, gt_tracks, gt_visible, category, end_effector=end_effector)
+  pools = ("gripper", "robot", "object")
+  assert set(record) == {f"{tag}{kind}_{pool}" for tag in ("", "floor_", "static_") for kind in ("epe", "epe480")
+                         for pool in pools}
+  assert all(record[f"{tag}epe{kind}_gripper"] is None for tag in ("", "floor_", "static_") for kind in ("", "480"))
+  assert record["epe_object"] == pytest.approx(np.hypot(*offset), abs=0.1)
+  assert record["epe480_object"] == pytest.approx(record["epe_object"] * 480 / H, rel=1e-6)
+  assert record["floor_epe_object"] < 0.1 and record["floor_epe_robot"] < 0.1 and record["epe_robot"] < 0.1
+  # The static reference: every visible point-frame's distance from its frame-0 position, in a loop.
+  for pool, members in (("robot", np.flatnonzero(category == EMBODIMENT)[:N_PER]), ("object", np.flatnonzero(
+      category == OBJECT))):
+    distances = [np.hypot(*(gt_tracks[t, n] - gt_tracks[0, n])) for t in range(1, T) for n in members]
+    assert record[f"static_epe_{pool}"] == pytest.approx(np.mean(distances), rel=1e-5)
+  with pytest.raises(ValueError, match=r"window_epe: gt_video: expected the generated video's shape"):
+    tracking.window_epe(generated, gt_video[:, :64], gt_tracks, gt_visible, category)
+
+
+def test_evaluator_epe_means_and_per_window_values():
+  """train/evaluate.py's `_flow_epe`: per window `window_epe`, the mean over the windows that have a pool,
+  the per-window lists (None where a window lacks it: here a window of a corpus without flags)."""
+  from hydra0_jax.train import evaluate
+
+  gt_video = render()
+  generated = np.stack([render(offsets={"object": (3, -2), "gripper": (2, 2)}), render(offsets={"object": (1, 1)})])
+  gt_tracks, gt_visible, category, end_effector = ground_truth()
+  flows = [dict(tracks=gt_tracks, visible=gt_visible, category=category, end_effector=end_effector),
+           dict(tracks=gt_tracks, visible=gt_visible, category=category, end_effector=None)]
+  out = evaluate._flow_epe("val", generated, np.stack([gt_video, gt_video]), flows)
+  first = tracking.window_epe(generated[0], gt_video, gt_tracks, gt_visible, category, end_effector=end_effector)
+  second = tracking.window_epe(generated[1], gt_video, gt_tracks, gt_visible, category)
+  assert "gripper" not in "".join(second) and set(second) < set(first)
+  assert set(out) == {f"val/{k}" for k in first} | {f"val/{k}_windows" for k in first}
+  for key in first:
+    assert out[f"val/{key}_windows"] == [first[key], second.get(key)]
+    expected = first[key] if key not in second else (first[key] + second[key]) / 2
+    assert out[f"val/{key}"] == pytest.approx(expected, rel=1e-12)
+  assert out["val/epe480_gripper"] == pytest.approx(np.hypot(2, 2) * 480 / H, abs=0.5)
+  assert out["val/epe480_object"] == pytest.approx((np.hypot(3, -2) + np.hypot(1, 1)) / 2 * 480 / H, abs=0.5)
 
 
 def test_flow_epe_bad_inputs():
   video = render()
-  gt_tracks, gt_visible, category = ground_truth()
+  gt_tracks, gt_visible, category, end_effector = ground_truth()
   with pytest.raises(ValueError, match=r"flow_epe: video: expected uint8 \[T, H, W, 3\], got float32"):
     tracking.flow_epe(video.astype(np.float32), gt_tracks, gt_visible, category)
   with pytest.raises(ValueError, match=r"flow_epe: gt_tracks: expected \[T, N, 2\] with the video's T = 10"):
     tracking.flow_epe(video, gt_tracks[:4], gt_visible[:4], category)
-  with pytest.raises(ValueError, match=r"flow_epe: category: expected integers of shape \(20,\)"):
+  with pytest.raises(ValueError, match=r"flow_epe: category: expected integers of shape \(29,\)"):
     tracking.flow_epe(video, gt_tracks, gt_visible, category[:3])
   with pytest.raises(ValueError, match="flow_epe: visible: expected bool"):
     tracking.flow_epe(video, gt_tracks, gt_visible.astype(np.uint8), category)
@@ -133,3 +194,5 @@ def test_flow_epe_bad_inputs():
     tracking.flow_epe(video, bad, gt_visible, category)
   with pytest.raises(ValueError, match="flow_epe: video: expected T >= 2 frames"):
     tracking.flow_epe(video[:1], gt_tracks[:1], gt_visible[:1], category)
+  with pytest.raises(ValueError, match=r"flow_epe: end_effector: expected bool of shape \(29,\)"):
+    tracking.flow_epe(video, gt_tracks, gt_visible, category, end_effector=end_effector[:3])

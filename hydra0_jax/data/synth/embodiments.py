@@ -3,7 +3,8 @@
 Each `Embodiment` is a set of MJCF fragments (assets, defaults, worldbody, actuators, equalities) that
 `generate.scene_xml` composes with a table, objects and cameras into one scene, plus what the scripted
 controllers need: the end effectors (site, IK-driven actuators or a mocap body, gripper actuators) and
-the body roots whose subtrees are category 1 (embodiment) in the ground-truth tracks (§2.1).
+the body roots whose subtrees are category 1 (embodiment) in the ground-truth tracks (§2.1). The bodies
+of the end effectors (`end_effector_bodies`) mark the gripper tracks of the gripper EPE (§4 "Metrics").
 
   - `arm7`: the flow module's 7-DoF arm with a parallel gripper (DROID-like), taken from `arm.py`.
   - `bimanual`: two smaller 5-DoF arms with parallel grippers (ABC / MolmoAct-like).
@@ -21,6 +22,8 @@ from __future__ import annotations
 import dataclasses
 import xml.etree.ElementTree as ET
 from typing import Callable
+
+import numpy as np
 
 from hydra0_jax.data.synth import arm as arm_lib
 
@@ -305,6 +308,47 @@ def get(name: str) -> Embodiment:
   from hydra0_jax.data.synth import real_robots
 
   return real_robots.get(name, procedural=list(_BUILDERS))
+
+
+def end_effector_bodies(model, emb: Embodiment) -> np.ndarray:
+  """Sorted ids of the bodies of `emb`'s end effectors in a compiled scene: per effector the subtree of the
+  lowest common ancestor of its site's body and the bodies its grip actuators move (the gripper: hand and
+  fingers; the whole floating gripper or hand; the SCARA's tool, which has no grip). The rule
+  mjcf_embodiment.prepare uses for the gripper of a robot MJCF. Tracks on these bodies are the paper's
+  gripper tracks (§4 "Metrics", gripper EPE), written as tracks.npz `end_effector`."""
+  import mujoco
+
+  parent = np.asarray(model.body_parentid)
+
+  def chain(body: int) -> list[int]:  # the body and its ancestors, up to the world
+    out = [int(body)]
+    while out[-1] != 0:
+      out.append(int(parent[out[-1]]))
+    return out
+
+  roots = []
+  for effector in emb.effectors:
+    site = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, effector.site)
+    if site < 0:
+      raise ValueError(f"{emb.name}: effector site: expected a site of the scene, got {effector.site!r}")
+    bodies = [int(model.site_bodyid[site])]
+    for actuator, _, _ in effector.grip:
+      a = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, actuator)
+      if a >= 0 and model.actuator_trntype[a] == mujoco.mjtTrn.mjTRN_JOINT:
+        bodies.append(int(model.jnt_bodyid[model.actuator_trnid[a, 0]]))
+    common = chain(bodies[0])
+    for body in bodies[1:]:
+      common = [b for b in common if b in chain(body)]
+    if common[0] == 0:
+      raise ValueError(f"{emb.name}: effector {effector.site!r}: expected its site and grip joints in one body "
+                       f"tree, got no common body below the world")
+    roots.append(common[0])
+  in_tree = np.zeros(model.nbody, bool)
+  in_tree[roots] = True
+  for body in range(1, model.nbody):  # MuJoCo orders every parent before its children
+    in_tree[body] |= in_tree[parent[body]]
+  in_tree[0] = False
+  return np.flatnonzero(in_tree)
 
 
 def training_embodiments() -> tuple[str, ...]:

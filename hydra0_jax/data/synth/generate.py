@@ -5,7 +5,8 @@ cloth, randomised lighting, table / floor / sky colours and external look-at cam
 (tasks.py, deformables.py). Every camera is rendered with `mujoco.Renderer` at 16 fps (RGB, z-depth, geom
 segmentation). Ground-truth tracks follow the geometry-aware route of §2.1 applied to every body:
 query-grid pixels of frame 0 are unprojected with the rendered depth and attached to the body the
-segmentation shows (`surface.points_from_depth`; category robot 1, objects 2, scene 0), then moved by
+segmentation shows (`surface.points_from_depth`; category robot 1, objects 2, scene 0; robot tracks on an
+end effector's bodies are flagged `end_effector`, embodiments.end_effector_bodies), then moved by
 recorded-state forward kinematics and depth-tested per frame (`kinematic.recorded_flow`, C API, depth
 buffer). Cloth pixels show a flex, not a geom: they attach to its triangles instead
 (`flex_tracks.flex_points_from_depth`).
@@ -31,7 +32,7 @@ from hydra0_jax.data.synth import objects as obj_lib
 from hydra0_jax.data.synth import real_robots
 from hydra0_jax.data.synth import tasks as task_lib
 from hydra0_jax.data.synth.arm import look_at_xyaxes
-from hydra0_jax.flow.tracks import OBJECT
+from hydra0_jax.flow.tracks import EMBODIMENT, OBJECT
 
 FPS = 16.0
 TIMESTEP = 0.0025  # 25 physics steps per video frame
@@ -266,6 +267,7 @@ def make_episode(preset: Preset | str, seed: int, index: int, *, embodiment: str
     frame0.mocap_pos[:], frame0.mocap_quat[:] = mocap[0][0], mocap[1][0]
   mujoco.mj_forward(model, frame0)
   categories = {s.name: int(OBJECT) for s in specs}
+  effector_bodies = emb_lib.end_effector_bodies(model, emb)  # the gripper EPE's bodies (paper §4 "Metrics")
   streams = {}
   renderer = mujoco.Renderer(model, preset.height, preset.width)
   try:
@@ -273,6 +275,9 @@ def make_episode(preset: Preset | str, seed: int, index: int, *, embodiment: str
       rgb, depth, seg = render_camera(renderer, model, result["qpos"], *mocap, cam, shadows=shadows)
       points = surface.points_from_depth(model, frame0, cam, preset.width, preset.height, query, depth[0], seg[0],
                                          roots=list(emb.roots), body_category=categories)
+      # Per track: on an end-effector body (flex tracks fill padding slots below: category object, False).
+      end_effector = (np.asarray(points.category) == EMBODIMENT) & np.isin(np.asarray(points.body_id),
+                                                                            effector_bodies)
       flow = kinematic.recorded_flow(model, result["qpos"], points, cam, preset.width, preset.height,
                                      backend="cpu", depth="render", mocap_pos=mocap[0], mocap_quat=mocap[1],
                                      depth_buffer=depth)
@@ -286,7 +291,7 @@ def make_episode(preset: Preset | str, seed: int, index: int, *, embodiment: str
       moving = cam == emb_lib.WRIST_CAMERA
       streams[cam] = layout.CameraData(K=K, T_CW=T_CW if moving else T_CW[0], flow=flow, query_points=query,
                                        video=rgb, query_grid=(preset.grid, preset.grid), depth=depth,
-                                       segmentation=seg)
+                                       segmentation=seg, end_effector=end_effector)
   finally:
     renderer.close()
   states = layout.States(qpos=result["qpos"], joint_targets=result["ctrl"], ee_pose=result["ee_pose"],

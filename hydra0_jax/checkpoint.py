@@ -18,7 +18,8 @@ Resume order (`resume_plan`; the first that applies wins):
       run's workdir -> start from that step: params, optimizer state, EMA, step, key and data state;
   (b') "init": `init_from` names another run (as for `resume`) -> its trained parameters (its EMA when
       asked) and frozen base only; optimizer state, step, key and data start fresh (a new training
-      stage, e.g. the causal conversion of the bidirectional model, paper §2.3);
+      stage, e.g. the causal conversion of the bidirectional model, paper §2.3); or a shipped weights
+      folder (`is_weights_dir`, train/weights.py: `weights/<name>/`) -> its parameters, the same way;
   (c) "pretrained": `pretrained` names a directory `hydra0_jax.convert.load_pretrained` reads (diffusers,
       official Wan, or converted by `python -m hydra0_jax.convert`) or a frozen/ directory
       (`restore_frozen`) -> the backbone from it, the trainable part fresh;
@@ -52,8 +53,24 @@ from hydra0_jax.data.files import fail, read_json, write_json
 
 CHECKPOINTS, FROZEN, FINGERPRINT = "checkpoints", "frozen", "fingerprint.json"
 CONVERTED = "hydra0_converted.json"  # the manifest of a `python -m hydra0_jax.convert` output
+WEIGHTS_INDEX, WEIGHTS_FORMAT = "index.json", "hydra0_jax.weights"  # a shipped weights folder (train/weights.py)
 _FORMAT = 1  # version of the tree/ manifest and of fingerprint.json
 _OPTIONAL_ITEMS = ("data_state", "metadata")
+
+
+def is_weights_dir(path) -> bool:
+  """Whether `path` is a shipped weights folder (train/weights.py `export`): an index.json of that format
+  beside config.json. Cheap (one small JSON read); False for anything else, unreadable files included."""
+  path = os.fspath(path)
+  index = os.path.join(path, WEIGHTS_INDEX)
+  if not (os.path.isfile(index) and os.path.isfile(os.path.join(path, "config.json"))):
+    return False
+  try:
+    with open(index) as handle:
+      record = json.load(handle)
+  except (OSError, ValueError):
+    return False
+  return isinstance(record, dict) and record.get("format") == WEIGHTS_FORMAT
 
 
 def checkpoint_dir(workdir) -> str:
@@ -418,8 +435,11 @@ class ResumePlan(NamedTuple):
 
   @property
   def format(self) -> str | None:
-    """"orbax" (a Checkpointer directory), "diffusers" (any directory `convert.load_pretrained` reads:
-    diffusers, official Wan, converted), "frozen" or None (scratch)."""
+    """"orbax" (a Checkpointer directory), "weights" (a shipped weights folder, `init_from` only),
+    "diffusers" (any directory `convert.load_pretrained` reads: diffusers, official Wan, converted),
+    "frozen" or None (scratch)."""
+    if self.source == "init" and is_weights_dir(self.path):
+      return "weights"
     if self.source == "pretrained":
       return "frozen" if os.path.isfile(os.path.join(self.path, FINGERPRINT)) else "diffusers"
     return None if self.source == "scratch" else "orbax"
@@ -444,6 +464,10 @@ def _committed_steps(directory: str) -> list[int]:
 
 
 def _resolve_resume(resume: str, field: str = "resume") -> ResumePlan:
+  if is_weights_dir(resume):  # parameters only: no optimizer state, step or data position to resume
+    fail(field, resume, "a checkpoint directory with a committed step, a step directory inside one, or a run's "
+         "workdir (a shipped weights folder holds parameters only: start from it with init_from)",
+         "a weights folder")
   for candidate in (resume, checkpoint_dir(resume)):
     steps = _committed_steps(candidate)
     if steps:
@@ -460,6 +484,9 @@ def _resolve_resume(resume: str, field: str = "resume") -> ResumePlan:
 
 
 def _resolve_pretrained(pretrained: str) -> ResumePlan:
+  if is_weights_dir(pretrained):  # its config.json is the run's, not a diffusers one
+    fail("pretrained", pretrained, "a diffusers, official Wan, converted or frozen/ directory (a shipped weights "
+         "folder holds a whole trained world model: start from it with init_from)", "a weights folder")
   for name in ("config.json", "model_index.json", CONVERTED, FINGERPRINT):
     if os.path.isfile(os.path.join(pretrained, name)):
       return ResumePlan("pretrained", pretrained, None)
@@ -477,7 +504,8 @@ def resume_plan(workdir, *, resume=None, pretrained=None, init_from=None) -> Res
       ("resume", its checkpoint directory, that step or its latest): params, optimizer, step, data;
   (b') `init_from` (the same kinds of path) -> ("init", its checkpoint directory, step): that run's
       trained parameters (and frozen base) only; optimizer, step, key and data start fresh (a new
-      stage from a trained model: the causal conversion of §2.3 from the bidirectional run);
+      stage from a trained model: the causal conversion of §2.3 from the bidirectional run); or a
+      shipped weights folder -> ("init", the folder, the step it was exported at), format "weights";
   (c) `pretrained` (a diffusers, official or converted directory, a frozen/ directory, or a workdir
       holding frozen/) ->
       ("pretrained", the directory, None): initialise the backbone from it;
@@ -491,7 +519,12 @@ def resume_plan(workdir, *, resume=None, pretrained=None, init_from=None) -> Res
   if resume is not None:
     return _resolve_resume(os.path.abspath(os.fspath(resume)))
   if init_from is not None:
-    plan = _resolve_resume(os.path.abspath(os.fspath(init_from)), field="init_from")
+    init_from = os.path.abspath(os.fspath(init_from))
+    if is_weights_dir(init_from):
+      with open(os.path.join(init_from, WEIGHTS_INDEX)) as handle:
+        step = json.load(handle).get("step")
+      return ResumePlan("init", init_from, step if isinstance(step, int) else None)
+    plan = _resolve_resume(init_from, field="init_from")
     return ResumePlan("init", plan.path, plan.step)
   if pretrained is not None:
     return _resolve_pretrained(os.path.abspath(os.fspath(pretrained)))

@@ -13,6 +13,10 @@ will do") and the rollout notebook start here. A run's workdir (checkpoint.py's 
      fingerprint the checkpoint recorded;
   4. `step.eval_params`: the EMA weights when the run kept them (and `use_ema`), else the live ones.
 
+A shipped weights folder (`weights/<name>/`, train/weights.py) loads the same way: its config.json for
+1., its safetensors (cast back to the model's dtypes) for 3. and 4. (they hold what the export chose:
+the EMA weights when the run kept them), the step it was exported at.
+
 Single host: every array lives on this host's devices. Errors name the workdir and what is missing.
 
 `forward_episode(loaded, EpisodeSpec(root, episode, camera, window), ...)` predicts one indexed window
@@ -42,6 +46,7 @@ from hydra0_jax.train import config as config_lib
 from hydra0_jax.train.evaluate import EMBODIMENT_ONLY
 from hydra0_jax.train import loop
 from hydra0_jax.train import step as step_lib
+from hydra0_jax.train import weights
 
 DEFAULT_TRACKS = sampling.DEFAULT_PART_RANGE[1]  # the most embodiment tracks a training sample draws
 
@@ -133,10 +138,32 @@ def _local_mesh(c: ml_collections.ConfigDict, devices: int | None) -> ml_collect
   return c.lock()
 
 
+def _load_weights(path: str, *, step: int | None, use_ema: bool, devices: int | None) -> Loaded:
+  """`load_run` of a shipped weights folder: its step only; the exported weights (no live ones beside
+  an exported EMA)."""
+  index = weights.read_index(path)
+  if step is not None and (isinstance(step, bool) or step != index["step"]):
+    raise ValueError(f"{path}: step: expected None or the step the weights were exported at ({index['step']}), "
+                     f"got {step!r}")
+  if not use_ema and index["ema"]:
+    raise ValueError(f"{path}: use_ema: the folder holds the run's EMA weights only (exported without --no-ema); "
+                     "expected use_ema=True, got False")
+  c = _local_mesh(weights.read_config(path), devices)
+  with c.unlocked():
+    c.workdir = path
+  job = loop.build_job(c)
+  abstract_state, abstract_frozen = loop._abstract(job)
+  (params,) = weights.fill(path, step_lib.merge_params(abstract_state["params"], abstract_frozen))
+  return Loaded(job=job, params=params, step=int(index["step"]), config=c)
+
+
 def load_run(workdir, *, step: int | None = None, use_ema: bool = True, devices: int | None = None) -> Loaded:
   """Loads a training run for sampling (module docstring): the latest step (or `step`), the EMA weights
-  when kept and `use_ema`, on the first `devices` local devices (None: all of them)."""
+  when kept and `use_ema`, on the first `devices` local devices (None: all of them). `workdir` may be a
+  shipped weights folder (`checkpoint.is_weights_dir`)."""
   workdir = os.path.abspath(os.fspath(workdir))
+  if checkpoint.is_weights_dir(workdir):
+    return _load_weights(workdir, step=step, use_ema=use_ema, devices=devices)
   steps = checkpoint_steps(workdir)
   if step is None:
     step = steps[-1]

@@ -6,7 +6,8 @@
   4. shardings  abstract state by `jax.eval_shape` -> shardings; parameters are created or restored
                 straight into them
   5. step       `jax.jit(train_step)` with in/out shardings, the state donated
-  6. restore    checkpoint.py's resume order: own workdir -> `resume` -> `model.pretrained` -> scratch
+  6. restore    checkpoint.py's resume order: own workdir -> `resume` -> `init_from` (another run or a
+                shipped weights folder) -> `model.pretrained` -> scratch
   7. loop       steps, logs (progress bar, JSONL, TensorBoard), async checkpoints, periodic samples
   8. eval       samples + PSNR / SSIM / flow EPE on held-out windows and the held-out embodiment;
                 `summary.json`
@@ -34,6 +35,7 @@ from hydra0_jax.train import config as config_lib
 from hydra0_jax.train import data as data_lib
 from hydra0_jax.train import evaluate, logs
 from hydra0_jax.train import step as step_lib
+from hydra0_jax.train import weights
 
 
 class NonFiniteLoss(RuntimeError):
@@ -127,6 +129,10 @@ def restore_or_init(job: Job, workdir: str):
   plan = checkpoint.resume_plan(workdir, resume=c.resume or None, pretrained=c.model.pretrained or None,
                                 init_from=c.init_from or None)
   key = jax.random.key(int(c.seed))
+  if plan.format == "weights":  # a shipped model (train/weights.py): its parameters, split by this run's filter
+    trainable, frozen = weights.fill(plan.path, abstract_state["params"], abstract_frozen)
+    _log0(f"initialised from the weights in {plan.path} (exported at step {plan.step})")
+    return _new_stage(job, {"params": trainable}, key), frozen, None, plan
   if plan.format == "orbax":
     with checkpoint.Checkpointer(plan.path, read_only=True) as reader:
       restored = reader.restore(abstract_state, plan.step)

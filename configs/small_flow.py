@@ -1,11 +1,18 @@
-"""GPU experiment: action flow (additive side input) on the built-in `small` corpus (issue 5 item 9).
+"""GPU experiment: action flow (additive side input) on the built-in `small` corpus (issues 5 and 13).
 
 The same backbone, data and budget as configs/small_native.py, which swaps the condition for the
 native-action baseline (Cosmos-Predict 2.5's relative end-effector actions), so the two runs isolate
 the condition (paper §4, Table "Checkpoint evaluation"). The backbone is trained from scratch (no
 pretrained Wan weights on the device), fully: LoRA needs a pretrained backbone (configs/demo.py).
 81-frame windows at 224 x 128 through the DCT codec (stride 8, 48 channels: 21 x 16 x 28 x 48 latents,
-16x compression; 8 x 14 tokens per latent frame after the (1, 2, 2) patch, 2352 tokens per window).
+16x compression, 32 dB round trip on the corpus; 8 x 14 tokens per latent frame after the (1, 2, 2)
+patch, 2352 tokens per window).
+
+The from-scratch recipe (docs/results.md, issue 13): the model diffuses the change of each latent frame
+from the first one and its network predicts the clean change (model.target = "change", model.prediction =
+"sample"), so a fresh model predicts the first frame held still and training only has to learn motion;
+the decoded change is added to the observed first frame (rollout.decode). 20.5 M parameters (384 wide,
+8 blocks): the EMA weights fit the 48 MiB of bf16 safetensors that weights/ ships.
 """
 
 from hydra0_jax.train.config import base_config
@@ -24,27 +31,27 @@ def get_config():
   # the intent (drop windows in which the robot does not move). data.static_tracks = "foreground" is the
   # static filter for such scenes (embodiment + object tracks; data/windows.py).
   c.data.filters = ("frozen_gripper", "caption")
-  c.data.batch_size = 8
+  c.data.batch_size = 16
   c.data.num_threads = 8
   c.data.prefetch = 8
   c.data.cache_gb = 8.0  # the whole small corpus' decoded windows (~5 GB for 160 episodes) stay in memory
   c.model.backbone = "custom"
-  c.model.dim, c.model.ffn_dim, c.model.num_heads, c.model.num_layers = 512, 2048, 8, 8
+  c.model.dim, c.model.ffn_dim, c.model.num_heads, c.model.num_layers = 384, 1536, 6, 8
   c.model.text_dim, c.model.text_len = 128, 32
   c.model.dtype = "bfloat16"
   c.model.attention = "auto"
   c.model.codec, c.model.codec_stride, c.model.codec_channels = "dct", 8, 48
   c.model.condition = "side_input"
+  c.model.target, c.model.prediction = "change", "sample"
   c.model.trainable = (".*",)
-  c.optim.learning_rate = 2e-4
+  c.optim.learning_rate = 3e-4
   c.optim.warmup_steps = 200
-  c.optim.decay = "cosine"
-  c.optim.total_steps = 6000
-  c.optim.ema_decay = 0.999
-  c.train.steps = 6000
+  c.optim.decay = "constant"  # runs stop on a wall-clock budget (train.max_minutes), not a step count
+  c.optim.ema_decay = 0.999  # warmed up: min(0.999, (1 + t) / (10 + t))
+  c.train.steps = 100_000
   c.train.log_every = 50
   c.train.checkpoint_every = 1000
-  c.train.sample_every = 2000
-  c.eval.num_windows = 8
+  c.train.sample_every = 0
+  c.eval.num_windows = 64
   c.eval.num_steps = 30
   return c.lock()

@@ -9,7 +9,8 @@ bidirectional world model denoises the whole window at once:
   3. the latents start from noise with the first latent frame pinned as clean context (t = 0), except
      for the i2v condition whose 20 extra channels carry the image; a UniPC (default, Wan's solver) or
      Euler sampler integrates the flow ODE, optionally with classifier-free guidance on the text;
-  4. the codec decodes the latents to frames in [-1, 1].
+  4. the codec decodes the latents to frames in [-1, 1] (`decode`: a model that diffuses the change from
+     the first frame through a linear codec adds the decoded change to the observed first frame).
 
 `rollout(...)` is one pure function of (params, first frame, tracks, visible, context, key); jit it with
 the static configuration (`jax.jit(functools.partial(rollout, model, codec, settings))`, or use
@@ -69,8 +70,16 @@ def sample_latents(model: world.WorldModel, settings: SampleSettings, params, fi
   """Latents `[B, K, h, w, C]` (float32) for the clean first latent `[B, h, w, C]` and a `cond` of
   `world.velocity` (K = num_frames latent frames); chunk by chunk when `settings.chunk_frames` is set."""
   if settings.chunk_frames is not None:
-    return causal_rollout.sample_latents(model, settings, params, first_latent, cond, context, key,
-                                         num_frames=num_frames)
+    y = causal_rollout.sample_latents(model, settings, params, first_latent, cond, context, key,
+                                      num_frames=num_frames)
+  else:
+    y = _sample_window(model, settings, params, first_latent, cond, context, key, num_frames=num_frames)
+  return world.from_model_space(model, y)  # the sampler runs in model space (`WorldModel.target`)
+
+
+def _sample_window(model: world.WorldModel, settings: SampleSettings, params, first_latent, cond, context, key,
+                   *, num_frames: int) -> jax.Array:
+  """The bidirectional sampler over the whole window, in model space."""
   first = jnp.asarray(first_latent, jnp.float32)
   b = first.shape[0]
   noise = jax.random.normal(key, (b, num_frames) + first.shape[1:], jnp.float32)
@@ -78,11 +87,11 @@ def sample_latents(model: world.WorldModel, settings: SampleSettings, params, fi
   ctx = jnp.asarray(context).astype(dtype)
 
   def cond_fn(x, t):
-    return world.velocity(model, params, x.astype(dtype), t, ctx, cond)
+    return world.velocity(model, params, x, t, ctx, cond)
 
   velocity_fn = cond_fn
   if settings.guidance not in (0.0, 1.0):
-    uncond = lambda x, t: world.velocity(model, params, x.astype(dtype), t, jnp.zeros_like(ctx), cond)  # noqa: E731
+    uncond = lambda x, t: world.velocity(model, params, x, t, jnp.zeros_like(ctx), cond)  # noqa: E731
     velocity_fn = samplers.guided(cond_fn, uncond, settings.guidance)
   grid = schedule.inference_schedule(settings.num_steps, settings.shift, grid=settings.grid)
   sampler = samplers.unipc if settings.sampler == "unipc" else samplers.euler
@@ -134,7 +143,19 @@ def rollout(model: world.WorldModel, codec, settings: SampleSettings, params, fi
   cond = latent_condition(model, first_latent, tracks_px, visible, width=width, height=height, actions=actions,
                           num_frames=num_frames)
   latents = sample_latents(model, settings, params, first_latent, cond, context, key, num_frames=num_frames)
-  return jnp.clip(codec.decode(latents), -1.0, 1.0)
+  return jnp.clip(decode(model, codec, latents, frame, first_latent), -1.0, 1.0)
+
+
+def decode(model: world.WorldModel, codec, latents, first_frame, first_latent) -> jax.Array:
+  """Video `[B, T, H, W, 3]` of sampled latents. A model that diffuses the change from the first frame
+  (`WorldModel.target == "change"`) through a linear codec (`codec.linear`: the DCT and pixel-shuffle
+  codecs) decodes that change and adds it to the observed first frame `[B, H, W, 3]` in [-1, 1]: frame 0
+  and everything that does not move keep the image's own detail, which the codec's truncation would lose
+  (by linearity this equals decode(latents) + first_frame - decode(first_latent)). Otherwise decode(latents)."""
+  if model.target != "change" or not getattr(codec, "linear", False):
+    return codec.decode(latents)
+  change = jnp.asarray(latents, jnp.float32) - jnp.asarray(first_latent, jnp.float32)[:, None]
+  return jnp.asarray(first_frame, jnp.float32)[:, None] + codec.decode(change)
 
 
 def make_rollout(model: world.WorldModel, codec, settings: SampleSettings = SampleSettings()):

@@ -14,10 +14,13 @@ from test_generate import trained_run  # noqa: F401 (the shared fixture: one tra
 
 from hydra0_jax import rollout as rollout_lib
 from hydra0_jax.data import windows
-from hydra0_jax.models import world
+from hydra0_jax.models import codec as codec_lib
+from hydra0_jax.models import configs, world
 from hydra0_jax.train import inference
 
 SETTINGS = rollout_lib.SampleSettings(num_steps=3)
+_MODEL = world.WorldModel(configs.DiTConfig(in_channels=8, out_channels=8, dim=32, ffn_dim=64, num_heads=4,
+                                            num_layers=1, text_dim=16, text_len=8), latent_channels=8, lora_spec=None)
 
 
 @pytest.fixture(scope="module")
@@ -77,6 +80,39 @@ def test_a_zero_velocity_model_returns_the_start_noise(setup):
   expected = np.clip(_decode_numpy(noise, loaded.job.codec.spatial_stride), -1.0, 1.0)
   np.testing.assert_allclose(video[:, 1:], expected[:, 1:], atol=2e-5)
   np.testing.assert_array_equal(np.asarray(rollout_lib.to_uint8(video[:, 0])), inputs["first_frame"])
+
+
+def test_a_fresh_change_predicting_model_holds_the_first_frame_still(setup):
+  # ("sample", "change"): the zero head predicts zero change, so every step moves the latents towards the
+  # first latent frame and the decoded video is the first frame held still, for any start noise.
+  loaded, inputs, _, _ = setup
+  model = dataclasses.replace(loaded.job.model, target="change", prediction="sample")
+  fresh = world.init_params(model, jax.random.key(5))
+  fn = rollout_lib.make_rollout(model, loaded.job.codec, SETTINGS)
+  video = np.asarray(fn(fresh, key=jax.random.key(8), **inputs), np.float64)
+  first = inputs["first_frame"].astype(np.float64) / 127.5 - 1.0
+  np.testing.assert_allclose(video, np.broadcast_to(first[:, None], video.shape), atol=1e-5)
+
+
+def test_change_decode_adds_the_decoded_change_to_the_observed_first_frame():
+  # A lossy linear codec (DCT): decode(change) + first frame = decode(latents) + first - decode(encode(first)),
+  # and latents that do not change decode to the observed first frame exactly (not its truncation).
+  codec = codec_lib.DCTCodec(spatial_stride=4, channels=8)
+  rng = np.random.default_rng(0)
+  video = rng.uniform(-1, 1, (2, 9, 8, 12, 3)).astype(np.float32)
+  latents = np.asarray(codec.encode(video), np.float64)
+  model = dataclasses.replace(_MODEL, target="change")
+  first_latent = latents[:, 0]
+  out = np.asarray(rollout_lib.decode(model, codec, latents, video[:, 0], first_latent), np.float64)
+  f0 = np.asarray(codec.decode(np.broadcast_to(first_latent[:, None], latents.shape)), np.float64)
+  expected = np.asarray(codec.decode(latents), np.float64) + video[:, :1].astype(np.float64) - f0
+  np.testing.assert_allclose(out, expected, atol=1e-5)
+  still = np.asarray(rollout_lib.decode(model, codec, np.broadcast_to(first_latent[:, None], latents.shape),
+                                        video[:, 0], first_latent))
+  np.testing.assert_allclose(still, np.broadcast_to(video[:, :1], still.shape), atol=1e-6)
+  # The Wan-style default decodes the latents themselves.
+  np.testing.assert_allclose(np.asarray(rollout_lib.decode(_MODEL, codec, latents, video[:, 0], first_latent)),
+                             np.asarray(codec.decode(latents)), atol=1e-6)
 
 
 def test_the_key_decides_the_video_and_a_second_call_does_not_retrace(setup):

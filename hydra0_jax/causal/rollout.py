@@ -69,7 +69,7 @@ def sample_latents(model: world.WorldModel, settings, params, first_latent, cond
     chunk_cond = jax.tree.map(lambda a: jax.lax.dynamic_slice_in_dim(a, start, cf, axis=1), cond)
 
     def call(x, t, cache):
-      return world.velocity(model, params, x.astype(dtype), t, ctx, chunk_cond, cache=cache, cache_write=index)
+      return world.velocity(model, params, x, t, ctx, chunk_cond, cache=cache, cache_write=index)
 
     pinned = (index == 0) & (frame_in_chunk == 0) if model.pins_first_frame else jnp.zeros((cf,), bool)
     x_T = jnp.where(pinned[None, :, None, None, None], first[:, None], chunk_noise)

@@ -56,7 +56,7 @@ def velocity(model: world.WorldModel, params: nnx.State, clean, noisy, timesteps
   mask = masks.TeacherForcingMask(frames=grid[0], tokens_per_frame=grid[1] * grid[2], chunk_frames=chunk_frames,
                                   max_frames=max_frames)
   rope = attention.repeat_rope(attention.rope_frequencies(*grid, cfg.head_dim), 2)
-  latents = jnp.concatenate([clean.astype(noisy.dtype), noisy], axis=1)
+  latents = jnp.concatenate([clean.astype(jnp.float32), noisy.astype(jnp.float32)], axis=1)
   both_t = jnp.concatenate([jnp.zeros_like(t), t], axis=1)
   v = world.velocity(model, params, latents, both_t, context, two_stream_condition(model, cond), mask=mask,
                      rope=rope)

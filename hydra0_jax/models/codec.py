@@ -69,6 +69,7 @@ class PixelShuffleCodec:
   """
   spatial_stride: int = 8
   temporal_stride: int = 4
+  linear = True  # decode(a + b) = decode(a) + decode(b) (rollout.decode relies on it)
 
   def __post_init__(self):
     for name in ("spatial_stride", "temporal_stride"):
@@ -149,6 +150,7 @@ class DCTCodec:
   spatial_stride: int = 4
   temporal_stride: int = 4
   channels: int = 16
+  linear = True  # decode is a linear map (rollout.decode relies on it)
 
   def __post_init__(self):
     PixelShuffleCodec(self.spatial_stride, self.temporal_stride)  # validates the strides

@@ -35,6 +35,8 @@ from hydra0_jax.flow import motion as motion_lib
 from hydra0_jax.models import conditioning, configs, dit, lora
 
 CONDITIONS = ("none", "side_input", "side_concat", "i2v", "native_action")
+PREDICTIONS = ("velocity", "sample")  # what the network outputs: v = eps - Z_0 (Wan), or the clean sample
+TARGETS = ("latents", "change")  # what is diffused: the latents, or their change from the first latent frame
 
 
 @dataclasses.dataclass(frozen=True)
@@ -48,6 +50,13 @@ class WorldModel:
   trainable: regexes of trained non-LoRA parameters (default: patch embedding and adapters, §2.2).
   action_dim: width of the native action (10 per end effector; padded to the widest embodiment).
   beta, top_k, splat_impl: the splat (appendix "Motion-Feature Aggregation"; DESIGN §1.3).
+  target: "latents" (Wan, the paper) diffuses Z; "change" diffuses Y with Y_0 = Z_0 and Y_k = Z_k - Z_0 for
+    k >= 1 (the prior of the noise path is then centred on the first frame held still).
+  prediction: "velocity" (Wan, the paper): the network outputs v; "sample": it outputs the clean Y_0-hat
+    and v = (Y_t - Y_0-hat) / max(sigma, min_sigma) (x-prediction under the same v-loss). With a zero-
+    initialised head, ("sample", "change") makes a fresh model predict the first frame held still, so a
+    model trained from scratch only has to learn the motion (docs/architecture.md "Recipe for small models
+    from scratch"). Pretrained Wan backbones keep the defaults.
   """
   backbone: configs.DiTConfig
   condition: str = "side_input"
@@ -59,10 +68,19 @@ class WorldModel:
   top_k: int = 2
   splat_impl: str = "scatter"
   temporal_stride: int = 4
+  target: str = "latents"
+  prediction: str = "velocity"
+  min_sigma: float = 0.05
 
   def __post_init__(self):
     if self.condition not in CONDITIONS:
       raise ValueError(f"WorldModel.condition: expected one of {CONDITIONS}, got {self.condition!r}")
+    if self.target not in TARGETS:
+      raise ValueError(f"WorldModel.target: expected one of {TARGETS}, got {self.target!r}")
+    if self.prediction not in PREDICTIONS:
+      raise ValueError(f"WorldModel.prediction: expected one of {PREDICTIONS}, got {self.prediction!r}")
+    if not 0.0 < float(self.min_sigma) <= 1.0:
+      raise ValueError(f"WorldModel.min_sigma: expected a value in (0, 1], got {self.min_sigma!r}")
     object.__setattr__(self, "trainable", tuple(self.trainable))
     want = self.latent_channels + (conditioning.I2V_MASK_CHANNELS + self.latent_channels
                                    if self.condition == "i2v" else 0)
@@ -152,9 +170,36 @@ def pristine_condition(first_latent, num_frames: int) -> jax.Array:
                          axis=1)
 
 
+def to_model_space(model: WorldModel, latents) -> jax.Array:
+  """The diffused variable Y of clean latents `[B, K, h, w, C]` (module docstring of `WorldModel.target`):
+  the latents themselves, or frame 0 followed by each later frame's change from it."""
+  z = jnp.asarray(latents, jnp.float32)
+  if model.target == "latents":
+    return z
+  return jnp.concatenate([z[:, :1], z[:, 1:] - z[:, :1]], axis=1)
+
+
+def from_model_space(model: WorldModel, y) -> jax.Array:
+  """The inverse of `to_model_space` on a whole window (frame 0 of `y` is the first latent frame)."""
+  y = jnp.asarray(y, jnp.float32)
+  if model.target == "latents":
+    return y
+  return jnp.concatenate([y[:, :1], y[:, 1:] + y[:, :1]], axis=1)
+
+
+def _sample_to_velocity(model: WorldModel, sample, noisy, timesteps) -> jax.Array:
+  """v = (Y_t - Y_0-hat) / sigma for a network that predicts the clean sample, sigma = t / 1000 per sample or
+  per frame, floored at `min_sigma` (frames at sigma = 0 are pinned context that no loss or step uses)."""
+  sigma = jnp.asarray(timesteps, jnp.float32) / 1000.0
+  sigma = sigma.reshape(sigma.shape + (1,) * (jnp.ndim(noisy) - sigma.ndim))
+  return (jnp.asarray(noisy, jnp.float32) - sample.astype(jnp.float32)) / jnp.maximum(sigma, model.min_sigma)
+
+
 def velocity(model: WorldModel, params: nnx.State, noisy, timesteps, context, cond: Mapping[str, jax.Array],
              **dit_kwargs) -> jax.Array:
-  """The conditioned DiT: `v[B, K, h, w, C]` for `noisy[B, K, h, w, C]` at `timesteps[B]` or `[B, K]`.
+  """The conditioned DiT: `v[B, K, h, w, C]` for `noisy[B, K, h, w, C]` at `timesteps[B]` or `[B, K]`
+  (a `(v, cache)` pair when a KV cache is passed), in model space (`to_model_space`). Pass `noisy` in
+  float32: the network sees it in its compute dtype, the sample-to-velocity conversion in full precision.
 
   cond: "motion" (M, g) for the motion conditions ((0, 0) means no tracks: mode "none"), "pristine"
   `[B, K, h, w, C]` for i2v, "latent_actions" `[B, K, action_dim]` for the native-action baseline. For
@@ -162,6 +207,17 @@ def velocity(model: WorldModel, params: nnx.State, noisy, timesteps, context, co
   motion + pristine: a chunk of a window (the causal rollout) slices the window's condition, whose
   frame 0 differs from the other frames.
   """
+  out = _network(model, params, jnp.asarray(noisy).astype(model.dit_config.compute_dtype), timesteps, context,
+                 cond, **dit_kwargs)
+  if model.prediction == "velocity":
+    return out
+  if isinstance(out, tuple):  # (output, cache) of a cached call
+    return (_sample_to_velocity(model, out[0], noisy, timesteps),) + tuple(out[1:])
+  return _sample_to_velocity(model, out, noisy, timesteps)
+
+
+def _network(model: WorldModel, params: nnx.State, noisy, timesteps, context, cond, **dit_kwargs):
+  """The network's raw output (the velocity or the clean sample, by `model.prediction`)."""
   c = model.condition
   if c == "none":
     return dit.apply(model.dit_config, params, noisy, timesteps, context, **dit_kwargs)

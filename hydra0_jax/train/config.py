@@ -83,6 +83,11 @@ def base_config() -> ml_collections.ConfigDict:
   c.model.splat_impl = "scatter"
   c.model.beta, c.model.top_k = 220.0, 2
   c.model.action_dim = 20  # native action: 10 per end effector, two end effectors at most
+  # What is diffused and what the network outputs (models/world.py WorldModel): Wan's ("latents", "velocity")
+  # for pretrained backbones; ("change", "sample") for models trained from scratch (a fresh model then
+  # predicts the first frame held still and learns only the motion).
+  c.model.target = "latents"  # latents | change
+  c.model.prediction = "velocity"  # velocity | sample
   c.model.codec = "dct"  # dct (lossy, Wan-like rate) | pixel_shuffle (lossless) | wan2.1-vae | wan2.2-vae
   c.model.codec_path = ""  # wan2.x-vae: a diffusers AutoencoderKLWan dir, an official .safetensors or a converted dir
   c.model.codec_stride = 4
@@ -116,7 +121,8 @@ def base_config() -> ml_collections.ConfigDict:
   c.train.max_minutes = 0.0  # stop (checkpoint + final eval) once this much time is spent, checked at log steps; 0: none
 
   c.eval = ml_collections.ConfigDict()
-  c.eval.num_windows = 4  # held-out windows sampled for videos and PSNR / SSIM
+  c.eval.num_windows = 4  # held-out windows per split sampled for PSNR / SSIM / EPE
+  c.eval.panel_windows = 8  # of which the first this many go into the sample panel video
   c.eval.num_steps = 20
   c.eval.shift = 5.0
   c.eval.sampler = "unipc"
@@ -198,7 +204,8 @@ def make_world_model(c: ml_collections.ConfigDict) -> world.WorldModel:
   channels = codec_channels(c)
   return world.WorldModel(dit_config(c, channels), condition=m.condition, latent_channels=channels,
                           lora_spec=spec, trainable=tuple(m.trainable), action_dim=int(m.action_dim),
-                          beta=float(m.beta), top_k=int(m.top_k), splat_impl=m.splat_impl)
+                          beta=float(m.beta), top_k=int(m.top_k), splat_impl=m.splat_impl,
+                          target=str(m.target), prediction=str(m.prediction))
 
 
 def make_text_encoder(c: ml_collections.ConfigDict, model: world.WorldModel):

@@ -25,12 +25,13 @@ Every per-window score is also kept as `<key>_windows` (one entry per window, No
 empty), and `<split>/window_ids` names the windows (`window_id`: dataset, episode, camera, frames), so
 that eval/compare.py pairs two runs window by window.
 
-Sample panels go to `<workdir>/samples/<split>_step<step>.mp4`. Every process runs the (sharded)
+Sample panels of the first `eval.panel_windows` windows go to `<workdir>/samples/<split>_step<step>.mp4`. Every process runs the (sharded)
 rollout; process 0 writes.
 """
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import functools
 import os
@@ -160,7 +161,8 @@ class Evaluator:
       if jax.process_index() == 0:
         os.makedirs(self.sample_dir, exist_ok=True)
         rows = [panels.panel(gt[i], generated[i], batch["tracks"][i], batch["visible"][i], batch["category"][i],
-                             labels=("action flow", "generated", "ground truth")) for i in range(len(gt))]
+                             labels=("action flow", "generated", "ground truth"))
+                for i in range(min(len(gt), int(c.eval.panel_windows)))]
         path = os.path.join(self.sample_dir, f"{split}_step{step:06d}.mp4")
         write_mp4(path, panels.grid(rows, gap=2), float(c.data.fps))
         results[f"{split}/video"] = path
@@ -174,10 +176,15 @@ def _flow_epe(split: str, generated: np.ndarray, gt: np.ndarray, flows) -> dict:
   same tracker on the ground-truth video, `floor_`) and the static baseline (every point kept at its
   frame-0 position: what a video that does not move scores; a tracker that loses a point also freezes it,
   `static_`). flows: `reference_flow` per window, in the generated video's pixels."""
-  per_window = []
-  for i, flow in enumerate(flows):
-    per_window.append(tracking.window_epe(generated[i], gt[i], flow["tracks"], flow["visible"], flow["category"],
-                                          end_effector=flow["end_effector"]))
+  def one(i):
+    flow = flows[i]
+    return tracking.window_epe(generated[i], gt[i], flow["tracks"], flow["visible"], flow["category"],
+                               end_effector=flow["end_effector"])
+
+  # The tracker (OpenCV's pyramidal Lucas-Kanade) releases the GIL: windows are tracked on threads (about
+  # 1 s a window on one core at 224 x 128 x 81 frames, for the generated and the ground-truth video).
+  with concurrent.futures.ThreadPoolExecutor(max_workers=max(1, min(8, os.cpu_count() or 1))) as pool:
+    per_window = list(pool.map(one, range(len(flows))))
   out = {}
   for key in dict.fromkeys(k for record in per_window for k in record):  # in order of first appearance
     values = [record.get(key) for record in per_window]

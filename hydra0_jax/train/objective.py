@@ -2,7 +2,9 @@
 
     L = E_{t, eps} || v_theta(Z_t, t, c, C_motion) - (eps - Z_0) ||^2,   Z_t = (1 - sigma_t) Z_0 + sigma_t eps
 
-over the latent frames the model predicts. The motion condition of each sample was drawn by the data
+over the latent frames the model predicts. Z is the model's diffused variable (`world.to_model_space`: the
+latents, or their change from the first latent frame for from-scratch recipes), and v_theta may come from a
+network that predicts the clean sample (`WorldModel.prediction`); the loss is the same v-loss either way. The motion condition of each sample was drawn by the data
 pipeline with the four modes none / embodiment / object / all (DESIGN §1.2), and the splat is computed
 here from the *clean* first latent frame (appendix "Motion-Feature Aggregation"), so it is identical at
 training and sampling time. The native-action baseline replaces it with pooled relative end-effector
@@ -81,7 +83,8 @@ def loss_terms(model: world.WorldModel, objective: Objective, params, batch: Map
   (`latent_tracks`, `latent_visible`; or `actions`). Per-sample metrics: `loss[B]`, `sigma[B]` (of the
   first predicted frame).
   """
-  x0 = jnp.asarray(batch["latents"], jnp.float32)
+  latents = jnp.asarray(batch["latents"], jnp.float32)
+  x0 = world.to_model_space(model, latents)  # what is diffused (the latents, or their change from frame 0)
   b, k = x0.shape[:2]
   k_sigma, k_eps, k_text = jax.random.split(key, 3)
   sigma = training_sigmas(objective, k_sigma, b, k)
@@ -93,14 +96,14 @@ def loss_terms(model: world.WorldModel, objective: Objective, params, batch: Map
   if objective.text_dropout > 0:
     keep = jax.random.bernoulli(k_text, 1.0 - objective.text_dropout, (b,))
     context = jnp.where(keep[:, None, None], context, jnp.zeros_like(context))
-  cond = world.conditions(model, x0, batch)
+  cond = world.conditions(model, latents, batch)
   dtype = model.dit_config.compute_dtype
   t = schedule.sigma_to_t(sigma)
   if objective.teacher_forcing:
-    v = teacher_forcing.velocity(model, params, x0.astype(dtype), noisy.astype(dtype), t, context.astype(dtype), cond,
+    v = teacher_forcing.velocity(model, params, x0, noisy, t, context.astype(dtype), cond,
                                  chunk_frames=objective.chunk_frames, max_frames=objective.max_frames or None)
   else:
-    v = world.velocity(model, params, noisy.astype(dtype), t, context.astype(dtype), cond)
+    v = world.velocity(model, params, noisy, t, context.astype(dtype), cond)
 
   predicted = jnp.arange(k) >= (1 if model.pins_first_frame else 0)  # [K]
   err = jnp.square(v.astype(jnp.float32) - schedule.velocity_target(x0, eps))

@@ -1,0 +1,68 @@
+#!/usr/bin/env bash
+# Issue 13's comparison on one GPU machine: action flow against the native-action baseline, from nothing.
+#   1. generate the built-in `small` corpus (python -m hydra0_jax.data.synth, all CPU cores; skipped when
+#      runs/data/small already holds EPISODES episodes, e.g. on the second call of a chained session);
+#   2. train every RUNS entry (CONFIG:SEED) *concurrently* on the one GPU, each with an equal share of its
+#      memory and the CPU threads, the same step budget and wall-clock limit (equal compute per run);
+#      a run whose workdir holds a checkpoint resumes from it (chained calls on one warm machine);
+#   3. each run ends with its held-out evaluation (val + held-out embodiment: PSNR, SSIM, gripper / robot /
+#      object EPE with their references);
+#   4. the paired comparison of each flow run against the native run of the same seed (eval.compare).
+# Summaries, metrics, per-window scores, sample videos and logs go to $RESULTS.
+# Usage: RESULTS=DIR [EPISODES=240] [STEPS=100000] [MINUTES=6] [RUNS="small_flow:0 small_native:0"]
+#        bash launch/gpu_world_model.sh [--config.key=value ...]   (overrides apply to every run)
+set -euo pipefail
+: "${RESULTS:?set RESULTS to the folder for the summaries, metrics and videos}"
+EPISODES=${EPISODES:-240}
+STEPS=${STEPS:-100000}
+MINUTES=${MINUTES:-6}
+RUNS=${RUNS:-"small_flow:0 small_native:0"}
+read -r -a runs <<< "$RUNS"
+n=${#runs[@]}
+WORKERS=${WORKERS:-$(( $(nproc) > 2 ? $(nproc) - 1 : 1 ))}
+THREADS=${THREADS:-$(( $(nproc) / n > 1 ? $(nproc) / n : 1 ))}
+FRACTION=${FRACTION:-$(python3 -c "print(round(0.9 / $n, 3))")}
+mkdir -p "$RESULTS"
+export MUJOCO_GL=${MUJOCO_GL:-egl} PYTHONUNBUFFERED=1
+
+start=$(date +%s)
+have=$(ls runs/data/small/episodes 2>/dev/null | wc -l || true)
+if [ "$have" -lt "$EPISODES" ]; then
+  # The generator's workers run MuJoCo and JAX on the CPU: on the GPU each would preallocate 75% of it.
+  JAX_PLATFORMS=cpu python3 -m hydra0_jax.data.synth --out runs/data/small --preset small --episodes "$EPISODES" \
+    --workers "$WORKERS" > "$RESULTS/generate.log" 2>&1 || { tail -n 30 "$RESULTS/generate.log"; exit 1; }
+  tail -n 1 "$RESULTS/generate.log"
+fi
+echo "generation: $(( $(date +%s) - start )) s" | tee -a "$RESULTS/generate.log"
+
+pids=()
+for entry in "${runs[@]}"; do
+  config=${entry%%:*}; seed=${entry##*:}; name="${config}_s${seed}"
+  XLA_PYTHON_CLIENT_MEM_FRACTION=$FRACTION python3 -m hydra0_jax.train --config "configs/$config.py" \
+    --config.workdir="runs/$name" --config.seed="$seed" \
+    --config.data.generate_episodes="$EPISODES" --config.train.steps="$STEPS" \
+    --config.train.max_minutes="$MINUTES" --config.data.num_threads="$THREADS" --config.train.progress=False \
+    "$@" > "$RESULTS/$name.log" 2>&1 &
+  pids+=($!)
+  # The first run builds the window index; the others wait for it (ensure_corpus is not concurrent-safe).
+  while [ ! -f runs/data/small/windows.meta.json ] && kill -0 "${pids[0]}" 2>/dev/null; do sleep 1; done
+done
+status=0
+for pid in "${pids[@]}"; do wait "$pid" || status=$?; done
+for entry in "${runs[@]}"; do
+  name="${entry%%:*}_s${entry##*:}"
+  for f in summary.json metrics.jsonl; do
+    [ -f "runs/$name/$f" ] && cp "runs/$name/$f" "$RESULTS/$name.$f"
+  done
+  ls runs/"$name"/samples/*.mp4 >/dev/null 2>&1 && cp "$(ls runs/"$name"/samples/*.mp4 | tail -n 1)" "$RESULTS/$name.mp4"
+done
+# The paired differences over the shared held-out windows (mean, 95% interval, wins), flow vs native per seed.
+for entry in "${runs[@]}"; do
+  seed=${entry##*:}
+  if [ "${entry%%:*}" = small_flow ] && [ -d "runs/small_native_s$seed" ]; then
+    python3 -m hydra0_jax.eval.compare "runs/small_flow_s$seed" "runs/small_native_s$seed" \
+      | tee "$RESULTS/compare_s$seed.jsonl" || true
+  fi
+done
+echo "total: $(( $(date +%s) - start )) s, status $status" | tee -a "$RESULTS/generate.log"
+exit "$status"

@@ -88,7 +88,7 @@ def test_a_fresh_change_predicting_model_holds_the_first_frame_still(setup):
   loaded, inputs, _, _ = setup
   model = dataclasses.replace(loaded.job.model, target="change", prediction="sample")
   fresh = world.init_params(model, jax.random.key(5))
-  fn = rollout_lib.make_rollout(model, loaded.job.codec, SETTINGS)
+  fn = rollout_lib.make_rollout(model, loaded.job.codec, dataclasses.replace(SETTINGS, grid="wan_exact"))
   video = np.asarray(fn(fresh, key=jax.random.key(8), **inputs), np.float64)
   first = inputs["first_frame"].astype(np.float64) / 127.5 - 1.0
   np.testing.assert_allclose(video, np.broadcast_to(first[:, None], video.shape), atol=1e-5)

@@ -15,6 +15,8 @@ Inference grids (`inference_schedule`), each n steps plus a final sigma of 0:
 - "wan": Wan's `FlowUniPCMultistepScheduler`: sigma = linspace(sigma_max, 0, n + 1)[:-1], shifted, with
   sigma_max = float32(1 - 1/1000) = 0.999 (Wan stores its training sigmas in float32), t = int(1000 sigma)
   (truncated). 40 steps at shift 5: t = 999, 994, 989, 983, ...; 15 steps have t >= 900.
+- "wan_exact": Wan's sigmas with t = 1000 sigma untruncated (for networks that predict the clean sample,
+  whose velocity is derived at the model's sigma: models/world.py).
 - "diffusers": diffusers' `UniPCMultistepScheduler(use_flow_sigmas=True, flow_shift=s)`, the default
   scheduler of its Wan pipelines: linspace(1, 1/1000, n + 1)[:-1], shifted, the first sigma lowered by
   1e-6 off 1.0 (its log-SNR is -inf there), t = int(1000 sigma).
@@ -43,7 +45,7 @@ from jax.scipy import special
 
 NUM_TRAIN_TIMESTEPS = 1000
 DEFAULT_SHIFT = 5.0
-GRIDS = ("wan", "diffusers", "diffusers_euler")
+GRIDS = ("wan", "wan_exact", "diffusers", "diffusers_euler")
 METHODS = ("uniform", "logit_normal", "shifted")
 
 
@@ -218,15 +220,18 @@ class Schedule(NamedTuple):
 
 def inference_schedule(num_steps: int, shift: float = DEFAULT_SHIFT, *, grid: str = "wan",
                        num_train_timesteps: int = NUM_TRAIN_TIMESTEPS) -> Schedule:
-  """The sampling grid of n = `num_steps` steps (module docstring: "wan", "diffusers", "diffusers_euler")."""
+  """The sampling grid of n = `num_steps` steps (module docstring: "wan", "wan_exact", "diffusers",
+  "diffusers_euler")."""
   if isinstance(num_steps, bool) or not isinstance(num_steps, (int, np.integer)) or num_steps < 1:
     raise ValueError(f"num_steps: expected an integer >= 1, got {num_steps!r}")
   shift = _check_shift(shift)
   n, big_n = int(num_steps), int(num_train_timesteps)
-  if grid == "wan":
+  if grid in ("wan", "wan_exact"):
     sigma_max = float(np.float32(1.0 - 1.0 / big_n))
     sigmas = shift_sigma(np.linspace(sigma_max, 0.0, n + 1)[:-1], shift)
-    timesteps = (sigmas * big_n).astype(np.int64)
+    # "wan_exact": the same sigmas, t = 1000 sigma untruncated, so a network that predicts the clean sample
+    # (models/world.py) converts it to the velocity at the sampler's own sigma.
+    timesteps = (sigmas * big_n).astype(np.int64) if grid == "wan" else sigmas * big_n
   elif grid == "diffusers":
     sigmas = shift_sigma(np.linspace(1.0, 1.0 / big_n, n + 1)[:-1], shift)
     if abs(sigmas[0] - 1.0) < 1e-6:

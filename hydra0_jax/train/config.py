@@ -262,6 +262,9 @@ def make_sample_settings(c: ml_collections.ConfigDict, **overrides) -> SampleSet
   causal = {}
   if o.teacher_forcing:
     causal = dict(chunk_frames=int(o.chunk_frames), max_frames=int(o.max_frames) or None)
+  # A network that predicts the clean sample gets untruncated timesteps (schedule "wan_exact"), so the velocity it
+  # implies is exact at the sampler's sigma; Wan's integer timesteps otherwise.
+  grid = "wan_exact" if c.model.prediction == "sample" else "wan"
   values = dict(num_steps=int(e.num_steps), shift=float(e.shift), sampler=e.sampler, guidance=float(e.guidance),
-                **causal)
+                grid=grid, **causal)
   return SampleSettings(**{**values, **overrides})

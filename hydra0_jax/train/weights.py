@@ -155,7 +155,8 @@ def _card(name: str, card: dict, info: dict, c: ml_collections.ConfigDict, comma
           ("bytes", f"{info['bytes']:,} in {len(info['files'])} file(s), {info['dtype']}"),
           ("corpus", f"data.generate_preset {d.generate_preset!r}, {d.generate_episodes} episodes; data.roots "
                      f"{', '.join(os.path.basename(os.path.normpath(r)) for r in d.roots)}; window {d.window}"),
-          ("seed", str(c.seed)), ("model.condition", str(m.condition)), ("codec", codec), ("backbone", backbone),
+          ("seed", str(c.seed)), ("model.condition", str(m.condition)),
+          ("model.target / prediction", f"{m.target} / {m.prediction}"), ("codec", codec), ("backbone", backbone),
           ("model.trainable", ", ".join(f"`{t}`" for t in m.trainable) + lora)]
   lines += ["## Details", "", "| | |", "|---|---|"] + [f"| {k} | {v} |" for k, v in rows] + [""]
   lines += ["## Use", "", "```", f"python -m hydra0_jax.generate --checkpoint {info['out']} --episode ROOT:EPISODE "
@@ -224,6 +225,8 @@ def export(workdir, out_dir, *, step: int | None = None, use_ema: bool = True, d
     write_json(os.path.join(tmp, INDEX), index)
     info = {**index, "trainable": count(trainable), "frozen": count(frozen), "out": given}
     write_text(os.path.join(tmp, CARD), _card(os.path.basename(out_dir), card, info, loaded.config, command))
+    for f in os.listdir(tmp):  # readable by all, like any file of the repository (temporary files are 0600)
+      os.chmod(os.path.join(tmp, f), 0o644)
     total = sum(os.path.getsize(os.path.join(tmp, f)) for f in os.listdir(tmp))
     if total > max_total_bytes:
       raise ValueError(f"{out_dir}: size: expected at most max_total_bytes = {_mib(max_total_bytes)} for all files, "

@@ -139,6 +139,36 @@ def test_every_condition_trains(condition):
   assert bool(metrics["finite"]) and losses[-1] < losses[0]
 
 
+def test_change_target_with_sample_prediction_is_the_v_loss_of_the_change():
+  # ("change", "sample"): the diffused variable is Y = (Z_0, Z_k - Z_0), the network outputs Y_0-hat, the
+  # loss is || (Y_t - Y_0-hat) / sigma - (eps - Y) ||^2 over frames 1.. . Recomputed here in float64 from the
+  # network's raw output (world._network) with the same draws of sigma and eps.
+  model = world.WorldModel(TINY, condition="side_input", latent_channels=12, lora_spec=None, trainable=(".*",),
+                           target="change", prediction="sample")
+  params = world.init_params(model, jax.random.key(0))
+  params = nnx.from_flat_state([(p, v.replace(v.get_value() + 0.05 * jax.random.normal(jax.random.key(i), v.shape)))
+                                if isinstance(v, nnx.Param) else (p, v)
+                                for i, (p, v) in enumerate(nnx.to_flat_state(params))])
+  batch = _batch(jax.random.key(9))
+  key = jax.random.key(10)
+  objective = objective_lib.Objective()
+  loss, _ = objective_lib.loss_terms(model, objective, params, batch, key)
+
+  z = np.asarray(batch["latents"], np.float64)
+  y = np.concatenate([z[:, :1], z[:, 1:] - z[:, :1]], axis=1)
+  k_sigma, k_eps, _ = jax.random.split(key, 3)
+  sigma = np.asarray(objective_lib.training_sigmas(objective, k_sigma, 4, 3), np.float64)
+  sigma[:, 0] = 0.0
+  eps = np.asarray(jax.random.normal(k_eps, z.shape, jnp.float32), np.float64)
+  noisy = (1 - sigma[..., None, None, None]) * y + sigma[..., None, None, None] * eps
+  cond = world.conditions(model, jnp.asarray(z, jnp.float32), batch)
+  sample = np.asarray(world._network(model, params, jnp.asarray(noisy, jnp.float32), jnp.asarray(1000 * sigma, jnp.float32),
+                                     jnp.asarray(batch["context"]), cond), np.float64)
+  v = (noisy - sample) / np.maximum(sigma, 0.05)[..., None, None, None]
+  expected = np.mean((v - (eps - y))[:, 1:] ** 2)
+  np.testing.assert_allclose(float(loss), expected, rtol=2e-4)
+
+
 # ------------------------------------------------------------------------------------------ the CLI
 
 CONFIG = """

@@ -31,6 +31,10 @@ def get_config():
   # the intent (drop windows in which the robot does not move). data.static_tracks = "foreground" is the
   # static filter for such scenes (embodiment + object tracks; data/windows.py).
   c.data.filters = ("frozen_gripper", "caption")
+  # External cameras only (the paper's main setting, §3-4): a wrist camera's image moves with the robot, and
+  # its action flow (the robot's own points, nearly fixed in that view) does not say how (egomotion is a
+  # separate condition, flow/egomotion.py). Evaluation uses the same cameras.
+  c.data.cameras = ("ext0", "ext1", "ext2")
   c.data.batch_size = 16
   c.data.num_threads = 8
   c.data.prefetch = 8

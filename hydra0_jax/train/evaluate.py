@@ -108,7 +108,8 @@ class Evaluator:
                                   ("heldout", tuple(c.data.heldout_splits), True)):
       samples, flows, ids = [], [], []
       for dataset, root in enumerate(c.data.roots):
-        spec = pipeline.DatasetSpec(root=root, split=None, keep_only=bool(c.data.eval_keep_only))
+        spec = pipeline.DatasetSpec(root=root, split=None, keep_only=bool(c.data.eval_keep_only),
+                                    cameras=tuple(c.data.cameras) or None)  # the cameras the run trains on
         name = os.path.basename(os.path.normpath(root))
         held = held_out_embodiments(root)
         for line, record in pipeline.load_records(spec):

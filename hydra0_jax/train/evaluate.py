@@ -194,3 +194,51 @@ def _flow_epe(split: str, generated: np.ndarray, gt: np.ndarray, flows) -> dict:
       out[f"{split}/{key}"] = float(np.mean(counted))
       out[f"{split}/{key}_windows"] = values
   return out
+
+
+def main(argv=None) -> int:
+  """`python -m hydra0_jax.train.evaluate RUN [--num-steps 1,4,30] [--windows N] [--epe] [--json PATH]`: the
+  trainer's held-out evaluation of a run (or a shipped weights folder) at other sampler settings, one line
+  of JSON per setting (the sampler-steps ablation of docs/results.md)."""
+  import argparse  # noqa: PLC0415
+  import json  # noqa: PLC0415
+  import sys  # noqa: PLC0415
+
+  from flax import nnx  # noqa: PLC0415
+
+  from hydra0_jax.data.files import write_json  # noqa: PLC0415
+  from hydra0_jax.train import inference  # noqa: PLC0415 (inference imports this module)
+
+  parser = argparse.ArgumentParser(prog="python -m hydra0_jax.train.evaluate", description=main.__doc__.split("\n")[0])
+  parser.add_argument("run", help="a training run's workdir or a weights folder")
+  parser.add_argument("--num-steps", default="", help="comma-separated sampler steps (default: the run's eval.num_steps)")
+  parser.add_argument("--windows", type=int, default=0, help="windows per split (default: the run's eval.num_windows)")
+  parser.add_argument("--epe", action="store_true", help="also the gripper / robot / object EPE (tracker on CPU)")
+  parser.add_argument("--out", default="", help="folder for the sample panels (default: <run>/eval)")
+  parser.add_argument("--json", default="", help="write every setting's metrics here (a JSON list)")
+  args = parser.parse_args(argv)
+  try:
+    loaded = inference.load_run(args.run)
+    steps = [int(s) for s in args.num_steps.split(",") if s] or [int(loaded.config.eval.num_steps)]
+  except ValueError as err:
+    print(f"error: {err}", file=sys.stderr)
+    return 2
+  records = []
+  for n in steps:
+    c = loaded.config.unlock()
+    c.eval.num_steps, c.eval.flow_epe = n, bool(args.epe)
+    if args.windows:
+      c.eval.num_windows = int(args.windows)
+    job = dataclasses.replace(loaded.job, config=c.lock())
+    out = os.path.join(args.out or os.path.join(loaded.config.workdir, "eval"), f"steps{n}")
+    results = Evaluator(job, out).run({"params": loaded.params, "ema": None}, nnx.State({}), loaded.step, final=True)
+    record = {"run": os.path.abspath(args.run), "step": loaded.step, "num_steps": n, **results}
+    records.append(record)
+    print(json.dumps({k: v for k, v in record.items() if not k.endswith(("_windows", "window_ids"))}), flush=True)
+  if args.json:
+    write_json(args.json, {"settings": records})
+  return 0
+
+
+if __name__ == "__main__":
+  raise SystemExit(main())

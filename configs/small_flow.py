@@ -11,7 +11,9 @@ patch, 2352 tokens per window).
 The from-scratch recipe (docs/results.md, issue 13): the model diffuses the change of each latent frame
 from the first one and its network predicts the clean change (model.target = "change", model.prediction =
 "sample"), so a fresh model predicts the first frame held still and training only has to learn motion;
-the decoded change is added to the observed first frame (rollout.decode). 20.5 M parameters (384 wide,
+the decoded change is added to the observed first frame (rollout.decode); with model.prior = "warp" the
+predicted change is added to the change the action flow implies (the first frame's features carried along
+the tracks), so a fresh model already moves the robot. 20.5 M parameters (384 wide,
 8 blocks): the EMA weights fit the 48 MiB of bf16 safetensors that weights/ ships.
 """
 
@@ -47,6 +49,7 @@ def get_config():
   c.model.codec, c.model.codec_stride, c.model.codec_channels = "dct", 8, 48
   c.model.condition = "side_input"
   c.model.target, c.model.prediction = "change", "sample"
+  c.model.prior = "warp"  # the network adds to the flow-warped first frame (configs/small_flow_plain.py: not)
   c.model.trainable = (".*",)
   c.optim.learning_rate = 3e-4
   c.optim.warmup_steps = 200

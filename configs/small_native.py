@@ -15,4 +15,5 @@ def get_config():
   c = from_file(os.path.join(os.path.dirname(os.path.abspath(__file__)), "small_flow.py"))
   c.workdir = "runs/small_native"
   c.model.condition = "native_action"
+  c.model.prior = "none"  # no action flow to warp with; the change target and sample prediction stay (fair copy prior)
   return c

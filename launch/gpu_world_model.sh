@@ -59,9 +59,10 @@ done
 # The paired differences over the shared held-out windows (mean, 95% interval, wins), flow vs native per seed.
 for entry in "${runs[@]}"; do
   seed=${entry##*:}
-  if [ "${entry%%:*}" = small_flow ] && [ -d "runs/small_native_s$seed" ]; then
-    python3 -m hydra0_jax.eval.compare "runs/small_flow_s$seed" "runs/small_native_s$seed" \
-      | tee "$RESULTS/compare_s$seed.jsonl" || true
+  config=${entry%%:*}
+  if [ "$config" != small_native ] && [ -d "runs/small_native_s$seed" ]; then
+    python3 -m hydra0_jax.eval.compare "runs/${config}_s$seed" "runs/small_native_s$seed" \
+      > "$RESULTS/compare_${config}_s$seed.jsonl" 2>&1 || true
   fi
 done
 echo "total: $(( $(date +%s) - start )) s, status $status" | tee -a "$RESULTS/generate.log"

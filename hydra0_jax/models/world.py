@@ -37,6 +37,7 @@ from hydra0_jax.models import conditioning, configs, dit, lora
 CONDITIONS = ("none", "side_input", "side_concat", "i2v", "native_action")
 PREDICTIONS = ("velocity", "sample")  # what the network outputs: v = eps - Z_0 (Wan), or the clean sample
 TARGETS = ("latents", "change")  # what is diffused: the latents, or their change from the first latent frame
+PRIORS = ("none", "warp")  # what a sample-predicting network's output is added to
 
 
 @dataclasses.dataclass(frozen=True)
@@ -57,6 +58,10 @@ class WorldModel:
     initialised head, ("sample", "change") makes a fresh model predict the first frame held still, so a
     model trained from scratch only has to learn the motion (docs/architecture.md "Recipe for small models
     from scratch"). Pretrained Wan backbones keep the defaults.
+  prior: "none", or "warp" (with "change" and "sample", for the motion conditions): the network's predicted
+    change is added to the change the action flow itself implies, M - g Z_0 (the first frame's features
+    carried along the tracks, Z_0 elsewhere: appendix "Motion-Feature Aggregation"), so a fresh model
+    already moves what the flow moves and training learns the rest (disocclusion, objects, appearance).
   """
   backbone: configs.DiTConfig
   condition: str = "side_input"
@@ -71,6 +76,7 @@ class WorldModel:
   target: str = "latents"
   prediction: str = "velocity"
   min_sigma: float = 0.05
+  prior: str = "none"
 
   def __post_init__(self):
     if self.condition not in CONDITIONS:
@@ -79,6 +85,14 @@ class WorldModel:
       raise ValueError(f"WorldModel.target: expected one of {TARGETS}, got {self.target!r}")
     if self.prediction not in PREDICTIONS:
       raise ValueError(f"WorldModel.prediction: expected one of {PREDICTIONS}, got {self.prediction!r}")
+    if self.prior not in PRIORS:
+      raise ValueError(f"WorldModel.prior: expected one of {PRIORS}, got {self.prior!r}")
+    if self.prior == "warp" and (self.target, self.prediction) != ("change", "sample"):
+      raise ValueError(f"WorldModel.prior: 'warp' needs target='change' and prediction='sample', got target="
+                       f"{self.target!r}, prediction={self.prediction!r}")
+    if self.prior == "warp" and self.condition not in ("side_input", "side_concat"):
+      raise ValueError(f"WorldModel.prior: 'warp' needs the action flow of condition 'side_input' or "
+                       f"'side_concat', got {self.condition!r}")
     if not 0.0 < float(self.min_sigma) <= 1.0:
       raise ValueError(f"WorldModel.min_sigma: expected a value in (0, 1], got {self.min_sigma!r}")
     object.__setattr__(self, "trainable", tuple(self.trainable))
@@ -211,9 +225,11 @@ def velocity(model: WorldModel, params: nnx.State, noisy, timesteps, context, co
                  cond, **dit_kwargs)
   if model.prediction == "velocity":
     return out
+  prior = _need(cond, "prior", "warp prior") if model.prior == "warp" else None
+  to_v = lambda sample: _sample_to_velocity(model, sample if prior is None else sample + prior, noisy, timesteps)  # noqa: E731
   if isinstance(out, tuple):  # (output, cache) of a cached call
-    return (_sample_to_velocity(model, out[0], noisy, timesteps),) + tuple(out[1:])
-  return _sample_to_velocity(model, out, noisy, timesteps)
+    return (to_v(out[0]),) + tuple(out[1:])
+  return to_v(out)
 
 
 def _network(model: WorldModel, params: nnx.State, noisy, timesteps, context, cond, **dit_kwargs):
@@ -255,6 +271,11 @@ def conditions(model: WorldModel, x0, batch: Mapping[str, jax.Array]) -> dict[st
   cond = {}
   if model.uses_motion:
     cond["motion"] = motion(model, x0[:, 0], batch["latent_tracks"], batch["latent_visible"])
+  if model.prior == "warp":
+    m, g = cond["motion"]
+    first = jnp.asarray(x0[:, :1], jnp.float32)
+    change = m - g[..., None] * first  # M + (1 - g) Z_0 - Z_0: the flow-warped first frame's change
+    cond["prior"] = change.at[:, 0].set(0.0)  # frame 0 is the pinned context
   if model.condition == "i2v":
     cond["pristine"] = pristine_condition(x0[:, 0], x0.shape[1])
   if model.condition == "native_action":

@@ -88,6 +88,7 @@ def base_config() -> ml_collections.ConfigDict:
   # predicts the first frame held still and learns only the motion).
   c.model.target = "latents"  # latents | change
   c.model.prediction = "velocity"  # velocity | sample
+  c.model.prior = "none"  # none | warp (change + sample + action flow: the network adds to the flow-warped frame)
   c.model.codec = "dct"  # dct (lossy, Wan-like rate) | pixel_shuffle (lossless) | wan2.1-vae | wan2.2-vae
   c.model.codec_path = ""  # wan2.x-vae: a diffusers AutoencoderKLWan dir, an official .safetensors or a converted dir
   c.model.codec_stride = 4
@@ -105,6 +106,7 @@ def base_config() -> ml_collections.ConfigDict:
   # capped to max_frames latent frames (24); its evaluation and generation then sample chunk by chunk.
   c.objective.teacher_forcing = False
   c.objective.max_frames = 24
+  c.objective.loss_space = "velocity"  # velocity (v-loss, Wan) | sample (sigma^2-weighted: the x-loss)
 
   c.optim = ml_collections.ConfigDict(dataclasses.asdict(OptimConfig()))
   c.optim.clip_norm = 1.0
@@ -205,7 +207,7 @@ def make_world_model(c: ml_collections.ConfigDict) -> world.WorldModel:
   return world.WorldModel(dit_config(c, channels), condition=m.condition, latent_channels=channels,
                           lora_spec=spec, trainable=tuple(m.trainable), action_dim=int(m.action_dim),
                           beta=float(m.beta), top_k=int(m.top_k), splat_impl=m.splat_impl,
-                          target=str(m.target), prediction=str(m.prediction))
+                          target=str(m.target), prediction=str(m.prediction), prior=str(m.prior))
 
 
 def make_text_encoder(c: ml_collections.ConfigDict, model: world.WorldModel):
@@ -234,7 +236,7 @@ def make_objective(c: ml_collections.ConfigDict) -> Objective:
   t_range = None if (float(o.t_min), float(o.t_max)) == (0.0, 1000.0) else (float(o.t_min), float(o.t_max))
   return Objective(timestep_method=o.timestep_method, shift=float(o.shift), chunk_frames=int(o.chunk_frames) or None,
                    text_dropout=float(o.text_dropout), t_range=t_range, teacher_forcing=bool(o.teacher_forcing),
-                   max_frames=int(o.max_frames) or None)
+                   max_frames=int(o.max_frames) or None, loss_space=str(o.loss_space))
 
 
 def make_optim(c: ml_collections.ConfigDict) -> OptimConfig:

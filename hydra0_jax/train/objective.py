@@ -41,7 +41,9 @@ class Objective:
   t_range: (t_lo, t_hi) truncation of the timesteps, e.g. (900, 1000) for A14B's high-noise expert.
   teacher_forcing: train the causal model (§2.3): the [clean ; noisy] two-stream forward under the
   teacher-forcing mask (`causal/teacher_forcing.py`), one noise level per chunk of chunk_frames (7), the
-  attention capped to max_frames latent frames (24; 0 / None: no cap) as in the KV-cache rollout."""
+  attention capped to max_frames latent frames (24; 0 / None: no cap) as in the KV-cache rollout.
+  loss_space: "velocity" (the paper's v-loss) or "sample" (the same error weighted by sigma^2: the squared
+  error of the implied clean sample, every noise level alike)."""
   timestep_method: str = "shifted"
   shift: float = schedule.DEFAULT_SHIFT
   logit_mean: float = 0.0
@@ -51,8 +53,11 @@ class Objective:
   t_range: tuple[float, float] | None = None
   teacher_forcing: bool = False
   max_frames: int | None = 24
+  loss_space: str = "velocity"  # "velocity": || v - (eps - Z_0) ||^2 (Wan); "sample": sigma^2 times it
 
   def __post_init__(self):
+    if self.loss_space not in ("velocity", "sample"):
+      raise ValueError(f"Objective.loss_space: expected 'velocity' or 'sample', got {self.loss_space!r}")
     if self.timestep_method not in schedule.METHODS:
       raise ValueError(f"Objective.timestep_method: expected one of {schedule.METHODS}, got "
                        f"{self.timestep_method!r}")
@@ -107,6 +112,11 @@ def loss_terms(model: world.WorldModel, objective: Objective, params, batch: Map
 
   predicted = jnp.arange(k) >= (1 if model.pins_first_frame else 0)  # [K]
   err = jnp.square(v.astype(jnp.float32) - schedule.velocity_target(x0, eps))
+  if objective.loss_space == "sample":
+    # sigma^2 || v - v* ||^2 = || Z_0-hat - Z_0 ||^2 for a sample-predicting network (the x-loss: every noise
+    # level weighted alike instead of 1 / sigma^2), sigma floored as in the velocity it implies.
+    floor = jnp.maximum(sigma, model.min_sigma)
+    err = err * jnp.square(floor)[:, :, None, None, None]
   per_frame = jnp.mean(err, axis=(2, 3, 4))  # [B, K]
   per_sample = jnp.sum(per_frame * predicted, axis=1) / jnp.sum(predicted)
   first = 1 if model.pins_first_frame else 0

@@ -94,6 +94,26 @@ def test_a_fresh_change_predicting_model_holds_the_first_frame_still(setup):
   np.testing.assert_allclose(video, np.broadcast_to(first[:, None], video.shape), atol=1e-5)
 
 
+def test_a_fresh_warp_prior_model_samples_the_flow_warped_first_frame(setup):
+  # prior "warp": the zero head predicts no change beyond the flow's own, so the sampled latents are
+  # M + (1 - g) Z_0 (the first latent frame's features carried along the tracks, Z_0 elsewhere), computed
+  # here from the splat directly; frame 0 stays the first frame.
+  loaded, inputs, _, _ = setup
+  model = dataclasses.replace(loaded.job.model, target="change", prediction="sample", prior="warp")
+  fresh = world.init_params(model, jax.random.key(5))
+  settings = dataclasses.replace(SETTINGS, grid="wan_exact")
+  first = np.asarray(loaded.job.codec.encode(inputs["first_frame"][:, None].astype(np.float32) / 127.5 - 1.0))[:, 0]
+  cond = rollout_lib.latent_condition(model, first, inputs["tracks_px"], inputs["visible"], width=64, height=64,
+                                      num_frames=5)
+  latents = np.asarray(rollout_lib.sample_latents(model, settings, fresh, first, cond, inputs["context"],
+                                                  jax.random.key(8), num_frames=5), np.float64)
+  m, g = (np.asarray(x, np.float64) for x in cond["motion"])
+  warped = m + (1.0 - g[..., None]) * first.astype(np.float64)[:, None]
+  np.testing.assert_allclose(latents[:, 1:], warped[:, 1:], atol=1e-4)
+  np.testing.assert_allclose(latents[:, 0], first, atol=1e-6)
+  assert np.abs(warped[:, 1:] - first[:, None]).max() > 0.1  # the flow moves something in this window
+
+
 def test_change_decode_adds_the_decoded_change_to_the_observed_first_frame():
   # A lossy linear codec (DCT): decode(change) + first frame = decode(latents) + first - decode(encode(first)),
   # and latents that do not change decode to the observed first frame exactly (not its truncation).

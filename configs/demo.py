@@ -20,6 +20,9 @@ def get_config():
   # corpus: its scene is static and the robot covers < 10% of the image. The frozen-gripper filter
   # (embodiment tracks only) keeps the intent: drop windows in which the robot does not move.
   c.data.filters = ("frozen_gripper", "caption")
+  # The external camera only (the paper's main setting): a wrist view moves with the robot in a way its
+  # action flow does not carry (docs/architecture.md).
+  c.data.cameras = ("ext0",)
   c.data.batch_size = 8
   c.model.backbone = "custom"
   c.model.dim, c.model.ffn_dim, c.model.num_heads, c.model.num_layers = 96, 256, 4, 3
@@ -27,6 +30,11 @@ def get_config():
   # 64 x 64 frames -> 16 x 16 x 16 DCT latents (12x compression, ~30 dB round trip), 8 x 8 tokens a frame
   c.model.codec, c.model.codec_stride, c.model.codec_channels = "dct", 4, 16
   c.model.condition = "side_input"
+  # The from-scratch recipe (docs/architecture.md, docs/results.md): the network predicts each frame's change
+  # from the first frame, added to the change the action flow implies; a fresh model samples the flow-warped
+  # first frame. The x-loss (every noise level weighted alike) measured best of the 600-step variants.
+  c.model.target, c.model.prediction, c.model.prior = "change", "sample", "warp"
+  c.objective.loss_space = "sample"
   c.model.trainable = (".*",)
   c.optim.learning_rate = 3e-4
   c.optim.warmup_steps = 20

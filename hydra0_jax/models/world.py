@@ -226,7 +226,10 @@ def velocity(model: WorldModel, params: nnx.State, noisy, timesteps, context, co
   if model.prediction == "velocity":
     return out
   prior = _need(cond, "prior", "warp prior") if model.prior == "warp" else None
-  to_v = lambda sample: _sample_to_velocity(model, sample if prior is None else sample + prior, noisy, timesteps)  # noqa: E731
+
+  def to_v(sample):
+    return _sample_to_velocity(model, sample if prior is None else sample + prior, noisy, timesteps)
+
   if isinstance(out, tuple):  # (output, cache) of a cached call
     return (to_v(out[0]),) + tuple(out[1:])
   return to_v(out)

@@ -25,8 +25,8 @@ Every per-window score is also kept as `<key>_windows` (one entry per window, No
 empty), and `<split>/window_ids` names the windows (`window_id`: dataset, episode, camera, frames), so
 that eval/compare.py pairs two runs window by window.
 
-Sample panels of the first `eval.panel_windows` windows go to `<workdir>/samples/<split>_step<step>.mp4`. Every process runs the (sharded)
-rollout; process 0 writes.
+Sample panels of the first `eval.panel_windows` windows go to `<workdir>/samples/<split>_step<step>.mp4`.
+Every process runs the (sharded) rollout; process 0 writes.
 """
 
 from __future__ import annotations
@@ -211,7 +211,8 @@ def main(argv=None) -> int:
 
   parser = argparse.ArgumentParser(prog="python -m hydra0_jax.train.evaluate", description=main.__doc__.split("\n")[0])
   parser.add_argument("run", help="a training run's workdir or a weights folder")
-  parser.add_argument("--num-steps", default="", help="comma-separated sampler steps (default: the run's eval.num_steps)")
+  parser.add_argument("--num-steps", default="",
+                      help="comma-separated sampler steps (default: the run's eval.num_steps)")
   parser.add_argument("--windows", type=int, default=0, help="windows per split (default: the run's eval.num_windows)")
   parser.add_argument("--epe", action="store_true", help="also the gripper / robot / object EPE (tracker on CPU)")
   parser.add_argument("--out", default="", help="folder for the sample panels (default: <run>/eval)")

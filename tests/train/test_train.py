@@ -162,8 +162,9 @@ def test_change_target_with_sample_prediction_is_the_v_loss_of_the_change():
   eps = np.asarray(jax.random.normal(k_eps, z.shape, jnp.float32), np.float64)
   noisy = (1 - sigma[..., None, None, None]) * y + sigma[..., None, None, None] * eps
   cond = world.conditions(model, jnp.asarray(z, jnp.float32), batch)
-  sample = np.asarray(world._network(model, params, jnp.asarray(noisy, jnp.float32), jnp.asarray(1000 * sigma, jnp.float32),
-                                     jnp.asarray(batch["context"]), cond), np.float64)
+  t = jnp.asarray(1000 * sigma, jnp.float32)
+  sample = np.asarray(world._network(model, params, jnp.asarray(noisy, jnp.float32), t, jnp.asarray(batch["context"]),
+                                     cond), np.float64)
   v = (noisy - sample) / np.maximum(sigma, 0.05)[..., None, None, None]
   expected = np.mean((v - (eps - y))[:, 1:] ** 2)
   np.testing.assert_allclose(float(loss), expected, rtol=2e-4)

@@ -43,5 +43,8 @@ def get_config():
   c.train.checkpoint_every = 200
   c.train.sample_every = 0
   c.eval.num_windows = 4
-  c.eval.num_steps = 20
+  # One sampler step: the sample-predicting network's estimate from pure noise, i.e. its mean prediction of
+  # the change. At the demo's 600 steps it scores above 4 and 20 steps (docs/results.md: 26.5 / 26.1 /
+  # 25.5 dB on val, still frame 26.0); more steps give sharper samples once a model is better trained.
+  c.eval.num_steps = 1
   return c.lock()

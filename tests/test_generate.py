@@ -14,11 +14,13 @@ import json
 import os
 import subprocess
 import sys
-import textwrap
 
 import jax
 import numpy as np
 import pytest
+
+import tiny_run
+from tiny_run import subprocess_env
 
 from hydra0_jax import checkpoint, generate
 from hydra0_jax.data import video_io, windows
@@ -29,45 +31,10 @@ from hydra0_jax.train import inference, loop
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 STEPS, CHECKPOINT_EVERY, NUM_STEPS = 6, 3, 2
 
-CONFIG = """
-from hydra0_jax.train.config import base_config
-
-def get_config():
-  c = base_config()
-  c.workdir = {workdir!r}
-  c.data.roots = ({root!r},)
-  c.data.generate_preset = "tiny"
-  c.data.generate_episodes = 8
-  c.data.generate_workers = 1
-  c.data.window = 17
-  c.data.floor_px = 10.0
-  c.data.filters = ("frozen_gripper", "caption")
-  c.data.batch_size = 2
-  c.data.num_threads = 1
-  c.model.dim, c.model.ffn_dim, c.model.num_heads, c.model.num_layers = 32, 64, 2, 1
-  c.model.text_dim, c.model.text_len = 16, 8
-  c.model.codec, c.model.codec_stride = "pixel_shuffle", 8  # lossless: the rollout tests check exact frames
-  c.model.trainable = (".*",)
-  c.optim.warmup_steps = 2
-  c.optim.learning_rate = 1e-3
-  c.train.steps = {steps}
-  c.train.log_every = 3
-  c.train.checkpoint_every = {every}
-  c.train.async_checkpoint = False
-  c.train.progress = False
-  c.eval.num_windows = 1
-  c.eval.num_steps = 2
-  c.eval.flow_epe = False
-  return c.lock()
-"""
-
-
-def subprocess_env(cache_dir) -> dict:
-  """One CPU device (no fake devices), offscreen EGL, and the session's persistent compilation cache."""
-  env = dict(os.environ, JAX_PLATFORMS="cpu", MUJOCO_GL="egl", PYOPENGL_PLATFORM="egl", PYTHONUNBUFFERED="1",
-             JAX_COMPILATION_CACHE_DIR=str(cache_dir))
-  env.pop("XLA_FLAGS", None)
-  return env
+# The shared tiny run, with a lossless codec: the rollout tests check exact frames.
+SETTINGS = {"data.window": 17, "data.floor_px": 10.0, "data.filters": ("frozen_gripper", "caption"),
+            "model.codec": "pixel_shuffle", "model.codec_stride": 8, "train.steps": STEPS, "train.log_every": 3,
+            "train.checkpoint_every": CHECKPOINT_EVERY, "train.async_checkpoint": False}
 
 
 @pytest.fixture(scope="module")
@@ -76,9 +43,7 @@ def trained_run(tmp_path_factory):
   base = tmp_path_factory.getbasetemp()
   run = {"workdir": str(base / "generate_run"), "root": str(base / "generate_data"), "cache": str(base / "jax_cache")}
   if not os.path.exists(os.path.join(run["workdir"], "summary.json")):
-    config = base / "generate_config.py"
-    config.write_text(textwrap.dedent(CONFIG.format(workdir=run["workdir"], root=run["root"], steps=STEPS,
-                                                    every=CHECKPOINT_EVERY)))
+    config = tiny_run.write_config(base / "generate_config.py", run["workdir"], run["root"], SETTINGS)
     done = subprocess.run([sys.executable, "-m", "hydra0_jax.train", f"--config={config}"], cwd=ROOT,
                           env=subprocess_env(run["cache"]), capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-3000:]

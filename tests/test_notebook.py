@@ -10,7 +10,8 @@ import re
 
 import nbformat
 from nbclient import NotebookClient
-from test_generate import NUM_STEPS, ROOT, subprocess_env, trained_run  # noqa: F401 (the shared fixture)
+from test_generate import NUM_STEPS, ROOT, trained_run  # noqa: F401 (the shared fixture)
+from tiny_run import subprocess_env
 
 from hydra0_jax.data import video_io
 

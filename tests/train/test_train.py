@@ -9,7 +9,6 @@ import os
 import signal
 import subprocess
 import sys
-import textwrap
 import time
 
 import jax
@@ -18,8 +17,11 @@ import numpy as np
 import pytest
 from flax import nnx
 
+import tiny_run
+
 from hydra0_jax.models import configs as dit_configs
 from hydra0_jax.models import world
+from hydra0_jax.train import config as config_lib
 from hydra0_jax.train import objective as objective_lib
 from hydra0_jax.train import step as step_lib
 from hydra0_jax.train.loop import NonFiniteLoss, _check_finite
@@ -172,52 +174,18 @@ def test_change_target_with_sample_prediction_is_the_v_loss_of_the_change():
 
 # ------------------------------------------------------------------------------------------ the CLI
 
-CONFIG = """
-from hydra0_jax.train.config import base_config
-
-def get_config():
-  c = base_config()
-  c.workdir = {workdir!r}
-  c.data.roots = ({root!r},)
-  c.data.generate_preset = "tiny"
-  c.data.generate_episodes = 8
-  c.data.generate_workers = 1
-  c.data.batch_size = 2
-  c.data.max_tracks = 1024
-  c.data.num_threads = 1
-  c.model.dim, c.model.ffn_dim, c.model.num_heads, c.model.num_layers = 32, 64, 2, 1
-  c.model.text_dim, c.model.text_len = 16, 8
-  c.model.codec_stride = 8
-  c.model.trainable = (".*",)
-  c.model.splat_impl = "dense"
-  c.optim.warmup_steps = 2
-  c.optim.learning_rate = 1e-3
-  c.train.steps = 10
-  c.train.log_every = 1
-  c.train.checkpoint_every = 4
-  c.train.progress = False
-  c.eval.num_windows = 1
-  c.eval.num_steps = 2
-  c.eval.flow_epe = False
-  return c.lock()
-"""
+SETTINGS = {"data.max_tracks": 1024, "model.codec_stride": 8, "model.splat_impl": "dense", "train.steps": 10,
+            "train.log_every": 1, "train.checkpoint_every": 4}
 
 
 def _write_config(tmp_path, workdir, root) -> str:
-  path = tmp_path / f"config_{os.path.basename(workdir)}.py"
-  path.write_text(textwrap.dedent(CONFIG.format(workdir=str(workdir), root=str(root))))
-  return str(path)
-
-
-def _env():
-  env = dict(os.environ, JAX_PLATFORMS="cpu", MUJOCO_GL="egl", PYTHONUNBUFFERED="1")
-  env.pop("XLA_FLAGS", None)
-  return env
+  return tiny_run.write_config(tmp_path / f"config_{os.path.basename(workdir)}.py", workdir, root, SETTINGS)
 
 
 def _train(config, *extra, check=True):
   cmd = [sys.executable, "-m", "hydra0_jax.train", f"--config={config}", *extra]
-  return subprocess.run(cmd, cwd=ROOT, env=_env(), capture_output=True, text=True, check=False, timeout=600)
+  return subprocess.run(cmd, cwd=ROOT, env=tiny_run.subprocess_env(), capture_output=True, text=True, check=False,
+                        timeout=600)
 
 
 def _losses(workdir) -> dict[int, float]:
@@ -245,7 +213,8 @@ def test_cli_kill_and_resume_continue_like_an_uninterrupted_run(tmp_path):
   assert sorted(reference) == list(range(1, 11))
 
   config = _write_config(tmp_path, killed, root)
-  proc = subprocess.Popen([sys.executable, "-m", "hydra0_jax.train", f"--config={config}"], cwd=ROOT, env=_env(),
+  proc = subprocess.Popen([sys.executable, "-m", "hydra0_jax.train", f"--config={config}"], cwd=ROOT,
+                          env=tiny_run.subprocess_env(),
                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
   deadline = time.time() + 300
   while time.time() < deadline and not (killed / "checkpoints" / "4").exists():
@@ -301,9 +270,7 @@ def test_train_loop_under_fsdp_matches_one_device(tmp_path):
   root = tmp_path / "data"
   runs = {}
   for name, mesh, preset in (("one", dict(data=1), "dp"), ("fsdp", dict(data=2, fsdp=4), "fsdp")):
-    namespace = {}
-    exec(textwrap.dedent(CONFIG.format(workdir=str(tmp_path / name), root=str(root))), namespace)  # noqa: S102
-    c = namespace["get_config"]()
+    c = config_lib.from_file(_write_config(tmp_path, tmp_path / name, root)).unlock()
     c.data.batch_size, c.train.steps, c.train.checkpoint_every = 8, 3, 3
     c.model.num_heads, c.model.dim, c.model.ffn_dim = 4, 32, 64
     c.mesh.data, c.mesh.fsdp, c.mesh.preset = mesh.get("data", 1), mesh.get("fsdp", 1), preset

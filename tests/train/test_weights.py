@@ -11,7 +11,6 @@ import os
 import shutil
 import subprocess
 import sys
-import textwrap
 
 import jax
 import jax.numpy as jnp
@@ -19,6 +18,8 @@ import ml_dtypes
 import numpy as np
 import pytest
 from flax import nnx
+
+import tiny_run
 
 from hydra0_jax import checkpoint
 from hydra0_jax import rollout as rollout_lib
@@ -29,44 +30,12 @@ ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)
 STEPS, EVERY = 4, 2
 TRAINABLE = (r"^patch_embedding\.", r"(^|\.)adapters?(\.|_|$)", r"^head\.")  # the rest: a frozen bf16 base
 
-# tests/test_generate.py's tiny run (its CONFIG), with an EMA, a frozen part and no final samples.
-CONFIG = """
-from hydra0_jax.train.config import base_config
-
-def get_config():
-  c = base_config()
-  c.workdir = {workdir!r}
-  c.data.roots = ({root!r},)
-  c.data.generate_preset = "tiny"
-  c.data.generate_episodes = 4
-  c.data.generate_workers = 1
-  c.data.window = 17
-  c.data.floor_px = 10.0
-  c.data.filters = ("frozen_gripper", "caption")
-  c.data.batch_size = 2
-  c.data.num_threads = 1
-  c.model.dim, c.model.ffn_dim, c.model.num_heads, c.model.num_layers = 32, 64, 2, 1
-  c.model.text_dim, c.model.text_len = 16, 8
-  c.model.codec, c.model.codec_stride = "pixel_shuffle", 8
-  c.model.trainable = {trainable!r}
-  c.model.frozen_dtype = "bfloat16"
-  c.optim.warmup_steps = 1
-  c.optim.learning_rate = 1e-2
-  c.optim.ema_decay = 0.5
-  c.train.steps = {steps}
-  c.train.log_every = 2
-  c.train.checkpoint_every = {every}
-  c.train.async_checkpoint = False
-  c.train.progress = False
-  c.eval.num_windows = 0
-  return c.lock()
-"""
-
-
-def _env() -> dict:
-  env = dict(os.environ, JAX_PLATFORMS="cpu", MUJOCO_GL="egl", PYOPENGL_PLATFORM="egl", PYTHONUNBUFFERED="1")
-  env.pop("XLA_FLAGS", None)
-  return env
+# The shared tiny run (tests/tiny_run.py) with an EMA, a frozen bf16 part and no final samples.
+SETTINGS = {"data.generate_episodes": 4, "data.window": 17, "data.floor_px": 10.0,
+            "data.filters": ("frozen_gripper", "caption"), "model.codec": "pixel_shuffle", "model.codec_stride": 8,
+            "model.trainable": TRAINABLE, "model.frozen_dtype": "bfloat16", "optim.warmup_steps": 1,
+            "optim.learning_rate": 1e-2, "optim.ema_decay": 0.5, "train.steps": STEPS, "train.log_every": 2,
+            "train.checkpoint_every": EVERY, "train.async_checkpoint": False, "eval.num_windows": 0}
 
 
 @pytest.fixture(scope="module")
@@ -74,16 +43,15 @@ def shipped(tmp_path_factory):
   """{"run", "root", "weights"}: the tiny run (checkpoints at 2 and 4) and its CLI export (default limits)."""
   base = tmp_path_factory.mktemp("weights")
   run, root, out = base / "run", base / "data", base / "weights" / "tiny"
-  config = base / "config.py"
-  config.write_text(textwrap.dedent(CONFIG.format(workdir=str(run), root=str(root), trainable=TRAINABLE,
-                                                  steps=STEPS, every=EVERY)))
-  done = subprocess.run([sys.executable, "-m", "hydra0_jax.train", f"--config={config}"], cwd=ROOT, env=_env(),
+  config = tiny_run.write_config(base / "config.py", run, root, SETTINGS)
+  env = tiny_run.subprocess_env()
+  done = subprocess.run([sys.executable, "-m", "hydra0_jax.train", f"--config={config}"], cwd=ROOT, env=env,
                         capture_output=True, text=True, timeout=600)
   assert done.returncode == 0, done.stderr[-3000:]
   card = base / "card.json"
   card.write_text(json.dumps({"title": "Tiny test model", "Intended use": "Tests only.", "Training": "4 steps."}))
   done = subprocess.run([sys.executable, "-m", "hydra0_jax.train.weights", "export", "--run", str(run), "--out",
-                         str(out), "--card-json", str(card)], cwd=ROOT, env=_env(), capture_output=True, text=True,
+                         str(out), "--card-json", str(card)], cwd=ROOT, env=env, capture_output=True, text=True,
                         timeout=600)
   assert done.returncode == 0, done.stderr[-3000:]
   assert json.loads(done.stdout)["step"] == STEPS

@@ -1,0 +1,36 @@
+"""The tiny training run that the CLI tests share (test_generate, train/test_train, train/test_weights): one
+config-file writer over common settings, and the environment of the subprocesses that run it."""
+
+from __future__ import annotations
+
+import os
+
+# The settings every tiny CLI run shares: the built-in tiny corpus, a 1-block 32-wide DiT, 2-sample batches.
+BASE = {
+    "data.generate_preset": "tiny", "data.generate_episodes": 8, "data.generate_workers": 1, "data.batch_size": 2,
+    "data.num_threads": 1, "model.dim": 32, "model.ffn_dim": 64, "model.num_heads": 2, "model.num_layers": 1,
+    "model.text_dim": 16, "model.text_len": 8, "model.trainable": (".*",), "optim.warmup_steps": 2,
+    "optim.learning_rate": 1e-3, "train.progress": False, "eval.num_windows": 1, "eval.num_steps": 2,
+    "eval.flow_epe": False,
+}
+
+
+def write_config(path, workdir, root, settings: dict | None = None) -> str:
+  """A config file at `path` for a run in `workdir` on the corpus `root`: `BASE` updated with `settings`
+  (dotted keys of train/config.py). Returns the path."""
+  lines = ["from hydra0_jax.train.config import base_config", "", "", "def get_config():", "  c = base_config()",
+           f"  c.workdir = {str(workdir)!r}", f"  c.data.roots = ({str(root)!r},)"]
+  lines += [f"  c.{key} = {value!r}" for key, value in {**BASE, **(settings or {})}.items()]
+  lines += ["  return c.lock()", ""]
+  with open(path, "w") as handle:
+    handle.write("\n".join(lines))
+  return str(path)
+
+
+def subprocess_env(cache_dir=None) -> dict:
+  """One CPU device (no fake devices), offscreen EGL, and optionally a persistent compilation cache."""
+  env = dict(os.environ, JAX_PLATFORMS="cpu", MUJOCO_GL="egl", PYOPENGL_PLATFORM="egl", PYTHONUNBUFFERED="1")
+  if cache_dir is not None:
+    env["JAX_COMPILATION_CACHE_DIR"] = str(cache_dir)
+  env.pop("XLA_FLAGS", None)
+  return env

@@ -4,6 +4,7 @@ config-file writer over common settings, and the environment of the subprocesses
 from __future__ import annotations
 
 import os
+import shutil
 
 # The settings every tiny CLI run shares: the built-in tiny corpus, a 1-block 32-wide DiT, 2-sample batches.
 BASE = {
@@ -34,3 +35,9 @@ def subprocess_env(cache_dir=None) -> dict:
     env["JAX_COMPILATION_CACHE_DIR"] = str(cache_dir)
   env.pop("XLA_FLAGS", None)
   return env
+
+
+def copy_corpus(source, dest) -> str:
+  """A copy of the session's generated corpus (conftest `tiny_corpus`) at `dest`, without its window index."""
+  shutil.copytree(source, dest, ignore=shutil.ignore_patterns("windows.*"))
+  return str(dest)

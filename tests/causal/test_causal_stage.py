@@ -7,6 +7,8 @@ from __future__ import annotations
 import jax
 import numpy as np
 
+import tiny_run
+
 from hydra0_jax import checkpoint
 from hydra0_jax.train import loop
 from hydra0_jax.train.config import base_config
@@ -30,8 +32,9 @@ def _config(workdir, root, **changes):
   return c.lock()
 
 
-def test_teacher_forced_stage_from_a_bidirectional_run(tmp_path):
-  root, first, causal = tmp_path / "data", tmp_path / "bidirectional", tmp_path / "causal"
+def test_teacher_forced_stage_from_a_bidirectional_run(tmp_path, tiny_corpus):
+  first, causal = tmp_path / "bidirectional", tmp_path / "causal"
+  root = tiny_run.copy_corpus(tiny_corpus, tmp_path / "data")
   assert loop.run(_config(first, root))["steps"] == 3
   c = _config(causal, root, objective__teacher_forcing=True, objective__chunk_frames=1, objective__max_frames=0,
               train__steps=2, eval__num_windows=1)

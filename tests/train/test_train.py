@@ -128,7 +128,8 @@ def test_non_finite_batch_leaves_the_state_and_names_the_episodes(default_setup)
     _check_finite([metrics], [info], 10)
 
 
-@pytest.mark.parametrize("condition", ["none", "side_concat", "i2v", "native_action"])
+# side_input trains in the tests above; "none" is the backbone alone (every other test trains it).
+@pytest.mark.parametrize("condition", ["side_concat", "i2v", "native_action"])
 def test_every_condition_trains(condition):
   channels = TINY.in_channels + (16 if condition == "i2v" else 0)
   backbone = dit_configs.DiTConfig(**{**TINY.__dict__, "in_channels": channels})
@@ -178,8 +179,9 @@ SETTINGS = {"data.max_tracks": 1024, "model.codec_stride": 8, "model.splat_impl"
             "train.log_every": 1, "train.checkpoint_every": 4}
 
 
-def _write_config(tmp_path, workdir, root) -> str:
-  return tiny_run.write_config(tmp_path / f"config_{os.path.basename(workdir)}.py", workdir, root, SETTINGS)
+def _write_config(tmp_path, workdir, root, **settings) -> str:
+  return tiny_run.write_config(tmp_path / f"config_{os.path.basename(workdir)}.py", workdir, root,
+                               {**SETTINGS, **settings})
 
 
 def _train(config, *extra, check=True):
@@ -195,8 +197,8 @@ def _losses(workdir) -> dict[int, float]:
 
 
 @pytest.mark.slow
-def test_cli_kill_and_resume_continue_like_an_uninterrupted_run(tmp_path):
-  root = tmp_path / "data"
+def test_cli_kill_and_resume_continue_like_an_uninterrupted_run(tmp_path, tiny_corpus):
+  root = tiny_run.copy_corpus(tiny_corpus, tmp_path / "data")
   straight, killed = tmp_path / "straight", tmp_path / "killed"
   run = _train(_write_config(tmp_path, straight, root))
   assert run.returncode == 0, run.stderr[-3000:]
@@ -212,7 +214,7 @@ def test_cli_kill_and_resume_continue_like_an_uninterrupted_run(tmp_path):
   reference = _losses(straight)
   assert sorted(reference) == list(range(1, 11))
 
-  config = _write_config(tmp_path, killed, root)
+  config = _write_config(tmp_path, killed, root, **{"eval.num_windows": 0})  # the straight run tested the eval
   proc = subprocess.Popen([sys.executable, "-m", "hydra0_jax.train", f"--config={config}"], cwd=ROOT,
                           env=tiny_run.subprocess_env(),
                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
@@ -262,12 +264,12 @@ def test_paper_configs_build_abstractly(name, devices):
 
 
 @pytest.mark.slow
-def test_train_loop_under_fsdp_matches_one_device(tmp_path):
+def test_train_loop_under_fsdp_matches_one_device(tmp_path, tiny_corpus):
   """The whole loop (global batches from host-local data, sharded init, jit with shardings and
   donation, checkpoint) on 8 fake CPU devices equals the same run on one device, step by step."""
   from hydra0_jax.train import loop  # noqa: PLC0415
 
-  root = tmp_path / "data"
+  root = tiny_run.copy_corpus(tiny_corpus, tmp_path / "data")
   runs = {}
   for name, mesh, preset in (("one", dict(data=1), "dp"), ("fsdp", dict(data=2, fsdp=4), "fsdp")):
     c = config_lib.from_file(_write_config(tmp_path, tmp_path / name, root)).unlock()

@@ -39,10 +39,11 @@ SETTINGS = {"data.generate_episodes": 4, "data.window": 17, "data.floor_px": 10.
 
 
 @pytest.fixture(scope="module")
-def shipped(tmp_path_factory):
+def shipped(tmp_path_factory, tiny_corpus):
   """{"run", "root", "weights"}: the tiny run (checkpoints at 2 and 4) and its CLI export (default limits)."""
   base = tmp_path_factory.mktemp("weights")
-  run, root, out = base / "run", base / "data", base / "weights" / "tiny"
+  run, out = base / "run", base / "weights" / "tiny"
+  root = tiny_run.copy_corpus(tiny_corpus, base / "data")
   config = tiny_run.write_config(base / "config.py", run, root, SETTINGS)
   env = tiny_run.subprocess_env()
   done = subprocess.run([sys.executable, "-m", "hydra0_jax.train", f"--config={config}"], cwd=ROOT, env=env,

@@ -34,10 +34,14 @@ from hydra0_jax.flow.tracks import to_normalized
 from hydra0_jax.models import world
 
 
+SAMPLERS = ("unipc", "euler", "renoise")
+
+
 @dataclasses.dataclass(frozen=True)
 class SampleSettings:
   """num_steps / shift / grid: the inference schedule (Wan: 50 steps, shift 5); sampler "unipc" or
-  "euler"; guidance: classifier-free guidance scale on the text (0 or 1: no unconditional pass).
+  "euler" (the ODE solvers), or "renoise" (a DMD-distilled few-step student, e.g. 4 steps: each step's
+  clean estimate noised afresh to the next level, `samplers.renoise`); guidance: classifier-free guidance scale on the text (0 or 1: no unconditional pass).
   chunk_frames: None for the bidirectional model (the whole window at once), else the causal model's
   chunk in latent frames (7), sampled chunk by chunk through the KV cache (`causal/rollout.py`) with
   max_frames the attention cap in latent frames, sink chunk included (24; None: the whole window)."""
@@ -50,8 +54,8 @@ class SampleSettings:
   max_frames: int | None = 24
 
   def __post_init__(self):
-    if self.sampler not in ("unipc", "euler"):
-      raise ValueError(f"SampleSettings.sampler: expected 'unipc' or 'euler', got {self.sampler!r}")
+    if self.sampler not in SAMPLERS:
+      raise ValueError(f"SampleSettings.sampler: expected one of {SAMPLERS}, got {self.sampler!r}")
     if isinstance(self.num_steps, bool) or not isinstance(self.num_steps, int) or self.num_steps < 1:
       raise ValueError(f"SampleSettings.num_steps: expected an integer >= 1, got {self.num_steps!r}")
     if self.chunk_frames is not None:
@@ -82,6 +86,8 @@ def _sample_window(model: world.WorldModel, settings: SampleSettings, params, fi
   """The bidirectional sampler over the whole window, in model space."""
   first = jnp.asarray(first_latent, jnp.float32)
   b = first.shape[0]
+  if settings.sampler == "renoise":  # its fresh noise per step comes from a key of its own
+    key, renoise_key = jax.random.split(key)
   noise = jax.random.normal(key, (b, num_frames) + first.shape[1:], jnp.float32)
   dtype = model.dit_config.compute_dtype
   ctx = jnp.asarray(context).astype(dtype)
@@ -95,6 +101,8 @@ def _sample_window(model: world.WorldModel, settings: SampleSettings, params, fi
     velocity_fn = samplers.guided(cond_fn, uncond, settings.guidance)
   grid = schedule.inference_schedule(settings.num_steps, settings.shift, grid=settings.grid)
   sampler = samplers.unipc if settings.sampler == "unipc" else samplers.euler
+  if settings.sampler == "renoise":
+    sampler = lambda fn, x, g, **kw: samplers.renoise(fn, x, g, renoise_key, **kw)  # noqa: E731
   if model.pins_first_frame:
     x_T = noise.at[:, 0].set(first)
     frame_mask = jnp.arange(num_frames) >= 1

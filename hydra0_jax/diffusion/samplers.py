@@ -1,4 +1,5 @@
-"""Flow-matching samplers: Euler and UniPC (bh2, predict-x0), with guidance, per-chunk timesteps, two experts.
+"""Flow-matching samplers: Euler, UniPC (bh2, predict-x0) and the few-step re-noising sampler of distilled
+students, with guidance, per-chunk timesteps, two experts.
 
 Both integrate dx/dsigma = v(x, t) from sigma_0 (noise) down to sigma_n = 0 on a grid from
 `schedule.inference_schedule` (schedule.py; Wan's conventions, notes motion_conditioning.md §3.6). They
@@ -19,8 +20,13 @@ the DiT), the steps run in `jax.lax.scan`, and everything jits.
   The corrector reuses m_i, computed at the uncorrected x_i, so it costs no model call; the first step
   and the last (into sigma = 0, where the second-order term is undefined) are first order; the step into
   sigma = 0 returns m_{n-1}.
+- `renoise`: the sampler of a DMD-distilled few-step student (paper §2.3 "Few-step distillation": 4 steps
+  per chunk): at every step the model's clean estimate m_i = x_i - sigma_i v_i is noised afresh to the next
+  level, x_{i+1} = (1 - sigma_{i+1}) m_i + sigma_{i+1} eps_i (eps_i new Gaussian noise, not the ODE's own),
+  and the last estimate is the sample. `exit_step` stops early at the estimate of step s (the self-forcing
+  training rollout of `distill/`: the steps before s run on `no_grad_fn`, so only step s is differentiated).
 
-Options shared by both:
+Options shared by all three:
 - guidance: `guided(cond_fn, uncond_fn, scale)` builds v = v_u + g (v_c - v_u) (classifier-free guidance,
   two calls per step as Wan does).
 - two experts: `TwoExpert(high, low, boundary)` routes steps with t >= boundary to `high` (Wan2.2 A14B:
@@ -277,3 +283,49 @@ def unipc(velocity_fn, x_T, schedule, *, order: int = 2, disable_corrector: tupl
     carry, traj = jax.lax.scan(step, carry, {k: v[start:stop] for k, v in rows.items()})
     trajectory.append(traj)
   return _finish(carry[0], trajectory, x_T.dtype, return_trajectory)
+
+
+# --- re-noising (few-step student) -------------------------------------------------------------------
+
+def renoise(velocity_fn, x_T, schedule, key, *, per_frame: bool = False, frame_mask=None,
+            context_timestep: float = 0.0, exit_step=None, no_grad_fn=None,
+            num_train_timesteps: int = NUM_TRAIN_TIMESTEPS):
+  """The few-step sampler of a distilled student (module docstring): m_i = x_i - sigma_i v(x_i, t_i), then
+  x_{i+1} = (1 - sigma_{i+1}) m_i + sigma_{i+1} eps_i with eps_i ~ N(0, I) drawn from `key`; returns the
+  clean estimate of step `exit_step` (default: the last step, n - 1).
+
+  exit_step: None, or an int / traced int32 in [0, n): the estimate of that step is returned (the random
+    exit step of self-forcing DMD training; a traced value is clipped into range).
+  no_grad_fn: the velocity_fn of the steps before exit_step (default velocity_fn); the training rollout
+    passes the student with stopped gradients, so only the exit step is differentiated and the earlier
+    steps cost no activation memory. Their iterate is also gradient-stopped.
+  Other options as `euler` (context frames of a frame_mask keep their input values and t = context_timestep).
+  """
+  x_T = jnp.asarray(x_T)
+  sigmas, timesteps, _ = _grid(schedule, num_train_timesteps)
+  if isinstance(velocity_fn, TwoExpert):
+    raise ValueError("velocity_fn: the re-noising sampler runs one network (a distilled student), got a TwoExpert")
+  n = timesteps.shape[0]
+  frames = _frames(x_T, per_frame, frame_mask, context_timestep)
+  x_context = x_T.astype(jnp.float32)
+  eps = jax.random.normal(key, (max(n - 1, 1),) + x_T.shape, jnp.float32)
+  early = velocity_fn if no_grad_fn is None else no_grad_fn
+  if exit_step is None:
+    exit_step = n - 1
+  if isinstance(exit_step, (int, np.integer)):  # static: the early steps are a scan
+    if not 0 <= int(exit_step) < n:
+      raise ValueError(f"exit_step: expected an integer in [0, {n}), got {exit_step!r}")
+    exit_step = int(exit_step)
+  else:  # traced (a random exit step): a while loop, never differentiated (its inputs are gradient-stopped)
+    exit_step = jnp.clip(jnp.asarray(exit_step, jnp.int32), 0, n - 1)
+
+  def estimate(fn, x, i):
+    return x - sigmas[i] * _call(fn, frames, x, timesteps[i])
+
+  def body(i, x):
+    m = estimate(early, x, i)
+    x_next = (1.0 - sigmas[i + 1]) * m + sigmas[i + 1] * eps[jnp.minimum(i, eps.shape[0] - 1)]
+    return jax.lax.stop_gradient(_pin(frames, x_next, x_context))
+
+  x = jax.lax.fori_loop(0, exit_step, body, jax.lax.stop_gradient(x_context))
+  return _pin(frames, estimate(velocity_fn, x, exit_step), x_context).astype(x_T.dtype)

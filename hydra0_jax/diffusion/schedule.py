@@ -192,7 +192,8 @@ def sample_sigmas(key, batch_size: int, *, method: str = "shifted", shift: float
     if not 0.0 <= t_lo < t_hi <= num_train_timesteps:
       raise ValueError(f"t_range: expected 0 <= t_lo < t_hi <= {num_train_timesteps}, got {t_range!r}")
     cdf = lambda t: float(sigma_cdf(t / num_train_timesteps, method=method, shift=shift, mean=mean, std=std))
-    u_lo, u_hi = cdf(t_lo), cdf(t_hi)
+    with jax.ensure_compile_time_eval():  # constants, also when called under jit
+      u_lo, u_hi = cdf(t_lo), cdf(t_hi)
 
   shape = (batch_size,) if num_frames is None else (batch_size, -(-num_frames // chunk_size))
   u = jax.random.uniform(key, shape, jnp.float32, minval=u_lo, maxval=u_hi)

@@ -82,12 +82,14 @@ def training_sigmas(objective: Objective, key, batch_size: int, num_frames: int)
   return schedule.sample_sigmas(key, batch_size, num_frames=num_frames, chunk_size=objective.chunk_frames, **kw)
 
 
-def loss_terms(model: world.WorldModel, objective: Objective, params, batch: Mapping[str, jax.Array], key):
+def loss_terms(model: world.WorldModel, objective: Objective, params, batch: Mapping[str, jax.Array], key, *,
+               cond: Mapping[str, jax.Array] | None = None):
   """(mean loss, per-sample metrics) of one batch.
 
   batch: `latents[B, K, h, w, C]` (clean Z_0), `context[B, L, D]`, and what the condition needs
-  (`latent_tracks`, `latent_visible`; or `actions`). Per-sample metrics: `loss[B]`, `sigma[B]` (of the
-  first predicted frame).
+  (`latent_tracks`, `latent_visible`; or `actions`). cond: the `world.velocity` condition, when not the
+  one of these latents (the DMD critic trains on generated latents under the data's condition).
+  Per-sample metrics: `loss[B]`, `sigma[B]` (of the first predicted frame).
   """
   latents = jnp.asarray(batch["latents"], jnp.float32)
   x0 = world.to_model_space(model, latents)  # what is diffused (the latents, or their change from frame 0)
@@ -102,7 +104,8 @@ def loss_terms(model: world.WorldModel, objective: Objective, params, batch: Map
   if objective.text_dropout > 0:
     keep = jax.random.bernoulli(k_text, 1.0 - objective.text_dropout, (b,))
     context = jnp.where(keep[:, None, None], context, jnp.zeros_like(context))
-  cond = world.conditions(model, latents, batch)
+  if cond is None:
+    cond = world.conditions(model, latents, batch)
   dtype = model.dit_config.compute_dtype
   t = schedule.sigma_to_t(sigma)
   if objective.teacher_forcing:

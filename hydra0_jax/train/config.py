@@ -37,6 +37,9 @@ def base_config() -> ml_collections.ConfigDict:
   c.init_from = ""
   c.init_from_ema = True
   c.distributed = "auto"  # parallel.initialize_distributed mode: auto | none | slurm | tpu | explicit
+  # What the run trains: "flow" (the world model, bidirectional or causal: flow matching, paper §2.2-2.3) or
+  # "dmd" (the few-step causal student by self-forcing DMD2, §2.3 / distill/dmd.py; init_from the causal run).
+  c.stage = "flow"
 
   c.mesh = ml_collections.ConfigDict()
   c.mesh.data, c.mesh.fsdp, c.mesh.tensor, c.mesh.context = -1, 1, 1, 1
@@ -111,6 +114,17 @@ def base_config() -> ml_collections.ConfigDict:
   c.optim = ml_collections.ConfigDict(dataclasses.asdict(OptimConfig()))
   c.optim.clip_norm = 1.0
   c.optim.ema_decay = 0.0  # 0: no EMA
+
+  # stage = "dmd": the student's optimizer is `optim` (one step per generator update); the critic's is
+  # `optim` with these changes. Its evaluation samples with num_steps re-noising steps per chunk.
+  c.distill = ml_collections.ConfigDict()
+  c.distill.num_steps = 4  # denoising steps per chunk of the student
+  c.distill.critic_updates = 5  # critic updates per generator update (DMD2's two time-scale rule)
+  c.distill.exit_step = "random"  # random (self-forcing) | last
+  c.distill.score_t_min, c.distill.score_t_max = 20.0, 980.0  # score-noise and critic timesteps
+  c.distill.critic_learning_rate = 2e-5
+  c.distill.critic_b1, c.distill.critic_b2 = 0.0, 0.999
+  c.distill.critic_weight_decay = 0.0
 
   c.train = ml_collections.ConfigDict()
   c.train.steps = 1000
@@ -246,6 +260,30 @@ def make_optim(c: ml_collections.ConfigDict) -> OptimConfig:
   return OptimConfig(**values)
 
 
+STAGES = ("flow", "dmd")
+
+
+def stage(c: ml_collections.ConfigDict) -> str:
+  if c.stage not in STAGES:
+    raise ValueError(f"stage: expected one of {STAGES}, got {c.stage!r}")
+  return str(c.stage)
+
+
+def make_critic_optim(c: ml_collections.ConfigDict) -> OptimConfig:
+  """The DMD critic's optimizer: `optim` with distill.critic_* (no EMA)."""
+  d = c.distill
+  return dataclasses.replace(make_optim(c), learning_rate=float(d.critic_learning_rate), b1=float(d.critic_b1),
+                             b2=float(d.critic_b2), weight_decay=float(d.critic_weight_decay), ema_decay=None)
+
+
+def make_dmd(c: ml_collections.ConfigDict):
+  from hydra0_jax.distill.dmd import DMDConfig  # noqa: PLC0415
+
+  d = c.distill
+  return DMDConfig(critic_updates=int(d.critic_updates), exit_step=str(d.exit_step),
+                   score_t_range=(float(d.score_t_min), float(d.score_t_max)))
+
+
 def make_pipeline_config(c: ml_collections.ConfigDict, codec, model: world.WorldModel, *, batch_size: int,
                          **overrides) -> pipeline.PipelineConfig:
   d = c.data
@@ -269,4 +307,9 @@ def make_sample_settings(c: ml_collections.ConfigDict, **overrides) -> SampleSet
   grid = "wan_exact" if c.model.prediction == "sample" else "wan"
   values = dict(num_steps=int(e.num_steps), shift=float(e.shift), sampler=e.sampler, guidance=float(e.guidance),
                 grid=grid, **causal)
+  if stage(c) == "dmd":  # the distilled student: its few re-noising steps per chunk
+    if not o.teacher_forcing:
+      raise ValueError("objective.teacher_forcing: stage 'dmd' distils the causal model: expected True (the causal "
+                       "run's objective), got False")
+    values.update(num_steps=int(c.distill.num_steps), sampler="renoise", guidance=0.0)
   return SampleSettings(**{**values, **overrides})

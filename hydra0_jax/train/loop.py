@@ -20,6 +20,7 @@ run sees the same later batches and, the step being deterministic, the same loss
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import os
 import time
@@ -55,6 +56,7 @@ class Job:
   optim: step_lib.OptimConfig
   state_shardings: object = None
   frozen_shardings: object = None
+  critic_tx: object = None  # stage "dmd": the critic's optimizer (distill/dmd.py)
 
 
 def _log0(*args):
@@ -72,13 +74,37 @@ def build_job(c, *, inputs: bool = True) -> Job:
   model = config_lib.make_world_model(c)
   optim = config_lib.make_optim(c)
   text_encoder = config_lib.make_text_encoder(c, model) if inputs else None
-  return Job(c, mesh, rules, codec, model, text_encoder, step_lib.make_tx(optim), optim)
+  critic_tx = step_lib.make_tx(config_lib.make_critic_optim(c)) if config_lib.stage(c) == "dmd" else None
+  return Job(c, mesh, rules, codec, model, text_encoder, step_lib.make_tx(optim), optim, critic_tx=critic_tx)
+
+
+def _distilling(job: Job) -> bool:
+  return job.critic_tx is not None
+
+
+def _flow_init_fn(job: Job):
+  """key, backbone -> (flow-stage train state, frozen) (train/step.py)."""
+  return step_lib.make_init(job.model, job.tx, ema=job.optim.ema_decay is not None,
+                            frozen_dtype=job.config.model.frozen_dtype or None)
 
 
 def _init_fn(job: Job):
   """key, backbone -> (train state, frozen): the one initialiser behind `_abstract` and `_fresh`."""
-  return step_lib.make_init(job.model, job.tx, ema=job.optim.ema_decay is not None,
-                            frozen_dtype=job.config.model.frozen_dtype or None)
+  init = _flow_init_fn(job)
+  if not _distilling(job):
+    return init
+
+  def distill_init(key, backbone=None):  # the DMD state's shapes: student, critic and real score alike
+    state, frozen = init(key, backbone)
+    return _distill_state(job, state["params"], key), frozen
+
+  return distill_init
+
+
+def _distill_state(job: Job, params, key) -> dict:
+  from hydra0_jax.distill import dmd  # noqa: PLC0415
+
+  return dmd.init_state(params, job.tx, job.critic_tx, key, ema=job.optim.ema_decay is not None)
 
 
 def _abstract(job: Job):
@@ -101,6 +127,8 @@ def _new_stage(job: Job, restored: dict, key) -> dict:
   if bool(job.config.init_from_ema) and restored.get("ema") is not None:
     params = restored["ema"]
   init = lambda p, k: step_lib.init_state(p, job.tx, k, ema=job.optim.ema_decay is not None)  # noqa: E731
+  if _distilling(job):  # student, critic and real score from the causal run's parameters
+    init = functools.partial(_distill_state, job)
   return jax.jit(init, out_shardings=job.state_shardings)(params, key)
 
 
@@ -129,13 +157,20 @@ def restore_or_init(job: Job, workdir: str):
   plan = checkpoint.resume_plan(workdir, resume=c.resume or None, pretrained=c.model.pretrained or None,
                                 init_from=c.init_from or None)
   key = jax.random.key(int(c.seed))
+  if _distilling(job) and plan.source not in ("workdir", "resume", "init"):
+    raise ValueError(f"init_from: stage 'dmd' distils a trained causal model: expected init_from (the causal run or "
+                     f"its shipped weights) or a checkpoint to resume, got a start from {plan.source!r}")
   if plan.format == "weights":  # a shipped model (train/weights.py): its parameters, split by this run's filter
     trainable, frozen = weights.fill(plan.path, abstract_state["params"], abstract_frozen)
     _log0(f"initialised from the weights in {plan.path} (exported at step {plan.step})")
     return _new_stage(job, {"params": trainable}, key), frozen, None, plan
   if plan.format == "orbax":
+    target = abstract_state
+    if plan.source == "init" and _distilling(job):  # the causal run's checkpoint holds a flow-stage state
+      (target, _), _ = parallel.abstract_with_shardings(_flow_init_fn(job), jax.random.key(0), mesh=job.mesh,
+                                                        rules=job.rules)
     with checkpoint.Checkpointer(plan.path, read_only=True) as reader:
-      restored = reader.restore(abstract_state, plan.step)
+      restored = reader.restore(target, plan.step)
     frozen = abstract_frozen  # an empty state when everything is trained
     if jax.tree.leaves(abstract_frozen):
       expect = (restored.metadata or {}).get("frozen_fingerprint")  # refuses another backbone's weights
@@ -180,6 +215,12 @@ def _interval_scalars(history: list[dict], elapsed: float, batch_size: int) -> d
   for i, name in enumerate(MODE_NAMES):
     if mode_count[i]:
       out[f"loss_mode_{name}"] = float(mode_sum[i] / mode_count[i])
+  if "generator_updates" in fetched[0]:  # stage "dmd": the generator's metrics over the iterations that made one
+    made = np.asarray([m["generator_updates"] for m in fetched], np.float64)
+    if made.sum():
+      for name in ("dmd_loss", "generator_grad_norm", "dmd_direction", "dmd_normaliser"):
+        out[name] = float(np.sum(made * np.asarray([m[name] for m in fetched], np.float64)) / made.sum())
+    out["generator_updates"] = int(made.sum())
   data_sum = np.sum([m["dataset_loss_sum"] for m in fetched], axis=0)
   data_count = np.sum([m["dataset_count"] for m in fetched], axis=0)
   if len(data_sum) > 1:
@@ -237,6 +278,12 @@ def run(c) -> dict:
   objective = config_lib.make_objective(c)
 
   def train_step(state, frozen, batch, codec):  # the codec is an argument: a VAE's weights are inputs
+    if _distilling(job):
+      from hydra0_jax.distill import dmd  # noqa: PLC0415
+
+      return dmd.make_distill_step(job.model, objective, config_lib.make_sample_settings(c), config_lib.make_dmd(c),
+                                   job.tx, job.critic_tx, job.optim, num_datasets=len(c.data.roots),
+                                   codec=codec)(state, frozen, batch)
     return step_lib.make_train_step(job.model, objective, job.tx, job.optim, num_datasets=len(c.data.roots),
                                     codec=codec)(state, frozen, batch)
 

@@ -4,6 +4,8 @@ by chunk through the KV cache."""
 
 from __future__ import annotations
 
+import json
+
 import jax
 import numpy as np
 
@@ -54,3 +56,25 @@ def test_teacher_forced_stage_from_a_bidirectional_run(tmp_path, tiny_corpus):
   assert (summary["start"], summary["start_step"], summary["steps"]) == ("init", 0, 2)
   scores = {k: v for k, v in summary["eval"].items() if k.endswith("/psnr")}
   assert scores and all(np.isfinite(v) for v in scores.values()), summary["eval"]
+  # The few-step student (stage "dmd", distill/dmd.py) from the causal run: the student, critic and real
+  # score start from its EMA; the evaluation samples with 2 re-noising steps per chunk.
+  d = _config(tmp_path / "student", root, objective__teacher_forcing=True, objective__chunk_frames=1,
+              objective__max_frames=0, train__steps=3, eval__num_windows=1, distill__num_steps=2,
+              distill__critic_updates=2)
+  d.unlock()
+  d.init_from, d.stage = str(causal), "dmd"
+  d.lock()
+  summary = loop.run(d)
+  assert (summary["start"], summary["start_step"], summary["steps"]) == ("init", 0, 3)
+  lines = [json.loads(line) for line in open(summary["metrics"])]
+  train = [r for r in lines if "dmd_loss" in r or "generator_updates" in r]
+  assert [r["generator_updates"] for r in train] == [1, 0, 1], train  # iterations 0 and 2 update the student
+  assert all(np.isfinite(r["loss"]) for r in train)
+  scores = {k: v for k, v in summary["eval"].items() if k.endswith("/psnr")}
+  assert scores and all(np.isfinite(v) for v in scores.values()), summary["eval"]
+  with checkpoint.Checkpointer(checkpoint.checkpoint_dir(tmp_path / "student"), read_only=True) as reader:
+    state = reader.restore(loop._abstract(loop.build_job(d))[0], 3).state
+  with checkpoint.Checkpointer(checkpoint.checkpoint_dir(causal), read_only=True) as reader:
+    teacher = reader.restore(loop._abstract(job)[0], 2).state["ema"]
+  for got, want in zip(jax.tree.leaves(state["real"]), jax.tree.leaves(teacher)):
+    np.testing.assert_array_equal(np.asarray(got), np.asarray(want))  # the real score stays the teacher

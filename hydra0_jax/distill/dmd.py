@@ -113,18 +113,24 @@ def predicted_frames(model: world.WorldModel, num_frames: int) -> jax.Array:
   return jnp.arange(num_frames) >= (1 if model.pins_first_frame else 0)
 
 
-def dmd_direction(model: world.WorldModel, objective: objective_lib.Objective, real_params, fake_params, y, cond,
-                  context, key):
-  """(g, aux): the normalised DMD direction `g[B, K, h, w, C]` at the student's sample `y` (model space,
-  gradient-stopped by the caller), module docstring step 1. aux: per-sample `sigma[B]` (first predicted
-  frame), the normaliser's mean and the mean |g|."""
-  y = jnp.asarray(y, jnp.float32)
-  b, k = y.shape[:2]
+def score_noise(model: world.WorldModel, objective: objective_lib.Objective, key, shape) -> tuple[jax.Array, jax.Array]:
+  """(sigma `[B, K]`, eps `[B, K, h, w, C]`) of the score branches: one sigma per chunk from the score
+  objective (the shift-5 distribution truncated to `score_t_range`), 0 on a pinned first frame."""
+  b, k = shape[:2]
   k_sigma, k_eps = jax.random.split(key)
   sigma = objective_lib.training_sigmas(objective, k_sigma, b, k)
+  sigma = jnp.where(predicted_frames(model, k)[None], sigma, 0.0)
+  return sigma, jax.random.normal(k_eps, shape, jnp.float32)
+
+
+def dmd_direction(model: world.WorldModel, objective: objective_lib.Objective, real_params, fake_params, y, cond,
+                  context, sigma, eps):
+  """(g, aux): the normalised DMD direction `g[B, K, h, w, C]` at the student's sample `y` (model space,
+  gradient-stopped by the caller) for the score noise (sigma, eps) of `score_noise`, module docstring step 1.
+  aux: per-sample `sigma[B]` (first predicted frame), the normaliser's mean and the mean |g|."""
+  y = jnp.asarray(y, jnp.float32)
+  b, k = y.shape[:2]
   predicted = predicted_frames(model, k)
-  sigma = jnp.where(predicted[None], sigma, 0.0)
-  eps = jax.random.normal(k_eps, y.shape, jnp.float32)
   noisy = schedule.add_noise(y, eps, sigma)
   t = schedule.sigma_to_t(sigma)
   ctx = jnp.asarray(context).astype(model.dit_config.compute_dtype)
@@ -158,6 +164,16 @@ def dmd_loss(model: world.WorldModel, y, g):
   count = y.shape[0] * jnp.sum(predicted) * y.shape[2] * y.shape[3] * y.shape[4]
   target = jax.lax.stop_gradient(y - g)
   return 0.5 * jnp.sum(jnp.square(y - target) * predicted) / count
+
+
+def generator_loss(model: world.WorldModel, objective: objective_lib.Objective, settings, student, real, fake,
+                   latents, cond, context, key, exit_step, noise):
+  """(DMD loss, aux) of the student's full parameters `student`: its self-forcing rollout from the first
+  latent frame of `latents` (exit step `exit_step`, rollout noise from `key`), scored by the real and fake
+  score parameters under the score noise `noise` = (sigma, eps)."""
+  y = student_rollout(model, settings, student, latents, cond, context, key, exit_step)
+  g, aux = dmd_direction(model, objective, real, fake, jax.lax.stop_gradient(y), cond, context, *noise)
+  return dmd_loss(model, y, jax.lax.stop_gradient(g)), aux
 
 
 def _exit(dmd: DMDConfig, settings, key):
@@ -204,11 +220,11 @@ def make_distill_step(model: world.WorldModel, objective: objective_lib.Objectiv
       exit_step = _exit(dmd, settings, k_exit)
       fake = step_lib.merge_params(jax.lax.stop_gradient(state["critic"]["params"]), frozen)
 
+      noise = score_noise(model, scores, k_score, latents.shape)
+
       def loss_fn(student):
-        y = student_rollout(model, settings, step_lib.merge_params(student, frozen), latents, cond, context, k_roll,
-                            exit_step)
-        g, aux = dmd_direction(model, scores, real, fake, jax.lax.stop_gradient(y), cond, context, k_score)
-        return dmd_loss(model, y, jax.lax.stop_gradient(g)), aux
+        return generator_loss(model, scores, settings, step_lib.merge_params(student, frozen), real, fake, latents,
+                              cond, context, k_roll, exit_step, noise)
 
       (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(state["params"])
       grad_norm = optax.tree.norm(grads)

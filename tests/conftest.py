@@ -2,14 +2,9 @@
 
 import os
 
-FAST_COMPILE = "--xla_backend_optimization_level=0"
-
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
-# The tests compile far more than they compute (tiny shapes, each test its own programs): XLA's CPU backend
-# without LLVM optimisation compiles them about 1.6x faster (tests/causal: 190 s -> 120 s on 2 cores).
-os.environ.setdefault("XLA_FLAGS", FAST_COMPILE)
 
 import jax  # noqa: E402
 

@@ -29,12 +29,11 @@ def write_config(path, workdir, root, settings: dict | None = None) -> str:
 
 
 def subprocess_env(cache_dir=None) -> dict:
-  """One CPU device (no fake devices), offscreen EGL, fast compiles (conftest), and optionally a persistent
-  compilation cache."""
+  """One CPU device (no fake devices), offscreen EGL, and optionally a persistent compilation cache."""
   env = dict(os.environ, JAX_PLATFORMS="cpu", MUJOCO_GL="egl", PYOPENGL_PLATFORM="egl", PYTHONUNBUFFERED="1")
   if cache_dir is not None:
     env["JAX_COMPILATION_CACHE_DIR"] = str(cache_dir)
-  env["XLA_FLAGS"] = "--xla_backend_optimization_level=0"  # conftest.FAST_COMPILE, without the parent's other flags
+  env.pop("XLA_FLAGS", None)
   return env
 
 

@@ -1,12 +1,14 @@
 """`python -m hydra0_jax.bench rollout [--config wan2.2-ti2v-5b|wan2.1-1.3b|cosmos2.5-2b|tiny] [--frames 21
---height 30 --width 52] [--steps 4] [--modes bidirectional,causal] [--chunk-frames 7 --max-frames 24]`:
-the world model's sampling time, the whole window at once against chunk by chunk through the KV cache.
+--height 30 --width 52] [--steps 50] [--student-steps 4] [--modes bidirectional,causal,student] [--chunk-frames 7
+--max-frames 24]`: the world model's sampling time, the whole window at once against chunk by chunk through
+the KV cache, and the distilled student's few re-noising steps per chunk (paper §4's speed table rows).
 
 Paper §4's inference protocol (bf16, batch 1, 81 frames at 480 x 832 = 21 x 30 x 52 latents for the
 Wan2.2 VAE, median of `--iters` after 3 warm-ups), here for the DiT part: `rollout.sample_latents` from
 the first latent, the motion condition (side input, 128 random tracks) and a random text context, with
 random-init parameters (timing does not depend on their values). `--steps` is the number of denoising
-steps (50 for the bidirectional model, 4 for the distilled causal one). One JSON line per mode (bench/
+steps of the teachers (50: the bidirectional model, and the causal one per chunk), `--student-steps` that of
+the distilled causal student per chunk (4, `samplers.renoise`). One JSON line per mode (bench/
 common): median_s, latent_frames_per_s, peak_device_bytes (null on CPU), compiled_bytes.
 """
 
@@ -22,7 +24,7 @@ from hydra0_jax import rollout
 from hydra0_jax.bench.common import emit, executable_bytes, peak_device_bytes, time_fn
 from hydra0_jax.models import configs, world
 
-MODES = ("bidirectional", "causal")
+MODES = ("bidirectional", "causal", "student")
 
 
 def _parse(argv):
@@ -31,7 +33,8 @@ def _parse(argv):
   parser.add_argument("--frames", type=int, default=21, help="latent frames")
   parser.add_argument("--height", type=int, default=30, help="latent rows")
   parser.add_argument("--width", type=int, default=52, help="latent columns")
-  parser.add_argument("--steps", type=int, default=4)
+  parser.add_argument("--steps", type=int, default=50, help="denoising steps of the teachers")
+  parser.add_argument("--student-steps", type=int, default=4, help="re-noising steps per chunk of the student")
   parser.add_argument("--modes", default=",".join(MODES))
   parser.add_argument("--chunk-frames", type=int, default=7)
   parser.add_argument("--max-frames", type=int, default=24)
@@ -46,7 +49,7 @@ def _parse(argv):
   modes = tuple(m for m in args.modes.split(",") if m)
   if not modes or any(m not in MODES for m in modes):
     raise SystemExit(f"bench rollout: --modes expected a comma list of {MODES}, got {args.modes!r}")
-  if "causal" in modes and args.frames % args.chunk_frames:
+  if ("causal" in modes or "student" in modes) and args.frames % args.chunk_frames:
     raise SystemExit(f"bench rollout: --frames expected a multiple of --chunk-frames = {args.chunk_frames}, "
                      f"got {args.frames}")
   overrides = {}
@@ -75,8 +78,10 @@ def run(argv) -> list[dict]:
   context = jax.random.normal(keys[2], (b, cfg.text_len, cfg.text_dim))
   records = []
   for mode in modes:
-    causal = dict(chunk_frames=args.chunk_frames, max_frames=args.max_frames) if mode == "causal" else {}
-    settings = rollout.SampleSettings(num_steps=args.steps, **causal)
+    causal = dict(chunk_frames=args.chunk_frames, max_frames=args.max_frames) if mode != "bidirectional" else {}
+    steps = args.student_steps if mode == "student" else args.steps
+    sampler = "renoise" if mode == "student" else "unipc"
+    settings = rollout.SampleSettings(num_steps=steps, sampler=sampler, **causal)
 
     def sample(params, first, batch, context, key, settings=settings):
       x0_like = jnp.broadcast_to(first[:, None], (b, k) + first.shape[1:])
@@ -85,7 +90,8 @@ def run(argv) -> list[dict]:
 
     compiled = jax.jit(sample).lower(params, first, batch, context, keys[3]).compile()
     timing = time_fn(lambda: compiled(params, first, batch, context, keys[3]), warmup=3, iters=args.iters)
-    config = dict(model=args.config, overrides=overrides, mode=mode, latents=[b, k, h, w, c], steps=args.steps, dtype=dtype,
+    config = dict(model=args.config, overrides=overrides, mode=mode, latents=[b, k, h, w, c], steps=steps, sampler=sampler,
+                  dtype=dtype,
                   tokens=k * (h // cfg.patch[1]) * (w // cfg.patch[2]), **causal)
     records.append(emit("rollout.sample_latents", config, timing, latent_frames_per_s=b * k / timing["median_s"],
                         peak_device_bytes=peak_device_bytes(), compiled_bytes=executable_bytes(compiled)))

@@ -1,4 +1,5 @@
-"""The sampling benchmark on CPU at a tiny shape: one JSON line per mode, and its argument checks."""
+"""The sampling benchmark on CPU at a tiny shape: one JSON line per mode (the teachers and the distilled
+student), and its argument checks."""
 
 from __future__ import annotations
 
@@ -6,13 +7,15 @@ import pytest
 
 from hydra0_jax.bench import rollout as bench_rollout
 
-TINY = ["--config", "tiny", "--set", "num_layers=1", "--frames", "4", "--height", "4", "--width", "4", "--steps", "2", "--chunk-frames", "2",
+TINY = ["--config", "tiny", "--set", "num_layers=1", "--frames", "4", "--height", "4", "--width", "4", "--steps", "2", "--student-steps", "2",
+        "--chunk-frames", "2",
         "--max-frames", "4", "--tracks", "8", "--iters", "1"]
 
 
-def test_tiny_run_emits_both_modes():
+def test_tiny_run_emits_every_mode():
   records = bench_rollout.run(TINY)
-  assert [r["config"]["mode"] for r in records] == ["bidirectional", "causal"]
+  assert [r["config"]["mode"] for r in records] == ["bidirectional", "causal", "student"]
+  assert [r["config"]["sampler"] for r in records] == ["unipc", "unipc", "renoise"]
   for r in records:
     assert r["config"]["latents"] == [1, 4, 4, 4, 4] and r["config"]["tokens"] == 16
     assert 0 < r["median_s"] and r["latent_frames_per_s"] == pytest.approx(4 / r["median_s"])

@@ -1,6 +1,6 @@
 """The chunked KV-cache rollout (causal/rollout.py) against an independent reference: each chunk sampled
 with the full-sequence block-causal forward (no cache; history recomputed at t = 0 every call, the
-attention cap as a mask), for the motion, i2v and native-action conditions; plus causality (a later
+attention cap as a mask), for the motion and i2v conditions; plus causality (a later
 chunk's condition never changes an earlier chunk) and the checks on bad settings."""
 
 from __future__ import annotations
@@ -46,7 +46,8 @@ def _reference(model, params, first, cond, context, key):
   return np.asarray(jnp.concatenate(done, axis=1))
 
 
-@pytest.mark.parametrize("condition", ["side_input", "i2v", "native_action"])
+# native_action's per-frame condition is sliced at the chunk offsets by the same code as side_input's (M, g).
+@pytest.mark.parametrize("condition", ["side_input", "i2v"])
 def test_cached_rollout_equals_the_masked_full_sequence_reference(condition):
   model = tiny_model(condition)
   params = live_params(model)

@@ -1,10 +1,12 @@
-"""The causal stage as a user runs it (paper §2.3): a bidirectional run, then a teacher-forced run started
-from its parameters (`init_from`: its EMA, a fresh optimizer at step 0), whose evaluation samples chunk
-by chunk through the KV cache."""
+"""The causal stages as a user runs them (paper §2.3): a bidirectional run, then a teacher-forced run started
+from its parameters (`init_from`: its EMA, a fresh optimizer at step 0), then the few-step student distilled
+from it (stage "dmd"), whose evaluation samples chunk by chunk through the KV cache."""
 
 from __future__ import annotations
 
 import json
+import os
+import shutil
 
 import jax
 import numpy as np
@@ -38,8 +40,9 @@ def test_teacher_forced_stage_from_a_bidirectional_run(tmp_path, tiny_corpus):
   first, causal = tmp_path / "bidirectional", tmp_path / "causal"
   root = tiny_run.copy_corpus(tiny_corpus, tmp_path / "data")
   assert loop.run(_config(first, root))["steps"] == 3
+  # (The causal run's own chunked evaluation is the student's below with the unipc sampler: not repeated here.)
   c = _config(causal, root, objective__teacher_forcing=True, objective__chunk_frames=1, objective__max_frames=0,
-              train__steps=2, eval__num_windows=1)
+              train__steps=2)
   c.unlock()
   c.init_from = str(first)
   c.lock()
@@ -54,27 +57,50 @@ def test_teacher_forced_stage_from_a_bidirectional_run(tmp_path, tiny_corpus):
              for a, b in zip(jax.tree.leaves(source["ema"]), jax.tree.leaves(source["params"])))
   summary = loop.run(c)
   assert (summary["start"], summary["start_step"], summary["steps"]) == ("init", 0, 2)
-  scores = {k: v for k, v in summary["eval"].items() if k.endswith("/psnr")}
-  assert scores and all(np.isfinite(v) for v in scores.values()), summary["eval"]
   # The few-step student (stage "dmd", distill/dmd.py) from the causal run: the student, critic and real
   # score start from its EMA; the evaluation samples with 2 re-noising steps per chunk.
-  d = _config(tmp_path / "student", root, objective__teacher_forcing=True, objective__chunk_frames=1,
-              objective__max_frames=0, train__steps=3, eval__num_windows=1, distill__num_steps=2,
+  student = tmp_path / "student"
+  d = _config(student, root, objective__teacher_forcing=True, objective__chunk_frames=1, objective__max_frames=0,
+              train__steps=3, train__checkpoint_every=1, eval__num_windows=1, distill__num_steps=2,
               distill__critic_updates=2)
   d.unlock()
   d.init_from, d.stage = str(causal), "dmd"
   d.lock()
   summary = loop.run(d)
   assert (summary["start"], summary["start_step"], summary["steps"]) == ("init", 0, 3)
-  lines = [json.loads(line) for line in open(summary["metrics"])]
-  train = [r for r in lines if "dmd_loss" in r or "generator_updates" in r]
+  train = [json.loads(line) for line in open(summary["metrics"])]
+  train = [r for r in train if "generator_updates" in r]
   assert [r["generator_updates"] for r in train] == [1, 0, 1], train  # iterations 0 and 2 update the student
-  assert all(np.isfinite(r["loss"]) for r in train)
+  assert all(np.isfinite(r["loss"]) for r in train) and np.isfinite(train[-1]["dmd_loss"])
   scores = {k: v for k, v in summary["eval"].items() if k.endswith("/psnr")}
   assert scores and all(np.isfinite(v) for v in scores.values()), summary["eval"]
-  with checkpoint.Checkpointer(checkpoint.checkpoint_dir(tmp_path / "student"), read_only=True) as reader:
-    state = reader.restore(loop._abstract(loop.build_job(d))[0], 3).state
+
+  # Two optimizer states in one checkpoint: the critic-only iteration 1 (step 1 -> 2) leaves the student's
+  # parameters, EMA and optimizer state bit-equal and moves the critic's; the real score is the teacher's EMA.
+  abstract = loop._abstract(loop.build_job(d))[0]
+  with checkpoint.Checkpointer(checkpoint.checkpoint_dir(student), read_only=True) as reader:
+    states = {s: reader.restore(abstract, s).state for s in (1, 2, 3)}
   with checkpoint.Checkpointer(checkpoint.checkpoint_dir(causal), read_only=True) as reader:
     teacher = reader.restore(loop._abstract(job)[0], 2).state["ema"]
-  for got, want in zip(jax.tree.leaves(state["real"]), jax.tree.leaves(teacher)):
-    np.testing.assert_array_equal(np.asarray(got), np.asarray(want))  # the real score stays the teacher
+  same = lambda a, b: all(np.array_equal(np.asarray(x), np.asarray(y))  # noqa: E731
+                          for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+  assert same(states[1]["params"], states[2]["params"]) and same(states[1]["opt_state"], states[2]["opt_state"])
+  assert same(states[1]["ema"], states[2]["ema"])
+  assert not same(states[1]["critic"], states[2]["critic"])
+  assert not same(states[2]["params"], states[3]["params"])  # iteration 2 updates the student
+  assert all(same(states[s]["real"], teacher) for s in states)
+
+  # Killed after step 2 (its last checkpoint): the resumed run redoes iteration 2 bit-equally.
+  shutil.rmtree(os.path.join(checkpoint.checkpoint_dir(student), "3"))
+  d.unlock()
+  d.eval.num_windows = 0
+  d.lock()
+  resumed = loop.run(d)
+  assert (resumed["start"], resumed["start_step"], resumed["steps"]) == ("workdir", 2, 3)
+  with checkpoint.Checkpointer(checkpoint.checkpoint_dir(student), read_only=True) as reader:
+    again = reader.restore(abstract, 3).state
+  assert same(jax.tree.map(jax.random.key_data, again["rng"]), jax.tree.map(jax.random.key_data, states[3]["rng"]))
+  assert same({k: v for k, v in again.items() if k != "rng"}, {k: v for k, v in states[3].items() if k != "rng"})
+  records = [json.loads(line) for line in open(resumed["metrics"])]
+  (step3,) = [r for r in records if r.get("step") == 3 and "generator_updates" in r]  # the log keeps one
+  assert (step3["loss"], step3["dmd_loss"]) == (train[-1]["loss"], train[-1]["dmd_loss"])

@@ -1,12 +1,12 @@
 """Self-forcing DMD2 (distill/dmd.py, samplers.renoise) against independent references: the re-noising
 sampler and its exit-step gradient against numpy float64; the self-forcing rollout against the sampler and,
-for its gradient, against per-chunk cache-free forwards (no gradient through the history); the DMD gradient
-against the explicit score difference pushed through the rollout's VJP; the separate optimizer states and a
-checkpoint round trip of the whole distillation state."""
+for its gradient, against the exit-step calls alone (no gradient through the history); the DMD gradient
+against the explicit score difference pushed through the rollout's VJP. The separate optimizer states and
+kill-and-resume of a distillation are tests/causal/test_causal_stage.py's (through the trainer)."""
 
 from __future__ import annotations
 
-import dataclasses
+import functools
 import sys
 from pathlib import Path
 
@@ -19,13 +19,12 @@ from flax import nnx
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "causal"))
 from causal_helpers import CHUNK, C, live_params, tiny_inputs, tiny_model  # noqa: E402
 
-from hydra0_jax import checkpoint, rollout  # noqa: E402
+from hydra0_jax import rollout  # noqa: E402
 from hydra0_jax.causal import rollout as causal  # noqa: E402
 from hydra0_jax.diffusion import samplers, schedule  # noqa: E402
 from hydra0_jax.distill import dmd  # noqa: E402
 from hydra0_jax.models import dit, masks, world  # noqa: E402
 from hydra0_jax.train import objective as objective_lib  # noqa: E402
-from hydra0_jax.train import step as step_lib  # noqa: E402
 
 K = 2 * CHUNK  # two chunks
 MAX_FRAMES = 2 * CHUNK
@@ -83,12 +82,14 @@ def test_renoise_sampler_and_its_exit_gradient_against_numpy(exit_step):
 
 # ------------------------------------------------------------------------------ the self-forcing rollout
 
-def test_self_forcing_rollout_equals_the_sampler_and_its_gradient_stops_at_the_history():
+def test_self_forcing_rollout_its_gradient_and_the_dmd_gradient():
+  """The training rollout against the sampler and a cache-free reference; its gradient against the exit-step
+  calls alone (no path through the history); the DMD gradient against the explicit score difference."""
   model, first, cond, context, latents, _ = _inputs()
   params = live_params(model)
   key = jax.random.key(5)
   # The training rollout ending at the last step is the student's sampler (rollout.sample_latents).
-  sample = rollout.sample_latents(model, SETTINGS, params, first, cond, context, key, num_frames=K)
+  sample = jax.jit(lambda p: rollout.sample_latents(model, SETTINGS, p, first, cond, context, key, num_frames=K))(params)
   exit_last = jax.jit(lambda p, s: causal.sample_latents(model, SETTINGS, p, first, cond, context, key, num_frames=K,
                                                          exit_step=s))
   np.testing.assert_allclose(np.asarray(exit_last(params, jnp.int32(2))), np.asarray(sample), rtol=1e-5, atol=1e-5)
@@ -99,22 +100,67 @@ def test_self_forcing_rollout_equals_the_sampler_and_its_gradient_stops_at_the_h
   # gradient-stopped parameters (Self-Forcing's no-grad recache), the exit input held constant, so the
   # reference has no path into earlier chunks or earlier denoising steps by construction.
   weights = jax.random.normal(jax.random.key(8), (2, K, 4, 4, C))
-  y = np.asarray(exit_last(params, jnp.int32(1)))
-  grad = jax.grad(lambda p: jnp.sum(weights * causal.sample_latents(model, SETTINGS, p, first, cond, context, key,
-                                                                    num_frames=K, exit_step=jnp.int32(1))))(params)
+  y = exit_last(params, jnp.int32(1))
+  rollout_fn = lambda p: dmd.student_rollout(model, SETTINGS, p, latents, cond, context, key, jnp.int32(1))  # noqa: E731
+  vjp = jax.jit(lambda p, ct: jax.vjp(rollout_fn, p)[1](ct)[0])
+  values, want = jax.jit(functools.partial(_exit_reference, model, first, cond, context, key, weights))(params, y)
+  np.testing.assert_allclose(np.asarray(values), np.asarray(y), rtol=2e-4, atol=2e-4)
+  _assert_trees_close(vjp(params, weights), want, rtol=2e-3, atol=2e-5)
+
+  # The DMD gradient (generator_loss through jax.grad) against the normalised score difference computed here
+  # in float64 from the two scores' clean estimates, pushed through the same rollout VJP.
+  real, fake = live_params(model, seed=10), live_params(model, seed=20)
+  sigma, eps = dmd.score_noise(model, OBJECTIVE, jax.random.key(4), latents.shape)
+  assert np.all(np.asarray(sigma)[:, 0] == 0) and np.all((np.asarray(sigma)[:, 1:] >= 0.02 - 1e-6))
+  got = jax.jit(jax.grad(lambda p: dmd.generator_loss(model, OBJECTIVE, SETTINGS, p, real, fake, latents, cond, context,
+                                                      key, jnp.int32(1), (sigma, eps))[0]))(params)
+  g = _dmd_direction_reference(model, real, fake, y, cond, context, sigma, eps)
+  want = vjp(params, jnp.asarray(g / (2 * (K - 1) * 4 * 4 * C), jnp.float32))
+  assert float(optax_norm(want)) > 0
+  _assert_trees_close(got, want, rtol=1e-3, atol=1e-7)
+
+
+def _assert_trees_close(got, want, **tolerance):
+  for (path, a), (_, b) in zip(nnx.to_flat_state(got), nnx.to_flat_state(want)):
+    np.testing.assert_allclose(np.asarray(a.get_value()), np.asarray(b.get_value()), err_msg=str(path), **tolerance)
+
+
+def _dmd_direction_reference(model, real, fake, y, cond, context, sigma, eps):
+  """float64 (x_fake - x_real) / mean|y - x_real| per sample and chunk, zero on the pinned frame 0."""
+  noisy = schedule.add_noise(y, eps, sigma)
+  t = schedule.sigma_to_t(sigma)
+  s64 = np.asarray(sigma, np.float64)[:, :, None, None, None]
+  velocity = jax.jit(lambda p: causal_tf_velocity(model, p, y, noisy, t, context, cond))
+  x = {name: np.asarray(noisy, np.float64) - s64 * np.asarray(velocity(p), np.float64)
+       for name, p in (("real", real), ("fake", fake))}
+  y64 = np.asarray(y, np.float64)
+  g = np.zeros_like(y64)
+  for b in range(y64.shape[0]):
+    for c in range(K // CHUNK):
+      lo, hi = c * CHUNK + (1 if c == 0 else 0), (c + 1) * CHUNK  # frame 0 is pinned
+      norm = np.mean(np.abs(y64[b, lo:hi] - x["real"][b, lo:hi]))
+      g[b, lo:hi] = (x["fake"][b, lo:hi] - x["real"][b, lo:hi]) / norm
+  return g
+
+
+def _exit_reference(model, first, cond, context, key, weights, params, y):
+  """(the chunks' exit-step-1 estimates without a cache, the gradient of sum(weights * y) from the exit
+  calls alone) for the test above."""
   grid = schedule.inference_schedule(3, SETTINGS.shift, grid=SETTINGS.grid)
   k_noise, k_renoise = jax.random.split(key)
   noise = jax.random.normal(k_noise, (2, 2, CHUNK, 4, 4, C))
   chunk_keys = jax.random.split(k_renoise, 2)
-  want = jax.tree.map(jnp.zeros_like, params)
+  want, values = jax.tree.map(jnp.zeros_like, params), []
+  frozen = jax.lax.stop_gradient(params)
   for c in range(2):
     frames = (c + 1) * CHUNK
     mask = masks.BlockCausalMask(frames=frames, tokens_per_frame=4, chunk_frames=CHUNK, max_frames=MAX_FRAMES)
-    history = jnp.asarray(y[:, :c * CHUNK])
+    history = y[:, :c * CHUNK]
     sub = jax.tree.map(lambda a, frames=frames: a[:, :frames], cond)
     pinned = np.zeros(CHUNK, bool)
     pinned[0] = c == 0
-    x_T = jnp.where(pinned[None, :, None, None, None], first[:, None], noise[c])
+    pin5 = pinned[None, :, None, None, None]
+    x_T = jnp.where(pin5, first[:, None], noise[c])
 
     def chunk_velocity(p, x, t, history=history, mask=mask, sub=sub):
       full_t = jnp.concatenate([jnp.zeros((2, history.shape[1])), t], axis=1)
@@ -125,14 +171,11 @@ def test_self_forcing_rollout_equals_the_sampler_and_its_gradient_stops_at_the_h
     eps0 = jax.random.normal(chunk_keys[c], (2,) + x_T.shape)[0]
     t0 = jnp.where(pinned[None], 0.0, grid.timesteps[0]) * jnp.ones((2, CHUNK))
     m0 = x_T - grid.sigmas[0] * chunk_velocity(params, x_T, t0)
-    x1 = jnp.where(pinned[None, :, None, None, None], x_T, (1 - grid.sigmas[1]) * m0 + grid.sigmas[1] * eps0)
+    x1 = jnp.where(pin5, x_T, (1 - grid.sigmas[1]) * m0 + grid.sigmas[1] * eps0)
     t1 = jnp.where(pinned[None], 0.0, grid.timesteps[1]) * jnp.ones((2, CHUNK))
-    np.testing.assert_allclose(np.asarray(jnp.where(pinned[None, :, None, None, None], x_T,
-                                                    x1 - grid.sigmas[1] * chunk_velocity(params, x1, t1))),
-                               y[:, c * CHUNK:frames], rtol=2e-4, atol=2e-4)
-    wc = weights[:, c * CHUNK:frames] * (~pinned)[None, :, None, None, None]
+    values.append(jnp.where(pin5, x_T, x1 - grid.sigmas[1] * chunk_velocity(params, x1, t1)))
+    wc = weights[:, c * CHUNK:frames] * (~pin5)
     cache = dit.init_cache(model.dit_config, 2, tokens_per_frame=4, chunk_frames=CHUNK, max_frames=MAX_FRAMES)
-    frozen = jax.lax.stop_gradient(params)
     for j in range(c):  # the history, recached at t = 0
       _, cache = world.velocity(model, frozen, history[:, j * CHUNK:(j + 1) * CHUNK], jnp.zeros((2, CHUNK)), context,
                                 jax.tree.map(lambda a, j=j: a[:, j * CHUNK:(j + 1) * CHUNK], cond), cache=cache,
@@ -140,51 +183,11 @@ def test_self_forcing_rollout_equals_the_sampler_and_its_gradient_stops_at_the_h
     own = jax.tree.map(lambda a, c=c: a[:, c * CHUNK:(c + 1) * CHUNK], cond)
 
     def exit_call(p, x1=x1, t1=t1, wc=wc, cache=cache, own=own, c=c):
-      v, _ = world.velocity(model, p, x1, t1, context, own, cache=cache, cache_write=c)
+      v, _ = world.velocity(model, p, jax.lax.stop_gradient(x1), t1, context, own, cache=cache, cache_write=c)
       return jnp.sum(wc * (x1 - grid.sigmas[1] * v))
 
     want = jax.tree.map(jnp.add, want, jax.grad(exit_call)(params))
-  for (path, a), (_, b) in zip(nnx.to_flat_state(grad), nnx.to_flat_state(want)):
-    np.testing.assert_allclose(np.asarray(a.get_value()), np.asarray(b.get_value()), rtol=2e-3, atol=2e-5,
-                               err_msg=str(path))
-
-
-# ------------------------------------------------------------------------------------- the DMD gradient
-
-def test_dmd_gradient_is_the_normalised_score_difference_through_the_rollout_vjp():
-  model, first, cond, context, latents, _ = _inputs(seed=2)
-  student, real, fake = (live_params(model, seed=s) for s in (0, 10, 20))
-  key, exit_step = jax.random.key(3), jnp.int32(1)
-  sigma, eps = dmd.score_noise(model, OBJECTIVE, jax.random.key(4), latents.shape)
-  assert np.all(np.asarray(sigma)[:, 0] == 0) and np.all((np.asarray(sigma)[:, 1:] >= 0.02 - 1e-6))
-
-  def loss(p):
-    return dmd.generator_loss(model, OBJECTIVE, SETTINGS, p, real, fake, latents, cond, context, key, exit_step,
-                              (sigma, eps))[0]
-
-  got = jax.grad(loss)(student)
-  # Reference: y and the rollout's VJP; the scores' clean estimates; the normaliser and direction in float64.
-  y, vjp = jax.vjp(lambda p: dmd.student_rollout(model, SETTINGS, p, latents, cond, context, key, exit_step), student)
-  noisy = schedule.add_noise(y, eps, sigma)
-  t = schedule.sigma_to_t(sigma)
-  s64 = np.asarray(sigma, np.float64)[:, :, None, None, None]
-  x = {}
-  for name, p in (("real", real), ("fake", fake)):
-    v = causal_tf_velocity(model, p, y, noisy, t, context, cond)
-    x[name] = np.asarray(noisy, np.float64) - s64 * np.asarray(v, np.float64)
-  y64 = np.asarray(y, np.float64)
-  g = np.zeros_like(y64)
-  for b in range(y64.shape[0]):
-    for c in range(K // CHUNK):
-      lo, hi = c * CHUNK + (1 if c == 0 else 0), (c + 1) * CHUNK  # frame 0 is pinned
-      norm = np.mean(np.abs(y64[b, lo:hi] - x["real"][b, lo:hi]))
-      g[b, lo:hi] = (x["fake"][b, lo:hi] - x["real"][b, lo:hi]) / norm
-  n = y64.shape[0] * (K - 1) * np.prod(y64.shape[2:])
-  (want,) = vjp(jnp.asarray(g / n, jnp.float32))
-  assert float(optax_norm(want)) > 0
-  for (path, a), (_, b) in zip(nnx.to_flat_state(got), nnx.to_flat_state(want)):
-    np.testing.assert_allclose(np.asarray(a.get_value()), np.asarray(b.get_value()), rtol=1e-3, atol=1e-7,
-                               err_msg=str(path))
+  return jnp.concatenate(values, axis=1), want
 
 
 def causal_tf_velocity(model, params, y, noisy, t, context, cond):
@@ -196,49 +199,3 @@ def causal_tf_velocity(model, params, y, noisy, t, context, cond):
 
 def optax_norm(tree):
   return jnp.sqrt(sum(jnp.sum(jnp.square(a)) for a in jax.tree.leaves(tree)))
-
-
-# ------------------------------------------------------------------ the state: two optimizers, one checkpoint
-
-def test_student_and_critic_states_are_separate_and_the_state_round_trips(tmp_path):
-  model, first, cond, context, latents, batch = _inputs(seed=4)
-  model = dataclasses.replace(model, trainable=(".*",))
-  teacher = live_params(model, seed=1)
-  optim = step_lib.OptimConfig(learning_rate=1e-3, warmup_steps=0, b1=0.0, ema_decay=0.9)
-  tx = step_lib.make_tx(optim)
-  critic_tx = step_lib.make_tx(dataclasses.replace(optim, learning_rate=3e-4, ema_decay=None))
-  state = dmd.init_state(teacher, tx, critic_tx, jax.random.key(0), ema=True)
-  frozen = nnx.State({})
-  noisy_latents = latents + 0.1 * jax.random.normal(jax.random.key(2), latents.shape)
-  data = dict(batch, latents=noisy_latents, context=context, mode=jnp.array([1, 3]), dataset=jnp.array([0, 0]))
-  step = jax.jit(dmd.make_distill_step(model, OBJECTIVE, SETTINGS, dmd.DMDConfig(critic_updates=2), tx, critic_tx,
-                                       optim))
-  def leaves(tree):
-    return [np.asarray(jax.random.key_data(a) if jax.dtypes.issubdtype(a.dtype, jax.dtypes.prng_key) else a)
-            for a in jax.tree.leaves(tree)]
-
-  same = lambda a, b: all(np.array_equal(x, y) for x, y in zip(leaves(a), leaves(b)))  # noqa: E731
-
-  s1, m0 = step(state, frozen, data)  # iteration 0: a generator update (its scores agree: no direction yet)
-  assert float(m0["generator_updates"]) == 1 and float(m0["dmd_direction"]) == 0.0
-  assert not same(s1["critic"]["params"], state["critic"]["params"])
-  s2, m1 = step(s1, frozen, data)  # iteration 1: the critic only
-  assert float(m1["generator_updates"]) == 0 and bool(m1["finite"])
-  assert same(s2["params"], s1["params"]) and same(s2["opt_state"], s1["opt_state"]) and same(s2["ema"], s1["ema"])
-  assert not same(s2["critic"]["params"], s1["critic"]["params"])
-  assert not same(s2["critic"]["opt_state"], s1["critic"]["opt_state"])
-
-  # A checkpoint of iteration 2's state restores bit-equal, and the next (generator) iteration from it
-  # matches the uninterrupted one.
-  with checkpoint.Checkpointer(str(tmp_path / "ckpt"), async_save=False) as writer:
-    writer.save(2, s2, force=True)
-  abstract = s2  # arrays as the abstract tree (checkpoint.Checkpointer.restore)
-  with checkpoint.Checkpointer(str(tmp_path / "ckpt"), read_only=True) as reader:
-    restored = reader.restore(abstract, 2).state
-  assert same(restored, s2)
-  s3, m2 = step(s2, frozen, data)
-  r3, r2 = step(restored, frozen, data)
-  assert float(m2["generator_updates"]) == 1 and float(m2["dmd_direction"]) > 0
-  assert not same(s3["params"], s2["params"]) and not same(s3["ema"], s2["ema"])
-  assert same(s3["real"], state["real"]) and same(s3["real"], teacher)  # the real score never moves
-  assert same(r3, s3) and float(r2["loss"]) == float(m2["loss"]) and float(r2["dmd_loss"]) == float(m2["dmd_loss"])

@@ -41,7 +41,8 @@ SAMPLERS = ("unipc", "euler", "renoise")
 class SampleSettings:
   """num_steps / shift / grid: the inference schedule (Wan: 50 steps, shift 5); sampler "unipc" or
   "euler" (the ODE solvers), or "renoise" (a DMD-distilled few-step student, e.g. 4 steps: each step's
-  clean estimate noised afresh to the next level, `samplers.renoise`); guidance: classifier-free guidance scale on the text (0 or 1: no unconditional pass).
+  clean estimate noised afresh to the next level, `samplers.renoise`); guidance: classifier-free guidance
+  scale on the text (0 or 1: no unconditional pass).
   chunk_frames: None for the bidirectional model (the whole window at once), else the causal model's
   chunk in latent frames (7), sampled chunk by chunk through the KV cache (`causal/rollout.py`) with
   max_frames the attention cap in latent frames, sink chunk included (24; None: the whole window)."""

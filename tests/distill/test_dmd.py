@@ -199,3 +199,39 @@ def causal_tf_velocity(model, params, y, noisy, t, context, cond):
 
 def optax_norm(tree):
   return jnp.sqrt(sum(jnp.sum(jnp.square(a)) for a in jax.tree.leaves(tree)))
+
+
+def test_bad_distillation_settings_name_the_field(tmp_path):
+  from hydra0_jax.train import config as config_lib  # noqa: PLC0415
+  from hydra0_jax.train import loop  # noqa: PLC0415
+
+  with pytest.raises(ValueError, match=r"DMDConfig.critic_updates: expected an integer >= 1, got 0"):
+    dmd.DMDConfig(critic_updates=0)
+  with pytest.raises(ValueError, match=r"DMDConfig.exit_step: expected one of \('random', 'last'\)"):
+    dmd.DMDConfig(exit_step="first")
+  with pytest.raises(ValueError, match=r"DMDConfig.score_t_range: expected 0 <= lo < hi <= 1000"):
+    dmd.DMDConfig(score_t_range=(500.0, 100.0))
+  flow_objective = objective_lib.Objective()
+  with pytest.raises(ValueError, match=r"objective.teacher_forcing: the DMD stage distils the causal model"):
+    dmd.check_stage(flow_objective, SETTINGS)
+  with pytest.raises(ValueError, match=r"expected the student's 'renoise' sampler with chunk_frames = 2"):
+    dmd.check_stage(OBJECTIVE, rollout.SampleSettings(num_steps=3, chunk_frames=CHUNK))
+  with pytest.raises(ValueError, match=r"exit_step: expected an integer in \[0, 4\), got 4"):
+    samplers.renoise(lambda x, t: x, jnp.zeros((1, 2)), schedule.inference_schedule(4), jax.random.key(0),
+                     exit_step=4)
+  model, first, cond, context, _, _ = _inputs()
+  with pytest.raises(ValueError, match=r"settings.sampler: exit_step \(the self-forcing rollout\) needs 'renoise'"):
+    causal.sample_latents(model, rollout.SampleSettings(num_steps=2, chunk_frames=CHUNK, max_frames=MAX_FRAMES), None,
+                          first, cond, context, jax.random.key(0), num_frames=K, exit_step=1)
+  c = config_lib.base_config()
+  c.stage = "dmd"
+  with pytest.raises(ValueError, match=r"objective.teacher_forcing: stage 'dmd' distils the causal model"):
+    config_lib.make_sample_settings(c)
+  c.stage = "ode"
+  with pytest.raises(ValueError, match=r"stage: expected one of \('flow', 'dmd'\), got 'ode'"):
+    loop.build_job(c)
+  # A distillation needs the causal model it distils: no start from scratch.
+  c.stage, c.objective.teacher_forcing, c.objective.chunk_frames = "dmd", True, 2
+  c.model.trainable, c.workdir = (".*",), str(tmp_path / "student")
+  with pytest.raises(ValueError, match=r"init_from: stage 'dmd' distils a trained causal model.*'scratch'"):
+    loop.restore_or_init(loop.build_job(c), c.workdir)

@@ -8,7 +8,10 @@ Wan2.2 VAE, median of `--iters` after 3 warm-ups), here for the DiT part: `rollo
 the first latent, the motion condition (side input, 128 random tracks) and a random text context, with
 random-init parameters (timing does not depend on their values). `--steps` is the number of denoising
 steps of the teachers (50: the bidirectional model, and the causal one per chunk), `--student-steps` that of
-the distilled causal student per chunk (4, `samplers.renoise`). One JSON line per mode (bench/
+the distilled causal student per chunk (4, `samplers.renoise`). `student_vae` adds the VAE decode to pixels,
+streamed chunk by chunk through the decoder's feature cache (`vae.decode_start` / `decode_continue`, the
+`--vae` config with random weights; its latent width must be the DiT's, e.g. wan2.2-vae for TI2V-5B): the
+chunks are decoded after the rollout inside the same program, the same work as decoding each as it comes. One JSON line per mode (bench/
 common): median_s, latent_frames_per_s, peak_device_bytes (null on CPU), compiled_bytes.
 """
 
@@ -22,9 +25,9 @@ import jax.numpy as jnp
 
 from hydra0_jax import rollout
 from hydra0_jax.bench.common import emit, executable_bytes, peak_device_bytes, time_fn
-from hydra0_jax.models import configs, world
+from hydra0_jax.models import configs, vae, world
 
-MODES = ("bidirectional", "causal", "student")
+MODES = ("bidirectional", "causal", "student", "student_vae")
 
 
 def _parse(argv):
@@ -39,6 +42,7 @@ def _parse(argv):
   parser.add_argument("--chunk-frames", type=int, default=7)
   parser.add_argument("--max-frames", type=int, default=24)
   parser.add_argument("--tracks", type=int, default=128)
+  parser.add_argument("--vae", default="wan2.2-vae", help="the VAE of the student_vae mode (models/vae.py CONFIGS)")
   parser.add_argument("--dtype", default=None, help="compute dtype (default: the config's; float32 on CPU)")
   parser.add_argument("--iters", type=int, default=5)
   parser.add_argument("--set", action="append", default=[], metavar="FIELD=INT",
@@ -49,7 +53,7 @@ def _parse(argv):
   modes = tuple(m for m in args.modes.split(",") if m)
   if not modes or any(m not in MODES for m in modes):
     raise SystemExit(f"bench rollout: --modes expected a comma list of {MODES}, got {args.modes!r}")
-  if ("causal" in modes or "student" in modes) and args.frames % args.chunk_frames:
+  if any(m != "bidirectional" for m in modes) and args.frames % args.chunk_frames:
     raise SystemExit(f"bench rollout: --frames expected a multiple of --chunk-frames = {args.chunk_frames}, "
                      f"got {args.frames}")
   overrides = {}
@@ -59,6 +63,17 @@ def _parse(argv):
       raise SystemExit(f"bench rollout: --set expected FIELD=INT with FIELD a DiTConfig field, got {item!r}")
     overrides[name] = int(value)
   return args, modes, overrides
+
+
+def _decoder(args, cfg, dtype):
+  """(VAE config, random parameters) of `--vae` for the student_vae mode."""
+  if args.vae not in vae.CONFIGS:
+    raise SystemExit(f"bench rollout: --vae expected one of {sorted(vae.CONFIGS)}, got {args.vae!r}")
+  vcfg = dataclasses.replace(vae.CONFIGS[args.vae], dtype=dtype)
+  if vcfg.z_dim != cfg.in_channels:
+    raise SystemExit(f"bench rollout: --vae {args.vae} has {vcfg.z_dim} latent channels, expected the DiT's "
+                     f"in_channels = {cfg.in_channels}")
+  return vcfg, vae.init_params(vcfg, jax.random.key(2))
 
 
 def run(argv) -> list[dict]:
@@ -79,21 +94,35 @@ def run(argv) -> list[dict]:
   records = []
   for mode in modes:
     causal = dict(chunk_frames=args.chunk_frames, max_frames=args.max_frames) if mode != "bidirectional" else {}
-    steps = args.student_steps if mode == "student" else args.steps
-    sampler = "renoise" if mode == "student" else "unipc"
+    student = mode.startswith("student")
+    steps = args.student_steps if student else args.steps
+    sampler = "renoise" if student else "unipc"
     settings = rollout.SampleSettings(num_steps=steps, sampler=sampler, **causal)
+    vcfg, vparams = _decoder(args, cfg, dtype) if mode == "student_vae" else (None, None)
 
-    def sample(params, first, batch, context, key, settings=settings):
+    def sample(params, vparams, first, batch, context, key, settings=settings, vcfg=vcfg):  # VAE weights: inputs
       x0_like = jnp.broadcast_to(first[:, None], (b, k) + first.shape[1:])
       cond = world.conditions(model, x0_like, batch)
-      return rollout.sample_latents(model, settings, params, first, cond, context, key, num_frames=k)
+      latents = rollout.sample_latents(model, settings, params, first, cond, context, key, num_frames=k)
+      if vcfg is None:
+        return latents
+      video, cache = vae.decode_start(vcfg, vparams, latents[:, :1])
+      pieces = [video]
+      for lo in range(0, k, args.chunk_frames):  # chunk by chunk, the cache carried
+        piece, cache = vae.decode_continue(vcfg, vparams, latents[:, max(lo, 1):lo + args.chunk_frames], cache)
+        pieces.append(piece)
+      return jnp.concatenate(pieces, axis=1)
 
-    compiled = jax.jit(sample).lower(params, first, batch, context, keys[3]).compile()
-    timing = time_fn(lambda: compiled(params, first, batch, context, keys[3]), warmup=3, iters=args.iters)
+    compiled = jax.jit(sample).lower(params, vparams, first, batch, context, keys[3]).compile()
+    timing = time_fn(lambda: compiled(params, vparams, first, batch, context, keys[3]), warmup=3, iters=args.iters)
     config = dict(model=args.config, overrides=overrides, mode=mode, latents=[b, k, h, w, c], steps=steps, sampler=sampler,
                   dtype=dtype,
                   tokens=k * (h // cfg.patch[1]) * (w // cfg.patch[2]), **causal)
+    if causal:
+      config["vae"] = args.vae if vcfg is not None else None
+    per_chunk = {"chunk_s": timing["median_s"] / (k // args.chunk_frames)} if causal else {}
     records.append(emit("rollout.sample_latents", config, timing, latent_frames_per_s=b * k / timing["median_s"],
+                        video_frames_per_s=b * (1 + 4 * (k - 1)) / timing["median_s"], **per_chunk,
                         peak_device_bytes=peak_device_bytes(), compiled_bytes=executable_bytes(compiled)))
   return records
 

@@ -9,6 +9,8 @@ Public contract (channels-last, DESIGN §3 "Latent time"):
 - `encode(config, params, video[B, T, H, W, 3] in [-1, 1]) -> latents[B, K, h, w, z]`: the raw posterior
   mean (diffusers' `latent_dist.mean`), T = 1 + 4 (K - 1); latent 0 <- frame 0, latent k <- 4k-3..4k.
 - `decode(config, params, latents) -> video[B, T, H, W, 3]`: raw latents in, clamped to [-1, 1].
+- `decode_start` / `decode_continue`: the same decode streamed piece by piece with the feature cache
+  carried between calls (a causal rollout decodes each chunk as it is generated).
 - `encode_tiled` / `decode_tiled`: diffusers' spatial tiling (overlapping tiles, linear blends) for memory
   (models/vae_tiling.py, re-exported here).
 - `WanVAECodec`: the `models.codec.Codec` protocol with the per-channel normalisation (mu - mean) / std.
@@ -260,6 +262,31 @@ def decode(config: VAEConfig, params: nnx.State, latents: jax.Array) -> jax.Arra
   _check_latents(config, latents)
   out = _decode_patchified(config, _model(config, params), jnp.asarray(latents, config.dtype))
   return jnp.clip(unpatchify(out, config.patch_size).astype(jnp.float32), -1.0, 1.0)
+
+
+def decode_start(config: VAEConfig, params: nnx.State, first: jax.Array):
+  """Streaming decode, first piece: raw latents `[B, 1, h, w, z]` (latent frame 0) -> (video `[B, 1, H, W,
+  3]` in [-1, 1], float32; the decoder's feature cache). `decode_continue` then takes the later latent
+  frames in any pieces (a causal rollout's chunks); the concatenation equals `decode` of the whole clip."""
+  _check_latents(config, first)
+  if first.shape[1] != 1:
+    raise ValueError(f"first: expected latent frame 0 alone [B, 1, h, w, z], got {tuple(first.shape)}")
+  model = _model(config, params)
+  y, cache = model.decoder(model.post_quant_conv(jnp.asarray(first, config.dtype)), None)
+  return jnp.clip(unpatchify(y, config.patch_size).astype(jnp.float32), -1.0, 1.0), cache
+
+
+def decode_continue(config: VAEConfig, params: nnx.State, latents: jax.Array, cache):
+  """Streaming decode, a later piece: raw latents `[B, n, h, w, z]` and the cache of the previous piece ->
+  (video `[B, 4 n, H, W, 3]` in [-1, 1], float32; the cache for the next piece). One latent frame at a time
+  under a `lax.scan`, as `decode` runs them."""
+  _check_latents(config, latents)
+  model = _model(config, params)
+  x = model.post_quant_conv(jnp.asarray(latents, config.dtype))
+  cache, ys = jax.lax.scan(lambda c, xi: model.decoder(xi[:, None], c)[::-1], cache, x.swapaxes(0, 1))
+  ys = ys.swapaxes(0, 1)  # [B, n, 4, H/p, W/p, 3 p^2]
+  ys = ys.reshape(ys.shape[0], -1, *ys.shape[3:])
+  return jnp.clip(unpatchify(ys, config.patch_size).astype(jnp.float32), -1.0, 1.0), cache
 
 
 # ---------------------------------------------------------------------------------------------------

@@ -27,6 +27,13 @@ from hydra0_jax.models import dit, masks, world  # noqa: E402
 from hydra0_jax.train import objective as objective_lib  # noqa: E402
 
 K = 2 * CHUNK  # two chunks
+FAST_COMPILE = {"xla_backend_optimization_level": 0}  # the same numerics, much faster CPU compiles
+
+
+def fast_jit(fn, **kwargs):
+  return jax.jit(fn, compiler_options=FAST_COMPILE, **kwargs)
+
+
 MAX_FRAMES = 2 * CHUNK
 SETTINGS = rollout.SampleSettings(num_steps=3, sampler="renoise", chunk_frames=CHUNK, max_frames=MAX_FRAMES)
 OBJECTIVE = objective_lib.Objective(chunk_frames=CHUNK, teacher_forcing=True, max_frames=MAX_FRAMES,
@@ -72,7 +79,7 @@ def test_renoise_sampler_and_its_exit_gradient_against_numpy(exit_step):
                             exit_step=s_arg, no_grad_fn=frozen)
 
   s_arg = jnp.int32(s) if exit_step == "traced" else exit_step
-  f = jax.jit(run, static_argnums=()) if exit_step != "traced" else jax.jit(run)
+  f = fast_jit(run)
   got, grad = f(0.3, s_arg), jax.grad(lambda th: jnp.sum(run(th, s_arg)))(0.3)
   want, want_grad = _numpy_renoise(0.3, x_T, grid.sigmas.astype(np.float64), grid.timesteps, eps, mask, s)
   np.testing.assert_allclose(np.asarray(got), want, rtol=1e-5, atol=1e-5)
@@ -89,8 +96,8 @@ def test_self_forcing_rollout_its_gradient_and_the_dmd_gradient():
   params = live_params(model)
   key = jax.random.key(5)
   # The training rollout ending at the last step is the student's sampler (rollout.sample_latents).
-  sample = jax.jit(lambda p: rollout.sample_latents(model, SETTINGS, p, first, cond, context, key, num_frames=K))(params)
-  exit_last = jax.jit(lambda p, s: causal.sample_latents(model, SETTINGS, p, first, cond, context, key, num_frames=K,
+  sample = fast_jit(lambda p: rollout.sample_latents(model, SETTINGS, p, first, cond, context, key, num_frames=K))(params)
+  exit_last = fast_jit(lambda p, s: causal.sample_latents(model, SETTINGS, p, first, cond, context, key, num_frames=K,
                                                          exit_step=s))
   np.testing.assert_allclose(np.asarray(exit_last(params, jnp.int32(2))), np.asarray(sample), rtol=1e-5, atol=1e-5)
 
@@ -102,8 +109,8 @@ def test_self_forcing_rollout_its_gradient_and_the_dmd_gradient():
   weights = jax.random.normal(jax.random.key(8), (2, K, 4, 4, C))
   y = exit_last(params, jnp.int32(1))
   rollout_fn = lambda p: dmd.student_rollout(model, SETTINGS, p, latents, cond, context, key, jnp.int32(1))  # noqa: E731
-  vjp = jax.jit(lambda p, ct: jax.vjp(rollout_fn, p)[1](ct)[0])
-  values, want = jax.jit(functools.partial(_exit_reference, model, first, cond, context, key, weights))(params, y)
+  vjp = fast_jit(lambda p, ct: jax.vjp(rollout_fn, p)[1](ct)[0])
+  values, want = fast_jit(functools.partial(_exit_reference, model, first, cond, context, key, weights))(params, y)
   np.testing.assert_allclose(np.asarray(values), np.asarray(y), rtol=2e-4, atol=2e-4)
   _assert_trees_close(vjp(params, weights), want, rtol=2e-3, atol=2e-5)
 
@@ -112,7 +119,7 @@ def test_self_forcing_rollout_its_gradient_and_the_dmd_gradient():
   real, fake = live_params(model, seed=10), live_params(model, seed=20)
   sigma, eps = dmd.score_noise(model, OBJECTIVE, jax.random.key(4), latents.shape)
   assert np.all(np.asarray(sigma)[:, 0] == 0) and np.all((np.asarray(sigma)[:, 1:] >= 0.02 - 1e-6))
-  got = jax.jit(jax.grad(lambda p: dmd.generator_loss(model, OBJECTIVE, SETTINGS, p, real, fake, latents, cond, context,
+  got = fast_jit(jax.grad(lambda p: dmd.generator_loss(model, OBJECTIVE, SETTINGS, p, real, fake, latents, cond, context,
                                                       key, jnp.int32(1), (sigma, eps))[0]))(params)
   g = _dmd_direction_reference(model, real, fake, y, cond, context, sigma, eps)
   want = vjp(params, jnp.asarray(g / (2 * (K - 1) * 4 * 4 * C), jnp.float32))
@@ -130,7 +137,7 @@ def _dmd_direction_reference(model, real, fake, y, cond, context, sigma, eps):
   noisy = schedule.add_noise(y, eps, sigma)
   t = schedule.sigma_to_t(sigma)
   s64 = np.asarray(sigma, np.float64)[:, :, None, None, None]
-  velocity = jax.jit(lambda p: causal_tf_velocity(model, p, y, noisy, t, context, cond))
+  velocity = fast_jit(lambda p: causal_tf_velocity(model, p, y, noisy, t, context, cond))
   x = {name: np.asarray(noisy, np.float64) - s64 * np.asarray(velocity(p), np.float64)
        for name, p in (("real", real), ("fake", fake))}
   y64 = np.asarray(y, np.float64)

@@ -252,3 +252,23 @@ def test_bad_inputs_name_the_field():
     dataclasses.replace(config, temporal_downsample=(True, True))
   with pytest.raises(ValueError, match="VAEConfig.precision: expected 'auto' or one of"):
     dataclasses.replace(config, precision="tf32")
+
+
+def test_streamed_decode_equals_the_whole_clip():
+  """decode_start + decode_continue over a causal rollout's chunks (1 + 2 + 1 latent frames) = decode."""
+  config = dataclasses.replace(vae.CONFIGS["tiny-wan2.1-vae"], dtype="float32")
+  params = vae.init_params(config, jax.random.key(0))
+  latents = jax.random.normal(jax.random.key(1), (1, 4, 2, 2, config.z_dim))
+  whole = fast_jit(lambda p, z: vae.decode(config, p, z))(params, latents)
+  start = fast_jit(lambda p, z: vae.decode_start(config, p, z))
+  more = fast_jit(lambda p, z, c: vae.decode_continue(config, p, z, c))
+  video, cache = start(params, latents[:, :1])
+  pieces = [video]
+  for lo, hi in ((1, 3), (3, 4)):
+    video, cache = more(params, latents[:, lo:hi], cache)
+    pieces.append(video)
+  streamed = np.concatenate([np.asarray(v) for v in pieces], axis=1)
+  assert streamed.shape == whole.shape == (1, 13, 16, 16, 3)
+  np.testing.assert_allclose(streamed, np.asarray(whole), rtol=1e-5, atol=1e-5)
+  with pytest.raises(ValueError, match=r"first: expected latent frame 0 alone"):
+    vae.decode_start(config, params, latents[:, :2])

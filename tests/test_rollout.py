@@ -164,7 +164,7 @@ def test_native_action_needs_actions_and_bad_shapes_are_errors(setup):
     call(first_frame=inputs["first_frame"][0])
   with pytest.raises(ValueError, match=r"tracks_px: expected \[B, T, N, 2\] with T = 1 \+ 4 \(K - 1\), got \(1, 16,"):
     call(tracks_px=inputs["tracks_px"][:, :16], visible=inputs["visible"][:, :16])
-  with pytest.raises(ValueError, match=r"SampleSettings.sampler: expected 'unipc' or 'euler', got 'ddim'"):
+  with pytest.raises(ValueError, match=r"SampleSettings.sampler: expected one of \('unipc', 'euler', 'renoise'\), got 'ddim'"):
     dataclasses.replace(SETTINGS, sampler="ddim")
   with pytest.raises(ValueError, match=r"SampleSettings.num_steps: expected an integer >= 1, got 0"):
     dataclasses.replace(SETTINGS, num_steps=0)

@@ -13,16 +13,23 @@ TINY = ["--config", "tiny", "--set", "num_layers=1", "--frames", "4", "--height"
 
 
 def test_tiny_run_emits_every_mode():
-  records = bench_rollout.run(TINY + ["--set", "in_channels=16", "--set", "out_channels=16", "--vae", "tiny-wan2.1-vae"])
-  assert [r["config"]["mode"] for r in records] == ["bidirectional", "causal", "student", "student_vae"]
-  assert [r["config"]["sampler"] for r in records] == ["unipc", "unipc", "renoise", "renoise"]
+  # The causal teacher's row and the student's with the VAE (the bidirectional and plain student rows are these
+  # programs' parts: the window sampler of test_rollout.py, the student's sampler without the decode).
+  records = bench_rollout.run(TINY + ["--set", "in_channels=16", "--set", "out_channels=16", "--vae", "tiny-wan2.1-vae",
+                                      "--modes", "causal,student_vae"])
+  assert [r["config"]["mode"] for r in records] == ["causal", "student_vae"]
+  assert [r["config"]["sampler"] for r in records] == ["unipc", "renoise"]
   for r in records:
     assert r["config"]["latents"] == [1, 4, 4, 4, 16] and r["config"]["tokens"] == 16
     assert 0 < r["median_s"] and r["latent_frames_per_s"] == pytest.approx(4 / r["median_s"])
     assert r["video_frames_per_s"] == pytest.approx(13 / r["median_s"])
   assert records[1]["config"]["chunk_frames"] == 2 and records[0]["config"]["overrides"]["num_layers"] == 1
-  assert records[2]["chunk_s"] == pytest.approx(records[2]["median_s"] / 2)
-  assert [r["config"].get("vae") for r in records] == [None, None, None, "tiny-wan2.1-vae"]
+  assert records[1]["chunk_s"] == pytest.approx(records[1]["median_s"] / 2)
+  assert [r["config"]["steps"] for r in records] == [2, 2] and [r["config"]["vae"] for r in records] == [
+      None, "tiny-wan2.1-vae"]
+  with pytest.raises(SystemExit, match=r"--modes expected a comma list of \('bidirectional', 'causal', 'student', "
+                                       r"'student_vae'\)"):
+    bench_rollout.run(TINY + ["--modes", "teacher"])
   with pytest.raises(SystemExit, match=r"--vae tiny-wan2.1-vae has 16 latent channels, expected the DiT's in_channels = 4"):
     bench_rollout.run(TINY + ["--modes", "student_vae", "--vae", "tiny-wan2.1-vae"])
 

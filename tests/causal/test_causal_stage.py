@@ -14,6 +14,7 @@ import numpy as np
 import tiny_run
 
 from hydra0_jax import checkpoint
+from hydra0_jax.train import config as config_lib
 from hydra0_jax.train import loop
 from hydra0_jax.train.config import base_config
 
@@ -58,7 +59,8 @@ def test_teacher_forced_stage_from_a_bidirectional_run(tmp_path, tiny_corpus):
   summary = loop.run(c)
   assert (summary["start"], summary["start_step"], summary["steps"]) == ("init", 0, 2)
   # The few-step student (stage "dmd", distill/dmd.py) from the causal run: the student, critic and real
-  # score start from its EMA; the evaluation samples with 2 re-noising steps per chunk.
+  # score start from its EMA; its evaluation (the evaluator's code is the causal run's) samples with 2
+  # re-noising steps per chunk.
   student = tmp_path / "student"
   d = _config(student, root, objective__teacher_forcing=True, objective__chunk_frames=1, objective__max_frames=0,
               train__steps=3, train__checkpoint_every=1, eval__num_windows=1, distill__num_steps=2,
@@ -66,6 +68,8 @@ def test_teacher_forced_stage_from_a_bidirectional_run(tmp_path, tiny_corpus):
   d.unlock()
   d.init_from, d.stage = str(causal), "dmd"
   d.lock()
+  settings = config_lib.make_sample_settings(d)
+  assert (settings.sampler, settings.num_steps, settings.chunk_frames, settings.guidance) == ("renoise", 2, 1, 0.0)
   summary = loop.run(d)
   assert (summary["start"], summary["start_step"], summary["steps"]) == ("init", 0, 3)
   train = [json.loads(line) for line in open(summary["metrics"])]

@@ -184,10 +184,10 @@ def _write_config(tmp_path, workdir, root, **settings) -> str:
                                {**SETTINGS, **settings})
 
 
-def _train(config, *extra, check=True):
+def _train(config, *extra, check=True, cache=None):
   cmd = [sys.executable, "-m", "hydra0_jax.train", f"--config={config}", *extra]
-  return subprocess.run(cmd, cwd=ROOT, env=tiny_run.subprocess_env(), capture_output=True, text=True, check=False,
-                        timeout=600)
+  return subprocess.run(cmd, cwd=ROOT, env=tiny_run.subprocess_env(cache), capture_output=True, text=True,
+                        check=False, timeout=600)
 
 
 def _losses(workdir) -> dict[int, float]:
@@ -200,7 +200,8 @@ def _losses(workdir) -> dict[int, float]:
 def test_cli_kill_and_resume_continue_like_an_uninterrupted_run(tmp_path, tiny_corpus):
   root = tiny_run.copy_corpus(tiny_corpus, tmp_path / "data")
   straight, killed = tmp_path / "straight", tmp_path / "killed"
-  run = _train(_write_config(tmp_path, straight, root))
+  cache = tmp_path / "jax_cache"  # the three processes compile the same train step: compiled once
+  run = _train(_write_config(tmp_path, straight, root), cache=cache)
   assert run.returncode == 0, run.stderr[-3000:]
   summary = json.loads((straight / "summary.json").read_text())
   assert summary["steps"] == 10
@@ -216,7 +217,7 @@ def test_cli_kill_and_resume_continue_like_an_uninterrupted_run(tmp_path, tiny_c
 
   config = _write_config(tmp_path, killed, root, **{"eval.num_windows": 0})  # the straight run tested the eval
   proc = subprocess.Popen([sys.executable, "-m", "hydra0_jax.train", f"--config={config}"], cwd=ROOT,
-                          env=tiny_run.subprocess_env(),
+                          env=tiny_run.subprocess_env(cache),
                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
   deadline = time.time() + 300
   while time.time() < deadline and not (killed / "checkpoints" / "4").exists():
@@ -226,7 +227,7 @@ def test_cli_kill_and_resume_continue_like_an_uninterrupted_run(tmp_path, tiny_c
   proc.wait()
   assert (killed / "checkpoints" / "4").exists()
   assert not (killed / "summary.json").exists()
-  resumed = _train(config)
+  resumed = _train(config, cache=cache)
   assert resumed.returncode == 0, resumed.stderr[-3000:]
   assert "restored step" in resumed.stdout
   got = _losses(killed)

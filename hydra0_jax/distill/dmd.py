@@ -36,6 +36,7 @@ parameters sit at state["params"] / state["ema"], where the trainer's evaluation
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Mapping
 
 import jax
@@ -182,14 +183,6 @@ def _exit(dmd: DMDConfig, settings, key):
   return jax.random.randint(key, (), 0, settings.num_steps, jnp.int32)
 
 
-def _ema(decay, step, ema, params):
-  """The trainer's warmed-up EMA (train/step.py): min(decay, (1 + t) / (10 + t)) at student update t."""
-  t = step.astype(jnp.float32)
-  d = jnp.minimum(decay, (1.0 + t) / (10.0 + t))
-  return jax.tree.map(lambda e, p: (d * e.astype(jnp.float32) + (1 - d) * p.astype(jnp.float32)).astype(e.dtype),
-                      ema, params)
-
-
 def make_distill_step(model: world.WorldModel, objective: objective_lib.Objective, settings, dmd: DMDConfig,
                       student_tx: optax.GradientTransformation, critic_tx: optax.GradientTransformation,
                       optim: step_lib.OptimConfig, *, num_datasets: int = 1, codec=None):
@@ -230,7 +223,8 @@ def make_distill_step(model: world.WorldModel, objective: objective_lib.Objectiv
       grad_norm = optax.tree.norm(grads)
       updates, opt_state = student_tx.update(grads, state["opt_state"], state["params"])
       params = optax.apply_updates(state["params"], updates)
-      ema = state["ema"] if state["ema"] is None else _ema(optim.ema_decay, student_updates, state["ema"], params)
+      ema = None if state["ema"] is None else step_lib.ema_update(optim.ema_decay, student_updates, state["ema"],
+                                                                    params)
       finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
       return (params, opt_state, ema), {"generator_updates": jnp.float32(1.0), "dmd_loss": loss,
                                         "generator_grad_norm": grad_norm, "dmd_direction": aux["direction_abs"],
@@ -261,7 +255,7 @@ def make_distill_step(model: world.WorldModel, objective: objective_lib.Objectiv
     critic_params = optax.apply_updates(state["critic"]["params"], updates)
 
     finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm) & gen["generator_finite"]
-    keep = lambda new, old: jax.tree.map(lambda n, o: jnp.where(finite, n, o), new, old)  # noqa: E731
+    keep = functools.partial(step_lib.keep_if, finite)
     new_state = {"step": state["step"] + 1, "params": keep(params, state["params"]),
                  "opt_state": keep(opt_state, state["opt_state"]),
                  "ema": None if ema is None else keep(ema, state["ema"]), "rng": rng,

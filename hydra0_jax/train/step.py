@@ -19,6 +19,7 @@ with the step and the batch's episode ids (train/loop.py).
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Mapping
 
 import jax
@@ -135,16 +136,8 @@ def make_train_step(model: world.WorldModel, objective: objective_lib.Objective,
     finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
     updates, opt_state = tx.update(grads, state["opt_state"], state["params"])
     params = optax.apply_updates(state["params"], updates)
-    ema = state["ema"]
-    if ema is not None:
-      # Warmed-up decay (DESIGN §1.5): min(decay, (1 + t) / (10 + t)). A fixed decay from a copy of the
-      # random init leaves decay^t of it in the evaluated weights (5% at step 3000 for 0.999); the warm-up
-      # lets the EMA follow the live weights early and reach the configured decay later.
-      t = state["step"].astype(jnp.float32)
-      d = jnp.minimum(config.ema_decay, (1.0 + t) / (10.0 + t))
-      ema = jax.tree.map(lambda e, p: (d * e.astype(jnp.float32) + (1 - d) * p.astype(jnp.float32)).astype(e.dtype),
-                         ema, params)
-    keep = lambda new, old: jax.tree.map(lambda n, o: jnp.where(finite, n, o), new, old)  # noqa: E731
+    ema = None if state["ema"] is None else ema_update(config.ema_decay, state["step"], state["ema"], params)
+    keep = functools.partial(keep_if, finite)
     new_state = {"step": state["step"] + 1, "params": keep(params, state["params"]),
                  "opt_state": keep(opt_state, state["opt_state"]),
                  "ema": None if ema is None else keep(ema, state["ema"]), "rng": rng}
@@ -157,6 +150,23 @@ def make_train_step(model: world.WorldModel, objective: objective_lib.Objective,
     return new_state, metrics
 
   return train_step
+
+
+def ema_update(decay: float, step, ema, params):
+  """The EMA after one update at step t with the warmed-up decay min(decay, (1 + t) / (10 + t)) (DESIGN §1.5).
+
+  A fixed decay from a copy of the random init leaves decay^t of it in the evaluated weights (5% at step
+  3000 for 0.999); the warm-up lets the EMA follow the live weights early and reach the configured decay
+  later."""
+  t = jnp.asarray(step).astype(jnp.float32)
+  d = jnp.minimum(decay, (1.0 + t) / (10.0 + t))
+  return jax.tree.map(lambda e, p: (d * e.astype(jnp.float32) + (1 - d) * p.astype(jnp.float32)).astype(e.dtype),
+                      ema, params)
+
+
+def keep_if(finite, new, old):
+  """`new` where the step was finite, else `old`, leaf by leaf (the NaN/inf guard)."""
+  return jax.tree.map(lambda n, o: jnp.where(finite, n, o), new, old)
 
 
 def eval_params(state: dict, frozen: nnx.State, *, use_ema: bool = True) -> nnx.State:

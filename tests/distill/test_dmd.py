@@ -13,6 +13,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 from flax import nnx
 
@@ -21,6 +22,7 @@ from causal_helpers import CHUNK, C, live_params, tiny_inputs, tiny_model  # noq
 
 from hydra0_jax import rollout  # noqa: E402
 from hydra0_jax.causal import rollout as causal  # noqa: E402
+from hydra0_jax.causal import teacher_forcing  # noqa: E402
 from hydra0_jax.diffusion import samplers, schedule  # noqa: E402
 from hydra0_jax.distill import dmd  # noqa: E402
 from hydra0_jax.models import dit, masks, world  # noqa: E402
@@ -123,7 +125,7 @@ def test_self_forcing_rollout_its_gradient_and_the_dmd_gradient():
                                                       key, jnp.int32(1), (sigma, eps))[0]))(params)
   g = _dmd_direction_reference(model, real, fake, y, cond, context, sigma, eps)
   want = vjp(params, jnp.asarray(g / (2 * (K - 1) * 4 * 4 * C), jnp.float32))
-  assert float(optax_norm(want)) > 0
+  assert float(optax.tree.norm(want)) > 0
   _assert_trees_close(got, want, rtol=1e-3, atol=1e-7)
 
 
@@ -198,14 +200,8 @@ def _exit_reference(model, first, cond, context, key, weights, params, y):
 
 
 def causal_tf_velocity(model, params, y, noisy, t, context, cond):
-  from hydra0_jax.causal import teacher_forcing  # noqa: PLC0415
-
   return teacher_forcing.velocity(model, params, y, noisy, t, context, cond, chunk_frames=CHUNK,
                                   max_frames=MAX_FRAMES)
-
-
-def optax_norm(tree):
-  return jnp.sqrt(sum(jnp.sum(jnp.square(a)) for a in jax.tree.leaves(tree)))
 
 
 def test_bad_distillation_settings_name_the_field(tmp_path):

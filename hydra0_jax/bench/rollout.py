@@ -1,6 +1,6 @@
 """`python -m hydra0_jax.bench rollout [--config wan2.2-ti2v-5b|wan2.1-1.3b|cosmos2.5-2b|tiny] [--frames 21
---height 30 --width 52] [--steps 50] [--student-steps 4] [--modes bidirectional,causal,student] [--chunk-frames 7
---max-frames 24]`: the world model's sampling time, the whole window at once against chunk by chunk through
+--height 30 --width 52] [--steps 50] [--student-steps 4] [--modes bidirectional,causal,student,student_vae]
+[--chunk-frames 7 --max-frames 24] [--vae wan2.2-vae]`: the world model's sampling time, the whole window at once against chunk by chunk through
 the KV cache, and the distilled student's few re-noising steps per chunk (paper §4's speed table rows).
 
 Paper §4's inference protocol (bf16, batch 1, 81 frames at 480 x 832 = 21 x 30 x 52 latents for the
@@ -11,8 +11,9 @@ steps of the teachers (50: the bidirectional model, and the causal one per chunk
 the distilled causal student per chunk (4, `samplers.renoise`). `student_vae` adds the VAE decode to pixels,
 streamed chunk by chunk through the decoder's feature cache (`vae.decode_start` / `decode_continue`, the
 `--vae` config with random weights; its latent width must be the DiT's, e.g. wan2.2-vae for TI2V-5B): the
-chunks are decoded after the rollout inside the same program, the same work as decoding each as it comes. One JSON line per mode (bench/
-common): median_s, latent_frames_per_s, peak_device_bytes (null on CPU), compiled_bytes.
+chunks are decoded after the rollout inside the same program, the same work as decoding each as it comes.
+One JSON line per mode (bench/common): median_s, latent and video frames per second, chunk_s (the chunked
+rows), peak_device_bytes (null on CPU), compiled_bytes.
 """
 
 from __future__ import annotations
@@ -115,8 +116,8 @@ def run(argv) -> list[dict]:
 
     compiled = jax.jit(sample).lower(params, vparams, first, batch, context, keys[3]).compile()
     timing = time_fn(lambda: compiled(params, vparams, first, batch, context, keys[3]), warmup=3, iters=args.iters)
-    config = dict(model=args.config, overrides=overrides, mode=mode, latents=[b, k, h, w, c], steps=steps, sampler=sampler,
-                  dtype=dtype,
+    config = dict(model=args.config, overrides=overrides, mode=mode, latents=[b, k, h, w, c], steps=steps,
+                  sampler=sampler, dtype=dtype,
                   tokens=k * (h // cfg.patch[1]) * (w // cfg.patch[2]), **causal)
     if causal:
       config["vae"] = args.vae if vcfg is not None else None

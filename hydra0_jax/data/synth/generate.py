@@ -39,6 +39,7 @@ TIMESTEP = 0.0025  # 25 physics steps per video frame
 LICENSE = "CC-BY-4.0 (generated)"
 EXTERNAL_CAMERAS = ("ext0", "ext1", "ext2")
 CAMERAS = EXTERNAL_CAMERAS + (emb_lib.WRIST_CAMERA,)
+POLICY_SALT = 13  # a policy's own generator, [seed, index, POLICY_SALT]: the scene and plan draws are the corpus'
 
 
 @dataclasses.dataclass(frozen=True)
@@ -226,18 +227,40 @@ def place_effectors(rng: np.random.Generator, controller: task_lib.Controller, d
   return np.array([data.site_xpos[e["site"]] for e in controller.effectors])
 
 
-def make_episode(preset: Preset | str, seed: int, index: int, *, embodiment: str | None = None,
-                 task: str | None = None, shadows: bool | None = None):
-  """Simulates, renders and tracks episode `index` of seed `seed`; returns a `layout.Episode`.
-  shadows: None takes the preset's."""
+@dataclasses.dataclass
+class Simulated:
+  """One simulated (not yet rendered) episode: the scene, the executed plan and its recorded states.
+  data: the MjData the simulation ran on (at the last frame); xpos / xmat [T, nbody, 3(, 3)] body poses."""
+
+  preset: Preset
+  seed: int
+  index: int
+  name: str  # embodiment
+  task: str
+  emb: emb_lib.Embodiment
+  specs: list
+  model: object  # mujoco.MjModel
+  data: object  # mujoco.MjData
+  controller: task_lib.Controller
+  plan: task_lib.Plan
+  result: dict
+  xpos: np.ndarray
+  xmat: np.ndarray
+  success: bool
+
+
+def simulate_episode(preset: Preset | str, seed: int, index: int, *, embodiment: str | None = None,
+                     task: str | None = None, skill: float | None = None, policy=None) -> Simulated:
+  """Builds episode `index`'s scene, plans its task and simulates it (no rendering).
+
+  skill: the plan's skill in [0, 1] (1: no waypoint noise); None draws it (the corpus). policy: None (the
+  scripted plan), or a callable `policy(plan, context) -> plan-like` (eval/policies.py) that returns what
+  the robot executes instead, anything with the plan's fields and `at(time) -> (position, grip)`; context
+  is a dict (rng of its own, embodiment, start sites, objects, duration, fps, frames). The success
+  predicate judges the executed episode against the scripted plan's task and goal."""
   import mujoco
 
-  from hydra0_jax.data import layout
-  from hydra0_jax.flow import camera as camera_lib
-  from hydra0_jax.flow import egomotion, kinematic, surface
-
   preset = get_preset(preset) if isinstance(preset, str) else preset
-  shadows = preset.shadows if shadows is None else bool(shadows)
   rng, name, task, emb, specs, model, data = episode_scene(preset, seed, index, embodiment=embodiment, task=task)
   controller = task_lib.Controller(model, emb)
   sites = place_effectors(rng, controller, data)
@@ -245,17 +268,54 @@ def make_episode(preset: Preset | str, seed: int, index: int, *, embodiment: str
   deformable = task in deformables.TASKS
   if deformable:
     reach = deformables.fingertip_reach(model, data, controller)
-    plan = deformables.make_plan(task, rng, emb, sites, specs, duration, reach)
+    plan = deformables.make_plan(task, rng, emb, sites, specs, duration, reach, skill=skill)
   else:
-    plan = task_lib.make_plan(task, rng, emb, sites, specs, duration)
+    plan = task_lib.make_plan(task, rng, emb, sites, specs, duration, skill=skill)
+  if policy is not None:
+    context = dict(rng=np.random.default_rng([int(seed), int(index), POLICY_SALT]), embodiment=emb,
+                   sites=sites, objects=specs, duration=duration, fps=FPS, frames=preset.num_frames)
+    plan = policy(plan, context)
   result = task_lib.simulate(model, data, controller, plan, sites, preset.num_frames, FPS)
-  xpos, xmat = kinematic.body_poses_cpu(model, result["qpos"], result["mocap_pos"], result["mocap_quat"])
+  xpos, xmat = kinematic_body_poses(model, result)
   if deformable:
     success = deformables.evaluate(model, plan, specs, xpos, xmat)
   else:
     object_ids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, s.name) for s in specs]
     success = task_lib.evaluate(plan, result, xpos[:, object_ids], specs)
+  return Simulated(preset=preset, seed=int(seed), index=int(index), name=name, task=task, emb=emb, specs=specs,
+                   model=model, data=data, controller=controller, plan=plan, result=result, xpos=xpos, xmat=xmat,
+                   success=bool(success))
 
+
+def kinematic_body_poses(model, result: dict):
+  """(xpos [T, nbody, 3], xmat [T, nbody, 3, 3]) of the recorded states."""
+  from hydra0_jax.flow import kinematic
+
+  return kinematic.body_poses_cpu(model, result["qpos"], result["mocap_pos"], result["mocap_quat"])
+
+
+def make_episode(preset: Preset | str, seed: int, index: int, *, embodiment: str | None = None,
+                 task: str | None = None, shadows: bool | None = None, skill: float | None = None, policy=None):
+  """Simulates, renders and tracks episode `index` of seed `seed`; returns a `layout.Episode`.
+  shadows: None takes the preset's; skill, policy: as for `simulate_episode`."""
+  sim = simulate_episode(preset, seed, index, embodiment=embodiment, task=task, skill=skill, policy=policy)
+  return render_episode(sim, shadows=shadows)
+
+
+def render_episode(sim: Simulated, *, shadows: bool | None = None, extra: dict | None = None):
+  """Renders and tracks a simulated episode into a `layout.Episode` (every camera of the preset);
+  `extra` entries are added to the episode's metadata."""
+  extra_in = extra
+  import mujoco
+
+  from hydra0_jax.data import layout
+  from hydra0_jax.flow import camera as camera_lib
+  from hydra0_jax.flow import egomotion, kinematic, surface
+
+  preset, model, emb, specs, plan, result = sim.preset, sim.model, sim.emb, sim.specs, sim.plan, sim.result
+  xpos, xmat, success, name, task, seed, index = sim.xpos, sim.xmat, sim.success, sim.name, sim.task, sim.seed, sim.index
+  shadows = preset.shadows if shadows is None else bool(shadows)
+  deformable = task in deformables.TASKS
   mocap = (result["mocap_pos"], result["mocap_quat"]) if model.nmocap else (None, None)
   cameras = list(EXTERNAL_CAMERAS[:preset.external_cameras])
   if preset.wrist and emb.has_wrist_camera:
@@ -304,6 +364,7 @@ def make_episode(preset: Preset | str, seed: int, index: int, *, embodiment: str
   if deformable:  # the grasped rope point / cloth vertex, and the far end / opposite corner (-1: none)
     extra.update(grasp_point=plan.point, other_point=plan.other,
                  segmentation="MuJoCo geom ids, -1 background or a flex (cloth) surface")
+  extra.update(extra_in or {})
   if model.nmocap:  # mocap poses are not in qpos; kept so the tracks can be recomputed from the states
     extra["mocap_pos"] = np.round(result["mocap_pos"], 6).tolist()
     extra["mocap_quat"] = np.round(result["mocap_quat"], 6).tolist()

@@ -92,8 +92,10 @@ def _caption(emb: Embodiment, task: str, obj: ObjectSpec, direction: str) -> str
 
 
 def make_plan(task: str, rng: np.random.Generator, emb: Embodiment, start_sites: np.ndarray,
-              objects: list[ObjectSpec], duration: float) -> Plan:
-  """A noisy waypoint plan for `task`; start_sites[E, 3] are the effectors' frame-0 positions."""
+              objects: list[ObjectSpec], duration: float, *, skill: float | None = None) -> Plan:
+  """A noisy waypoint plan for `task`; start_sites[E, 3] are the effectors' frame-0 positions. skill in
+  [0, 1] (1: no waypoint noise) is drawn uniformly unless given (the draw is made either way, so the
+  later draws of the generator do not depend on it)."""
   if task not in emb.tasks:
     raise ValueError(f"task: expected one of {emb.name}'s tasks {list(emb.tasks)}, got {task!r}")
   target = int(rng.integers(len(objects)))
@@ -101,7 +103,10 @@ def make_plan(task: str, rng: np.random.Generator, emb: Embodiment, start_sites:
   xy = np.asarray(obj.pos)
   effector = int(np.argmin(np.linalg.norm(start_sites[:, :2] - xy, axis=1)))
   start = start_sites[effector]
-  skill = float(rng.uniform())
+  drawn = float(rng.uniform())
+  skill = drawn if skill is None else float(skill)
+  if not 0.0 <= skill <= 1.0:
+    raise ValueError(f"skill: expected a value in [0, 1], got {skill}")
   sigma = 0.03 * (1.0 - skill) ** 1.5  # waypoint noise: ~3 cm for the clumsiest, none for the best
 
   def noisy(p, scale=1.0):

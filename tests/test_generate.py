@@ -210,3 +210,29 @@ def test_bad_command_files_are_errors(trained_run, tmp_path):
     path.write_text(json.dumps(record))
     with pytest.raises(ValueError, match=rf"bad.json: {message}"):
       generate.read_command(str(path), scene)
+
+
+def test_policy_evaluation_cli_generates_judges_and_resumes(trained_run, tmp_path):
+  """eval.policy on the tiny run: 2 policies x 1 task x 1 rollout recorded, generated in one batch, judged;
+  the report's pairs agree with the per-rollout lines; a rerun keeps every judged rollout."""
+  from hydra0_jax.eval import policy as policy_eval
+
+  out = tmp_path / "policy_eval"
+  args = ["--out", str(out), "--checkpoint", trained_run["workdir"], "--policies", "expert,random", "--tasks", "push",
+          "--rollouts", "1", "--batch", "2", "--num-steps", str(NUM_STEPS), "--devices", "1", "--no-progress"]
+  assert policy_eval.main(args) == 0
+  report = json.loads((out / "policy_eval.json").read_text())
+  rows = [json.loads(line) for line in (out / "rollouts.jsonl").read_text().splitlines()]
+  assert [r["policy"] for r in rows] == ["expert", "random"] and report["step"] == STEPS
+  for pair in report["world_model"]["pairs"]:
+    mine = [r for r in rows if r["policy"] == pair["policy"]]
+    assert pair["reference_successes"] == sum(r["reference"] for r in mine)
+    assert pair["generated_successes"] == sum(bool(r["generated"]) for r in mine)
+  assert (out / "policy_eval.png").stat().st_size > 0 and (out / "judge_on_ground_truth.png").stat().st_size > 0
+  judged = sorted((out / "generated").glob("*.json"))
+  assert len(judged) == 2 and len(list((out / "generated").glob("*.mp4"))) == 2
+  stamps = [p.stat().st_mtime_ns for p in judged]
+  assert policy_eval.main(args) == 0
+  assert [p.stat().st_mtime_ns for p in judged] == stamps  # nothing regenerated
+  with pytest.raises(ValueError, match="corpus seed 0"):
+    policy_eval.main(args + ["--seed", "0"])

@@ -130,6 +130,16 @@ def ray_plane(K, T_CW, uv, height) -> np.ndarray:
   return centre + scale[..., None] * rays
 
 
+def ray_distance(K, T_CW, uv, point) -> float:
+  """Distance (m) of a world point from the camera ray through pixel uv [2] (in front of the camera)."""
+  R, t = T_CW[:3, :3], T_CW[:3, 3]
+  centre = -R.T @ t
+  ray = R.T @ np.linalg.inv(K) @ np.array([uv[0], uv[1], 1.0])
+  ray /= np.linalg.norm(ray)
+  offset = np.asarray(point, np.float64) - centre
+  return float(np.linalg.norm(offset - max(offset @ ray, 0.0) * ray))
+
+
 # ------------------------------------------------------------------------------------------- the judge
 
 
@@ -301,18 +311,18 @@ def judge_video(spec: JudgeSpec, video, *, tracker: str = "blob", **options) -> 
     return judge_tracks(spec, tracks, visible)
   point = spec.points.mean(0, keepdims=True)
   centre0 = spec.query_uv.mean(0)
+  start = project(spec.K, spec.T_CW, point)
 
   def contact(t, old, new):
-    """An object moves only with the effector near it: the move's table point within CONTACT (m, xy)
-    of the effector, or a move under a pixel (tracking noise)."""
+    """An object moves only with the effector near it: the effector within CONTACT (m) of the camera ray
+    through the moved object (the object then lies near the effector on the table or in its grip), or a
+    move under a pixel (tracking noise)."""
     if np.linalg.norm(new - old) < 1.0:
       return True
-    at = ray_plane(spec.K, spec.T_CW, (new - centre0 + project(spec.K, spec.T_CW, point)[0])[None], point[0, 2])[0]
-    return bool(np.linalg.norm(at[:2] - spec.ee[t, :2]) < CONTACT)
+    return bool(ray_distance(spec.K, spec.T_CW, new - centre0 + start[0], spec.ee[t]) < CONTACT)
 
   centre, held = track_blob(video, spec.query_uv, gate=contact, **options)
   # One point: the mean frame-0 world point, seen at its projection and moved by the blob's shift.
-  start = project(spec.K, spec.T_CW, point)
   single = dataclasses.replace(spec, points=point, query_uv=start)
   tracks = start[None] + (centre - centre[0])[:, None]
   return judge_tracks(single, tracks, held[:, None], min_points=1)

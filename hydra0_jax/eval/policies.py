@@ -114,7 +114,7 @@ def _noisy(plan, context, policy):
 
 
 def _laggy(plan, context, policy):
-  delay = policy.params.get("delay", 0.12) * float(context["duration"])
+  delay = policy.params.get("delay", 0.2) * float(context["duration"])
   return Executed(plan, lambda time: plan.at(max(time - delay, 0.0)), policy.name)
 
 

@@ -3,7 +3,7 @@ mode", app. "Open-loop policy evaluation"; docs/architecture.md "Open-loop polic
 
   python -m hydra0_jax.eval.policy --out DIR [--checkpoint RUN] [--policies expert,noisy,...]
       [--tasks push,pick_place,drag_rope] [--rollouts 10] [--embodiments arm7] [--preset small]
-      [--seed 1000003] [--camera auto] [--batch 4] [--num-steps N] [--step N] [--workers 2]
+      [--seed 1000003] [--camera auto] [--batch 4] [--num-steps N] [--step N] [--workers 2] [--devices N]
 
 The protocol of the paper (RoboLab: 5 policies x 6 tasks x 10 rollouts; Pearson, Spearman and MAE of the
 replayed against the reference success rates across policy-task pairs):
@@ -364,6 +364,7 @@ def main(argv=None) -> int:
   parser.add_argument("--num-steps", type=int, default=None)
   parser.add_argument("--workers", type=int, default=1)
   parser.add_argument("--no-ema", action="store_true")
+  parser.add_argument("--devices", type=int, default=None, help="local devices to use (default: all)")
   parser.add_argument("--no-video", action="store_true", help="skip the per-rollout generated / truth mp4")
   parser.add_argument("--no-progress", action="store_true")
   args = parser.parse_args(argv)
@@ -378,7 +379,7 @@ def main(argv=None) -> int:
   if args.checkpoint:
     from hydra0_jax.train import inference
 
-    loaded = inference.load_run(args.checkpoint, step=args.step, use_ema=not args.no_ema)
+    loaded = inference.load_run(args.checkpoint, step=args.step, use_ema=not args.no_ema, devices=args.devices)
     _check_seed(loaded, args.seed)
     preset = preset or str(loaded.config.data.generate_preset) or "small"
     window = int(loaded.config.data.window)

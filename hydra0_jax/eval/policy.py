@@ -405,7 +405,7 @@ def main(argv=None) -> int:
     stats.scatter_plot(os.path.join(out, "policy_eval.png"), report["world_model"]["pairs"],
                        title=f"open-loop policy evaluation ({os.path.basename(os.path.normpath(args.checkpoint))})")
   stats.scatter_plot(os.path.join(out, "judge_on_ground_truth.png"), report["judge_on_ground_truth"]["pairs"],
-                     title="the judge on ground-truth video")
+                     title="the judge on ground-truth video", ylabel="judged success rate on ground truth (%)")
   write_text(os.path.join(out, "rollouts.jsonl"), "".join(json.dumps(r) + "\n" for r in rows))
   write_json(os.path.join(out, "policy_eval.json"), report)
   brief = {k: report[k]["agreement"] | {"accuracy": report[k]["accuracy"]}

@@ -102,7 +102,8 @@ def ranking(reference: Mapping[str, float], generated: Mapping[str, float]) -> d
               same_order=bool(concordant))
 
 
-def scatter_plot(path: str, pairs: Sequence[Mapping], *, title: str = "Open-loop policy evaluation") -> str:
+def scatter_plot(path: str, pairs: Sequence[Mapping], *, title: str = "Open-loop policy evaluation",
+                 ylabel: str = "generated success rate (%)") -> str:
   """Reference (x) against generated (y) success rate per policy-task pair, one marker colour per policy,
   Wilson intervals on both axes, the identity line and a dashed least-squares fit per policy (the
   paper's figure), written atomically as PNG."""
@@ -140,7 +141,7 @@ def scatter_plot(path: str, pairs: Sequence[Mapping], *, title: str = "Open-loop
   ax.set_xlim(-5, 105)
   ax.set_ylim(-5, 105)
   ax.set_xlabel("reference success rate (%)")
-  ax.set_ylabel("generated success rate (%)")
+  ax.set_ylabel(ylabel)
   ax.set_title(title, fontsize=10)
   ax.legend(fontsize=7, loc="upper left", frameon=False)
   ax.set_aspect("equal")

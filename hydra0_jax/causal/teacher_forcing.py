@@ -32,8 +32,10 @@ def two_stream_condition(model: world.WorldModel, cond: Mapping[str, jax.Array])
 
 
 def velocity(model: world.WorldModel, params: nnx.State, clean, noisy, timesteps, context,
-             cond: Mapping[str, jax.Array], *, chunk_frames: int, max_frames: int | None) -> jax.Array:
-  """The noisy stream's velocity `[B, K, h, w, C]` under the teacher-forcing mask.
+             cond: Mapping[str, jax.Array], *, chunk_frames: int, max_frames: int | None, features: bool = False):
+  """The noisy stream's velocity `[B, K, h, w, C]` under the teacher-forcing mask; with `features` also the
+  clean stream's final token embeddings `[B, K, h', w', D]` (its recache view at t = 0: what the world
+  action model's heads read, paper §2.4).
 
   clean, noisy: `[B, K, h, w, C]` (K a multiple of chunk_frames); timesteps: `[B, K]` per latent frame of
   the noisy stream (the clean stream runs at t = 0); cond: the window's `world.velocity` condition;
@@ -58,6 +60,9 @@ def velocity(model: world.WorldModel, params: nnx.State, clean, noisy, timesteps
   rope = attention.repeat_rope(attention.rope_frequencies(*grid, cfg.head_dim), 2)
   latents = jnp.concatenate([clean.astype(jnp.float32), noisy.astype(jnp.float32)], axis=1)
   both_t = jnp.concatenate([jnp.zeros_like(t), t], axis=1)
-  v = world.velocity(model, params, latents, both_t, context, two_stream_condition(model, cond), mask=mask,
-                     rope=rope)
-  return v[:, k:]
+  out = world.velocity(model, params, latents, both_t, context, two_stream_condition(model, cond), mask=mask,
+                       rope=rope, **({"features": (-1,)} if features else {}))
+  if not features:
+    return out[:, k:]
+  v, feats = out
+  return v[:, k:], feats["final"][:, :grid[0]]

@@ -15,6 +15,10 @@ what training, sampling and the rollout share:
 - `velocity(model, params, noisy, timesteps, context, cond)`: the conditioned DiT.
 - `frame_timesteps(model, sigma)`: the per-latent-frame timesteps with the first frame as clean context.
 
+The world action model (§2.4) adds readout heads (`WorldModel.heads`, models/action_heads.py) under the
+key "action_heads" of the same state; `velocity` leaves them out of the DiT, `final_features` returns the
+final token embeddings of clean latents that they read.
+
 First frame. For the "none", "side_input", "side_concat" and "native_action" conditions the first latent
 frame is the observed image, kept clean in the input with timestep 0 (Wan2.2 TI2V-5B's and Cosmos'
 image conditioning): the loss skips it and the sampler pins it (`pins_first_frame`). The "i2v" condition
@@ -32,7 +36,7 @@ import numpy as np
 from flax import nnx
 
 from hydra0_jax.flow import motion as motion_lib
-from hydra0_jax.models import conditioning, configs, dit, lora
+from hydra0_jax.models import action_heads, conditioning, configs, dit, lora
 
 CONDITIONS = ("none", "side_input", "side_concat", "i2v", "native_action")
 PREDICTIONS = ("velocity", "sample")  # what the network outputs: v = eps - Z_0 (Wan), or the clean sample
@@ -62,6 +66,8 @@ class WorldModel:
     change is added to the change the action flow itself implies, M - g Z_0 (the first frame's features
     carried along the tracks, Z_0 elsewhere: appendix "Motion-Feature Aggregation"), so a fresh model
     already moves what the flow moves and training learns the rest (disocclusion, objects, appearance).
+  heads: the world action model's action and state heads (paper §2.4, models/action_heads.py), or None;
+    their parameters are trainable besides `trainable` and LoRA.
   """
   backbone: configs.DiTConfig
   condition: str = "side_input"
@@ -77,6 +83,7 @@ class WorldModel:
   prediction: str = "velocity"
   min_sigma: float = 0.05
   prior: str = "none"
+  heads: action_heads.HeadsSpec | None = None
 
   def __post_init__(self):
     if self.condition not in CONDITIONS:
@@ -107,6 +114,10 @@ class WorldModel:
     if self.backbone.experts:
       raise ValueError("WorldModel.backbone: two-expert configs train one expert at a time; pass that "
                        "expert's single-expert config")
+    if self.heads is not None and (self.heads.slots != self.temporal_stride or self.backbone.patch[0] != 1):
+      raise ValueError(f"WorldModel.heads: expected slots = temporal_stride = {self.temporal_stride} and a "
+                       f"temporal patch of 1 (one readout per latent frame), got slots {self.heads.slots}, patch "
+                       f"{self.backbone.patch}")
 
   @property
   def adapter(self):
@@ -150,12 +161,17 @@ def init_params(model: WorldModel, key: jax.Array, backbone: nnx.State | None = 
   if model.adapter is not None and model.condition != "side_concat":
     params = conditioning.with_adapter(params, conditioning.init_adapter(model.dit_config, model.adapter,
                                                                          k_adapter))
+  if model.heads is not None:
+    k_heads = jax.random.fold_in(key, 3)  # not a fourth split: the other parts keep their keys
+    heads = action_heads.init_heads(model.heads, model.backbone.dim, k_heads, param_dtype=model.backbone.param_dtype)
+    params = nnx.State({**params, action_heads.HEADS_KEY: heads})
   return params
 
 
 def trainable_filter(model: WorldModel):
-  """The nnx filter of the trained parameters: LoRA factors + `model.trainable` paths."""
-  return lora.trainable_filter(model.trainable)
+  """The nnx filter of the trained parameters: LoRA factors + `model.trainable` paths (+ the heads)."""
+  heads = (rf"^{action_heads.HEADS_KEY}\.",) if model.heads is not None else ()
+  return lora.trainable_filter(model.trainable + heads)
 
 
 def motion(model: WorldModel, first_latent, latent_tracks, latent_visible):
@@ -221,6 +237,7 @@ def velocity(model: WorldModel, params: nnx.State, noisy, timesteps, context, co
   motion + pristine: a chunk of a window (the causal rollout) slices the window's condition, whose
   frame 0 differs from the other frames.
   """
+  params, _ = action_heads.split_heads(params)  # the world action model's heads read features, not the DiT's input
   out = _network(model, params, jnp.asarray(noisy).astype(model.dit_config.compute_dtype), timesteps, context,
                  cond, **dit_kwargs)
   if model.prediction == "velocity":
@@ -233,6 +250,18 @@ def velocity(model: WorldModel, params: nnx.State, noisy, timesteps, context, co
   if isinstance(out, tuple):  # (output, cache) of a cached call
     return (to_v(out[0]),) + tuple(out[1:])
   return to_v(out)
+
+
+def final_features(model: WorldModel, params: nnx.State, clean, context, cond: Mapping[str, jax.Array],
+                   **dit_kwargs) -> jax.Array:
+  """The final DiT token embeddings `[B, K, h', w', D]` (before the output head) of clean model-space latents
+  `clean[B, K, h, w, C]` (`to_model_space`), every frame at timestep 0: what the world action model's heads
+  read (paper §2.4). dit_kwargs: e.g. the block-causal `mask` of a causal model (its recache view)."""
+  params, _ = action_heads.split_heads(params)
+  clean = jnp.asarray(clean).astype(model.dit_config.compute_dtype)
+  t = jnp.zeros(clean.shape[:2], jnp.float32)
+  _, feats = _network(model, params, clean, t, context, cond, features=(-1,), **dit_kwargs)
+  return feats["final"]
 
 
 def _network(model: WorldModel, params: nnx.State, noisy, timesteps, context, cond, **dit_kwargs):

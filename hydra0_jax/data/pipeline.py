@@ -25,7 +25,8 @@ Batch (B = batch_size, T frames, N = max_tracks, K = 1 + (T - 1) / 4 latent fram
   [B, K, h, w, C] (codec or precomputed_latents), tracks float32 [B, T, N, 2] pixels of the output video,
   tracks_norm [B, T, N, 2], visible bool [B, T, N], latent_tracks [B, K, N, 2], latent_visible [B, K, N],
   category int8 [B, N], mode / num_tracks int32 [B], actions float32 [B, T, action_dim] (with action_dim),
-  and for logging and error reports caption,
+  target_actions / target_states float32 [B, T, D] with bool masks target_action_mask / target_state_mask
+  (with robot_targets: the world action model's per-frame targets, data/targets.py), and for logging and error reports caption,
   episode_id, camera (str [B]), dataset, window_index int32 [B], record, epoch int64 [B].
 """
 
@@ -42,7 +43,7 @@ import grain
 import jax
 import numpy as np
 
-from hydra0_jax.data import files, layout, windows
+from hydra0_jax.data import files, layout, targets, windows
 from hydra0_jax.flow import sampling
 from hydra0_jax.flow.motion import pool_to_latent
 from hydra0_jax.flow.tracks import PADDING, to_normalized
@@ -70,7 +71,8 @@ class PipelineConfig:
   to `jax.process_index()` of `jax.process_count()`. `num_epochs` None repeats forever. `action_dim` adds
 the per-frame native actions (`models.conditioning.frame_actions`, 10 per end effector) zero-padded to
 that width, for the native-action baseline. `cache_bytes` keeps up to that many bytes of decoded windows in
-memory (first come, first kept), so later epochs of a small corpus skip the video decode."""
+memory (first come, first kept), so later epochs of a small corpus skip the video decode. `robot_targets`
+adds the world action model's per-frame action and state targets with their masks (data/targets.py)."""
   batch_size: int = 8
   seed: int = 0
   max_tracks: int = 1024
@@ -81,6 +83,7 @@ memory (first come, first kept), so later epochs of a small corpus skip the vide
   precomputed_latents: str | None = None
   include_video: bool = True
   action_dim: int | None = None
+  robot_targets: targets.RobotTargets | None = None
   cache_bytes: int = 0
   num_epochs: int | None = None
   shuffle: bool = True
@@ -117,6 +120,9 @@ def check_config(config: PipelineConfig) -> tuple[int, int]:
   if config.action_dim is not None:
     _check_int("PipelineConfig.action_dim", config.action_dim, 1)
   _check_int("PipelineConfig.cache_bytes", config.cache_bytes, 0)
+  if config.robot_targets is not None and not isinstance(config.robot_targets, targets.RobotTargets):
+    raise ValueError(f"PipelineConfig.robot_targets: expected None or a data.targets.RobotTargets, got "
+                     f"{type(config.robot_targets).__name__}")
   if not isinstance(config.sampling, sampling.SamplingConfig):
     raise ValueError(f"PipelineConfig.sampling: expected a SamplingConfig, got {type(config.sampling).__name__}")
   most = max(config.sampling.part_range[1], config.sampling.all_range[1])
@@ -270,6 +276,8 @@ def load_sample(spec: DatasetSpec, name: str, dataset: int, line: int, record: d
       sample["latents"] = _precomputed(spec, record, config.precomputed_latents)
     if config.action_dim is not None:
       sample["actions"] = _padded_actions(window.states, config.action_dim)
+    if config.robot_targets is not None:
+      sample.update(targets.target_arrays(window.states, config.robot_targets))
     return sample
   except ValueError as err:
     raise ValueError(f"{where}: {err}") from err
@@ -294,6 +302,9 @@ def _condition(tracks, visible, width: int, height: int, stride: int):
   tracks_norm = to_normalized(tracks, width, height)
   latent_tracks, latent_visible = jax.vmap(lambda x, v: pool_to_latent(x, v, stride))(tracks_norm, visible)
   return tracks_norm, latent_tracks, latent_visible
+
+
+TARGET_FIELDS = ("target_actions", "target_action_mask", "target_states", "target_state_mask")
 
 
 def _stack_same(samples: Sequence[dict], field: str) -> np.ndarray:
@@ -333,8 +344,9 @@ def collate(samples: Sequence[dict], config: PipelineConfig, encode=None) -> dic
       batch["video"] = video
   if "latents" in samples[0]:
     batch["latents"] = _stack_same(samples, "latents")
-  if "actions" in samples[0]:
-    batch["actions"] = _stack_same(samples, "actions")
+  for field in ("actions",) + TARGET_FIELDS:
+    if field in samples[0]:
+      batch[field] = _stack_same(samples, field)
   return batch
 
 

@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hydra0_jax.flow.tracks import to_normalized
+from hydra0_jax.flow.tracks import OBJECT, to_normalized
 
 # The scatter path drops weights below this; it fixes the splat window (`splat_window_radius`).
 WEIGHT_FLOOR = 1e-6
@@ -78,6 +78,17 @@ def pool_to_latent(tracks, visible, temporal_stride: int = 4):
   pooled_visible = count > 0
   pooled_tracks = jnp.where(pooled_visible[..., None], total / jnp.maximum(count, 1.0)[..., None], 0.0)
   return pooled_tracks, pooled_visible
+
+
+def only_category(visible, category, keep: int = OBJECT):
+  """`visible[..., T, N] & (category[..., N] == keep)`: the condition of one track category only. The
+  world action model (paper §2.4) is conditioned on object flow alone (`keep = OBJECT`): embodiment and
+  scene tracks become invisible, so they reach neither the splat nor the presence gate."""
+  visible, category = jnp.asarray(visible, bool), jnp.asarray(category)
+  if visible.ndim < 2 or category.shape != visible.shape[:-2] + visible.shape[-1:]:
+    raise ValueError(f"category: expected [..., N] = {visible.shape[:-2] + visible.shape[-1:]} (visible is "
+                     f"[..., T, N] = {_shape(visible)}), got {_shape(category)}")
+  return visible & (category == keep)[..., None, :]
 
 
 def _cell_centre(index, num_cells: int, short: int):

@@ -15,11 +15,11 @@ import os
 
 import ml_collections
 
-from hydra0_jax.data import pipeline
+from hydra0_jax.data import pipeline, targets
 from hydra0_jax.flow import sampling
 from hydra0_jax.models import codec as codec_lib
 from hydra0_jax.models import configs as dit_configs
-from hydra0_jax.models import lora, text, world
+from hydra0_jax.models import action_heads, lora, text, world
 from hydra0_jax.rollout import SampleSettings
 from hydra0_jax.train.objective import Objective
 from hydra0_jax.train.step import OptimConfig
@@ -37,8 +37,10 @@ def base_config() -> ml_collections.ConfigDict:
   c.init_from = ""
   c.init_from_ema = True
   c.distributed = "auto"  # parallel.initialize_distributed mode: auto | none | slurm | tpu | explicit
-  # What the run trains: "flow" (the world model, bidirectional or causal: flow matching, paper §2.2-2.3) or
-  # "dmd" (the few-step causal student by self-forcing DMD2, §2.3 / distill/dmd.py; init_from the causal run).
+  # What the run trains: "flow" (the world model, bidirectional or causal: flow matching, paper §2.2-2.3),
+  # "dmd" (the few-step causal student by self-forcing DMD2, §2.3 / distill/dmd.py; init_from the causal run) or
+  # "wam" (the world action model: object-flow condition, action and state heads, §2.4 / train/wam.py; init_from
+  # the causal run).
   c.stage = "flow"
 
   c.mesh = ml_collections.ConfigDict()
@@ -125,6 +127,20 @@ def base_config() -> ml_collections.ConfigDict:
   c.distill.critic_learning_rate = 2e-5
   c.distill.critic_b1, c.distill.critic_b2 = 0.0, 0.999
   c.distill.critic_weight_decay = 0.0
+
+  # stage = "wam" (paper §2.4, eq. world_action_objective): L_flow + head_weight (L_act + L_state + vel_weight
+  # L_vel). The per-frame targets (data/targets.py) are zero-padded to the widths; set model.lora_rank = 32,
+  # model.lora_targets = "self_attn" and model.trainable = the motion input projection (configs/small_wam.py).
+  c.wam = ml_collections.ConfigDict()
+  c.wam.action = "joint_targets"  # joint_targets | ee_action
+  c.wam.action_dim = 12
+  c.wam.state = "ee_state"  # ee_state | qpos
+  c.wam.state_dim = 16
+  c.wam.hidden = 1024  # the heads' MLP width
+  c.wam.head_weight = 0.1  # lambda_h
+  c.wam.vel_weight = 0.1  # lambda_v
+  c.wam.huber_delta = 1.0
+  c.wam.object_only = True  # condition on object tracks only (embodiment and scene tracks dropped)
 
   c.train = ml_collections.ConfigDict()
   c.train.steps = 1000
@@ -218,10 +234,14 @@ def make_world_model(c: ml_collections.ConfigDict) -> world.WorldModel:
     spec = lora.LoRASpec(rank=int(m.lora_rank), alpha=float(m.lora_alpha or m.lora_rank),
                          targets=LORA_TARGETS[m.lora_targets])
   channels = codec_channels(c)
+  heads = None
+  if stage(c) == "wam":
+    heads = action_heads.HeadsSpec(action_dim=int(c.wam.action_dim), state_dim=int(c.wam.state_dim),
+                                   hidden=int(c.wam.hidden), slots=4)
   return world.WorldModel(dit_config(c, channels), condition=m.condition, latent_channels=channels,
                           lora_spec=spec, trainable=tuple(m.trainable), action_dim=int(m.action_dim),
                           beta=float(m.beta), top_k=int(m.top_k), splat_impl=m.splat_impl,
-                          target=str(m.target), prediction=str(m.prediction), prior=str(m.prior))
+                          target=str(m.target), prediction=str(m.prediction), prior=str(m.prior), heads=heads)
 
 
 def make_text_encoder(c: ml_collections.ConfigDict, model: world.WorldModel):
@@ -260,7 +280,7 @@ def make_optim(c: ml_collections.ConfigDict) -> OptimConfig:
   return OptimConfig(**values)
 
 
-STAGES = ("flow", "dmd")
+STAGES = ("flow", "dmd", "wam")
 
 
 def stage(c: ml_collections.ConfigDict) -> str:
@@ -284,6 +304,21 @@ def make_dmd(c: ml_collections.ConfigDict):
                    score_t_range=(float(d.score_t_min), float(d.score_t_max)))
 
 
+def robot_targets(c: ml_collections.ConfigDict) -> targets.RobotTargets:
+  """The world action model's per-frame targets (`wam.*`; data/targets.py)."""
+  w = c.wam
+  return targets.RobotTargets(action=str(w.action), action_dim=int(w.action_dim), state=str(w.state),
+                              state_dim=int(w.state_dim))
+
+
+def make_wam(c: ml_collections.ConfigDict):
+  from hydra0_jax.train.wam import WAMConfig  # noqa: PLC0415
+
+  w = c.wam
+  return WAMConfig(head_weight=float(w.head_weight), vel_weight=float(w.vel_weight),
+                   huber_delta=float(w.huber_delta), object_only=bool(w.object_only))
+
+
 def make_pipeline_config(c: ml_collections.ConfigDict, codec, model: world.WorldModel, *, batch_size: int,
                          **overrides) -> pipeline.PipelineConfig:
   d = c.data
@@ -293,7 +328,7 @@ def make_pipeline_config(c: ml_collections.ConfigDict, codec, model: world.World
       temporal_stride=codec.temporal_stride, codec=None, include_video=True,  # encoded on the device
       cache_bytes=int(float(d.cache_gb) * 2**30),
       action_dim=model.action_dim if model.condition == "native_action" else None,
-      num_threads=int(d.num_threads), prefetch=int(d.prefetch), **overrides)
+      robot_targets=robot_targets(c) if stage(c) == "wam" else None, num_threads=int(d.num_threads), prefetch=int(d.prefetch), **overrides)
 
 
 def make_sample_settings(c: ml_collections.ConfigDict, **overrides) -> SampleSettings:

@@ -20,7 +20,8 @@ from hydra0_jax.data import layout, pipeline, windows
 from hydra0_jax.data.files import read_json
 
 # Arrays of a pipeline batch that the step consumes (the rest is host-side bookkeeping).
-DEVICE_FIELDS = ("video", "latents", "latent_tracks", "latent_visible", "actions", "mode", "dataset")
+DEVICE_FIELDS = ("video", "latents", "latent_tracks", "latent_visible", "actions", "mode", "dataset", "category",
+                 "target_actions", "target_action_mask", "target_states", "target_state_mask")
 HOST_FIELDS = ("episode_id", "camera", "caption", "window_index", "record", "epoch")
 
 

@@ -82,6 +82,10 @@ def _distilling(job: Job) -> bool:
   return job.critic_tx is not None
 
 
+def _wam(job: Job) -> bool:
+  return job.model.heads is not None  # stage "wam" (train/wam.py)
+
+
 def _flow_init_fn(job: Job):
   """key, backbone -> (flow-stage train state, frozen) (train/step.py)."""
   return step_lib.make_init(job.model, job.tx, ema=job.optim.ema_decay is not None,
@@ -157,9 +161,16 @@ def restore_or_init(job: Job, workdir: str):
   plan = checkpoint.resume_plan(workdir, resume=c.resume or None, pretrained=c.model.pretrained or None,
                                 init_from=c.init_from or None)
   key = jax.random.key(int(c.seed))
-  if _distilling(job) and plan.source not in ("workdir", "resume", "init"):
-    raise ValueError(f"init_from: stage 'dmd' distils a trained causal model: expected init_from (the causal run or "
-                     f"its shipped weights) or a checkpoint to resume, got a start from {plan.source!r}")
+  if (_distilling(job) or _wam(job)) and plan.source not in ("workdir", "resume", "init"):
+    what = "distils" if _distilling(job) else "post-trains (world action model)"
+    raise ValueError(f"init_from: stage {c.stage!r} {what} a trained causal model: expected init_from (the causal "
+                     f"run or its shipped weights) or a checkpoint to resume, got a start from {plan.source!r}")
+  if _wam(job) and plan.source == "init":  # another model (no heads, other LoRA): train/wam.py maps it over
+    from hydra0_jax.train import wam  # noqa: PLC0415
+
+    state, frozen = wam.start_from(job, plan, key)
+    _log0(f"initialised the world action model from {plan.path} (step {plan.step})")
+    return state, frozen, None, plan
   if plan.format == "weights":  # a shipped model (train/weights.py): its parameters, split by this run's filter
     trainable, frozen = weights.fill(plan.path, abstract_state["params"], abstract_frozen)
     _log0(f"initialised from the weights in {plan.path} (exported at step {plan.step})")
@@ -221,6 +232,9 @@ def _interval_scalars(history: list[dict], elapsed: float, batch_size: int) -> d
       for name in ("dmd_loss", "generator_grad_norm", "dmd_direction", "dmd_normaliser"):
         out[name] = float(np.sum(made * np.asarray([m[name] for m in fetched], np.float64)) / made.sum())
     out["generator_updates"] = int(made.sum())
+  for name in ("flow_loss", "act_loss", "state_loss", "vel_loss"):  # stage "wam": the terms of L_WAM
+    if name in fetched[0]:
+      out[name] = float(np.mean([m[name] for m in fetched]))
   data_sum = np.sum([m["dataset_loss_sum"] for m in fetched], axis=0)
   data_count = np.sum([m["dataset_count"] for m in fetched], axis=0)
   if len(data_sum) > 1:
@@ -278,6 +292,11 @@ def run(c) -> dict:
   objective = config_lib.make_objective(c)
 
   def train_step(state, frozen, batch, codec):  # the codec is an argument: a VAE's weights are inputs
+    if _wam(job):
+      from hydra0_jax.train import wam  # noqa: PLC0415
+
+      return wam.make_train_step(job.model, objective, config_lib.make_wam(c), job.tx, job.optim,
+                                 num_datasets=len(c.data.roots), codec=codec)(state, frozen, batch)
     if _distilling(job):
       from hydra0_jax.distill import dmd  # noqa: PLC0415
 

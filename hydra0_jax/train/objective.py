@@ -83,13 +83,15 @@ def training_sigmas(objective: Objective, key, batch_size: int, num_frames: int)
 
 
 def loss_terms(model: world.WorldModel, objective: Objective, params, batch: Mapping[str, jax.Array], key, *,
-               cond: Mapping[str, jax.Array] | None = None):
+               cond: Mapping[str, jax.Array] | None = None, features: bool = False):
   """(mean loss, per-sample metrics) of one batch.
 
   batch: `latents[B, K, h, w, C]` (clean Z_0), `context[B, L, D]`, and what the condition needs
   (`latent_tracks`, `latent_visible`; or `actions`). cond: the `world.velocity` condition, when not the
   one of these latents (the DMD critic trains on generated latents under the data's condition).
-  Per-sample metrics: `loss[B]`, `sigma[B]` (of the first predicted frame).
+  Per-sample metrics: `loss[B]`, `sigma[B]` (of the first predicted frame). With `features`, also
+  "features" `[B, K, h', w', D]`: the final token embeddings of the clean latents (the world action model's
+  input, §2.4): the clean stream's under teacher forcing (no extra forward), else a forward at t = 0.
   """
   latents = jnp.asarray(batch["latents"], jnp.float32)
   x0 = world.to_model_space(model, latents)  # what is diffused (the latents, or their change from frame 0)
@@ -108,11 +110,17 @@ def loss_terms(model: world.WorldModel, objective: Objective, params, batch: Map
     cond = world.conditions(model, latents, batch)
   dtype = model.dit_config.compute_dtype
   t = schedule.sigma_to_t(sigma)
+  clean_features = None
   if objective.teacher_forcing:
     v = teacher_forcing.velocity(model, params, x0, noisy, t, context.astype(dtype), cond,
-                                 chunk_frames=objective.chunk_frames, max_frames=objective.max_frames or None)
+                                 chunk_frames=objective.chunk_frames, max_frames=objective.max_frames or None,
+                                 features=features)
+    if features:
+      v, clean_features = v
   else:
     v = world.velocity(model, params, noisy, t, context.astype(dtype), cond)
+    if features:
+      clean_features = world.final_features(model, params, x0, context.astype(dtype), cond)
 
   predicted = jnp.arange(k) >= (1 if model.pins_first_frame else 0)  # [K]
   err = jnp.square(v.astype(jnp.float32) - schedule.velocity_target(x0, eps))
@@ -124,7 +132,10 @@ def loss_terms(model: world.WorldModel, objective: Objective, params, batch: Map
   per_frame = jnp.mean(err, axis=(2, 3, 4))  # [B, K]
   per_sample = jnp.sum(per_frame * predicted, axis=1) / jnp.sum(predicted)
   first = 1 if model.pins_first_frame else 0
-  return jnp.mean(per_sample), {"loss": per_sample, "sigma": sigma[:, first]}
+  aux = {"loss": per_sample, "sigma": sigma[:, first]}
+  if features:
+    aux["features"] = clean_features
+  return jnp.mean(per_sample), aux
 
 
 def by_group(values, groups, num_groups: int):

@@ -114,9 +114,12 @@ def make_init(model: world.WorldModel, tx: optax.GradientTransformation, *, ema:
 
 
 def make_train_step(model: world.WorldModel, objective: objective_lib.Objective, tx: optax.GradientTransformation,
-                    config: OptimConfig, *, num_datasets: int = 1, codec=None):
+                    config: OptimConfig, *, num_datasets: int = 1, codec=None, loss_terms=None):
   """`train_step(state, frozen, batch) -> (state, metrics)`, pure; jit it in the loop. The batch holds
-  `latents`, or uint8 `video` that `codec` encodes inside the step (`batch_latents`).
+  `latents`, or uint8 `video` that `codec` encodes inside the step (`batch_latents`). `loss_terms(params,
+  batch, key) -> (loss, per)` replaces the flow objective's (the world action model's, train/wam.py); entries
+  of `per` other than `loss[B]` and `sigma[B]` (the flow loss and noise level per sample) are reported as
+  metrics unchanged.
 
   metrics (all device arrays): loss, grad_norm, learning_rate, finite (bool), and per-sample `loss_per`
   [B]; `mode_loss_sum` / `mode_count` [4] per flow mode and `dataset_loss_sum` / `dataset_count`
@@ -129,6 +132,8 @@ def make_train_step(model: world.WorldModel, objective: objective_lib.Objective,
     batch = {**{k: v for k, v in batch.items() if k != "video"}, "latents": batch_latents(codec, batch)}
 
     def loss_fn(trainable):
+      if loss_terms is not None:
+        return loss_terms(merge_params(trainable, frozen), batch, key)
       return objective_lib.loss_terms(model, objective, merge_params(trainable, frozen), batch, key)
 
     (loss, per), grads = jax.value_and_grad(loss_fn, has_aux=True)(state["params"])
@@ -147,6 +152,7 @@ def make_train_step(model: world.WorldModel, objective: objective_lib.Objective,
                "finite": finite, "loss_per": per["loss"], "sigma_per": per["sigma"],
                "mode_loss_sum": mode_sum, "mode_count": mode_count, "dataset_loss_sum": data_sum,
                "dataset_count": data_count}
+    metrics.update({k: v for k, v in per.items() if k not in ("loss", "sigma")})
     return new_state, metrics
 
   return train_step

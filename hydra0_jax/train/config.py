@@ -4,7 +4,8 @@ Experiment files in `configs/` (DESIGN §2, §4 "Configs") start from `base_conf
 change and return `config.lock()`-ed dicts, so `--config.model.dimm=...` (a misspelt key) is an error.
 Sections: workdir/seed/resume (checkpoint.py's resume order), mesh (parallel.py), data (the corpus,
 windows and the grain pipeline), model (backbone, condition adapter, LoRA, codec, text), objective,
-optim, train (loop cadence), eval (held-out sampling and metrics).
+optim, distill (stage "dmd"), wam (stage "wam": the world action model's targets, heads and loss weights),
+train (loop cadence), eval (held-out sampling and metrics).
 """
 
 from __future__ import annotations

@@ -7,7 +7,8 @@
                 straight into them
   5. step       `jax.jit(train_step)` with in/out shardings, the state donated
   6. restore    checkpoint.py's resume order: own workdir -> `resume` -> `init_from` (another run or a
-                shipped weights folder) -> `model.pretrained` -> scratch
+                shipped weights folder) -> `model.pretrained` -> scratch; stage "wam" maps its `init_from` run onto
+                the world action model (fresh LoRA and heads, train/wam.py `start_from`)
   7. loop       steps, logs (progress bar, JSONL, TensorBoard), async checkpoints, periodic samples
   8. eval       samples + PSNR / SSIM / flow EPE on held-out windows and the held-out embodiment;
                 `summary.json`

@@ -45,9 +45,10 @@ def _numpy_readout(p, tokens):
 def test_heads_pool_and_predict_like_a_numpy_reference():
   # Randomised parameters (the output layer is zero-initialised), tokens with distinct frames.
   rng = np.random.default_rng(0)
+  fresh = nnx.to_flat_state(action_heads.init_heads(SPEC, DIM, jax.random.key(0)))
   heads = nnx.from_flat_state([  # randomised (the output layer is zero-initialised), numpy draws
       (p, v.replace(jnp.asarray(np.asarray(v.get_value()) + 0.3 * rng.normal(size=v.shape), jnp.float32)))
-      if isinstance(v, nnx.Param) else (p, v) for p, v in nnx.to_flat_state(action_heads.init_heads(SPEC, DIM, jax.random.key(0)))])
+      if isinstance(v, nnx.Param) else (p, v) for p, v in fresh])
   features = rng.normal(size=(2, 3, 2, 3, DIM)).astype(np.float32)  # [B, K, h', w', D]
   apply = jax.jit(lambda h, f: action_heads.apply(SPEC, h, f), compiler_options=FAST_COMPILE)
   actions, states = apply(heads, features)

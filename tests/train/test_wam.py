@@ -71,8 +71,8 @@ def _batch(seed=0):
               latent_visible=np.broadcast_to(CATEGORY >= 0, (b, K, N)).copy(),
               category=np.broadcast_to(CATEGORY, (b, N)).copy(), mode=np.array([2, 3], np.int32),
               dataset=np.zeros((b,), np.int32), target_actions=(rng.normal(size=(b, T, A)) * 2 + 1).astype(f32),
-              target_action_mask=rng.random((b, T, A)) < 0.8, target_states=(rng.normal(size=(b, T, S)) - 1).astype(f32),
-              target_state_mask=rng.random((b, T, S)) < 0.8)
+              target_action_mask=rng.random((b, T, A)) < 0.8,
+              target_states=(rng.normal(size=(b, T, S)) - 1).astype(f32), target_state_mask=rng.random((b, T, S)) < 0.8)
 
 
 def test_object_only_condition_ignores_embodiment_and_scene_tracks():
@@ -101,8 +101,9 @@ def test_object_only_condition_ignores_embodiment_and_scene_tracks():
 def _live(params, seed=1, scale=0.1):
   """Every parameter perturbed (zero-initialised LoRA B, adapter and head output are then live)."""
   rng = np.random.default_rng(seed)
-  return nnx.from_flat_state([(p, v.replace(jnp.asarray(np.asarray(v.get_value()) + scale * rng.normal(
-      size=v.shape).astype(np.float32)))) if isinstance(v, nnx.Param) else (p, v) for p, v in nnx.to_flat_state(params)])
+  noisy = lambda v: jnp.asarray(np.asarray(v) + scale * rng.normal(size=v.shape).astype(np.float32))  # noqa: E731
+  return nnx.from_flat_state([(p, v.replace(noisy(v.get_value()))) if isinstance(v, nnx.Param) else (p, v)
+                              for p, v in nnx.to_flat_state(params)])
 
 
 def test_wam_step_trains_only_self_attention_lora_motion_projection_and_heads():
@@ -167,7 +168,10 @@ def _source_run(workdir, root):
     c[section][name] = value
   c.workdir, c.data.roots = str(workdir), (str(root),)
   job = loop.build_job(c.lock())
-  state, frozen, _, _ = loop.restore_or_init(job, str(workdir))
+  loop._abstract(job)
+  # Eager, from the cached DiT init of the step test's backbone (a jitted whole-state init compiles for seconds).
+  trainable, _ = step_lib.split_params(job.model, world.init_params(job.model, jax.random.key(0)))
+  state = step_lib.init_state(trainable, job.tx, jax.random.key(1), ema=job.optim.ema_decay is not None)
   with checkpoint.Checkpointer(checkpoint.checkpoint_dir(workdir), async_save=False) as writer:
     writer.save(0, state, metadata=loop._metadata(job, None), force=True)
 

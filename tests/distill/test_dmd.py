@@ -7,6 +7,7 @@ kill-and-resume of a distillation are tests/causal/test_causal_stage.py's (throu
 from __future__ import annotations
 
 import functools
+import re
 import sys
 from pathlib import Path
 
@@ -231,7 +232,7 @@ def test_bad_distillation_settings_name_the_field(tmp_path):
   with pytest.raises(ValueError, match=r"objective.teacher_forcing: stage 'dmd' distils the causal model"):
     config_lib.make_sample_settings(c)
   c.stage = "ode"
-  with pytest.raises(ValueError, match=r"stage: expected one of \('flow', 'dmd'\), got 'ode'"):
+  with pytest.raises(ValueError, match=rf"stage: expected one of {re.escape(str(config_lib.STAGES))}, got 'ode'"):
     loop.build_job(c)
   # A distillation needs the causal model it distils: no start from scratch.
   c.stage, c.objective.teacher_forcing, c.objective.chunk_frames = "dmd", True, 2

@@ -35,8 +35,6 @@ from typing import Callable, Mapping
 
 import numpy as np
 
-from hydra0_jax.data.synth import tasks as task_lib
-
 DEFAULT_POLICIES = ("expert", "noisy", "laggy", "offset_grasp", "early_release", "random")
 # Tasks whose outcome the video judge can read (eval/judge.py); reach has no consequence in the scene.
 EVAL_TASKS = ("push", "pick_place", "drag_rope")
@@ -201,5 +199,4 @@ def plan_of(executed):
   return executed.scripted if isinstance(executed, Executed) else executed
 
 
-__all__ = ["DEFAULT_POLICIES", "EVAL_TASKS", "Executed", "Policy", "get", "ou_path", "rollout", "plan_of",
-           "task_lib"]
+__all__ = ["DEFAULT_POLICIES", "EVAL_TASKS", "Executed", "Policy", "get", "ou_path", "rollout", "plan_of"]

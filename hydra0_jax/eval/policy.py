@@ -207,46 +207,6 @@ def judge_ground_truth(root: str, rollouts: Sequence[Rollout], *, camera: str = 
   return out
 
 
-def _rate(values) -> float:
-  values = list(values)
-  return float(np.mean([bool(v) for v in values])) if values else float("nan")
-
-
-def summarise(rows: Sequence[dict], key: str) -> dict:
-  """Per-pair rates of `key` (a bool or None per rollout; None counts as failure) against the reference,
-  with intervals, the agreement across pairs and the policies' ranking."""
-  pairs = []
-  for policy in dict.fromkeys(r["policy"] for r in rows):
-    for task in dict.fromkeys(r["task"] for r in rows):
-      mine = [r for r in rows if r["policy"] == policy and r["task"] == task]
-      if not mine:
-        continue
-      n = len(mine)
-      ref = sum(bool(r["reference"]) for r in mine)
-      gen = sum(bool(r[key]) for r in mine)
-      pairs.append(dict(policy=policy, task=task, rollouts=n, reference_successes=ref, generated_successes=gen,
-                        undecided=sum(r[key] is None for r in mine), reference_rate=ref / n, generated_rate=gen / n,
-                        reference_wilson=stats.wilson_interval(ref, n), generated_wilson=stats.wilson_interval(gen, n),
-                        reference_jeffreys=stats.beta_interval(ref, n),
-                        generated_jeffreys=stats.beta_interval(gen, n)))
-  agree = stats.agreement([p["reference_rate"] for p in pairs], [p["generated_rate"] for p in pairs])
-  by_policy = {}
-  for p in pairs:
-    by_policy.setdefault(p["policy"], []).append(p)
-  ref_policy = {k: float(np.mean([p["reference_rate"] for p in v])) for k, v in by_policy.items()}
-  gen_policy = {k: float(np.mean([p["generated_rate"] for p in v])) for k, v in by_policy.items()}
-  decided = [r for r in rows if r[key] is not None]
-  tp = sum(bool(r[key]) and r["reference"] for r in decided)
-  tn = sum((not r[key]) and not r["reference"] for r in decided)
-  return dict(pairs=pairs, agreement=agree, ranking=stats.ranking(ref_policy, gen_policy),
-              policy_reference_rate=ref_policy, policy_generated_rate=gen_policy,
-              accuracy=(tp + tn) / len(rows) if rows else None,
-              confusion=dict(true_positive=tp, true_negative=tn, false_positive=sum(bool(r[key]) and not r["reference"]
-                                                                                    for r in decided),
-                             false_negative=sum((not r[key]) and r["reference"] for r in decided),
-                             undecided=len(rows) - len(decided)))
-
-
 # ------------------------------------------------------------------------------------------ generation
 
 
@@ -262,8 +222,6 @@ def generate_rollouts(root: str, out: str, loaded, rollouts: Sequence[Rollout], 
                       write_video: bool = True) -> list[dict]:
   """Generates and judges every rollout not yet judged in OUT/generated; returns one record per rollout
   ({episode_id, policy, task, camera, reference, generated, psnr})."""
-  import dataclasses as dc
-
   import jax
   from tqdm import tqdm
 
@@ -300,7 +258,7 @@ def generate_rollouts(root: str, out: str, loaded, rollouts: Sequence[Rollout], 
     todo.append((r, cam, info, *where[(r.episode_id, cam)]))
   settings = config_lib.make_sample_settings(c, **({"num_steps": int(num_steps)} if num_steps else {}))
   pcfg = config_lib.make_pipeline_config(c, job.codec, job.model, batch_size=1, shuffle=False)
-  pcfg = dc.replace(pcfg, codec=None, include_video=True, sampling=sampling.SamplingConfig(
+  pcfg = dataclasses.replace(pcfg, codec=None, include_video=True, sampling=sampling.SamplingConfig(
       probs=inference.EMBODIMENT_ONLY, part_range=(inference.DEFAULT_TRACKS, inference.DEFAULT_TRACKS)))
   dataset = pipeline.DatasetSpec(root=root, split=None, keep_only=False, index="policy_eval_index")
   name = os.path.basename(os.path.normpath(root))
@@ -322,7 +280,7 @@ def generate_rollouts(root: str, out: str, loaded, rollouts: Sequence[Rollout], 
     truth = np.asarray(collated["video"], np.uint8)
     for k, (r, cam, info, _, _) in enumerate(group):
       spec = judge_lib.JudgeSpec.from_json(info["judge"][cam], where=f"{r.episode_id}: judge[{cam}]")
-      spec = dc.replace(spec, ee=spec.ee[:generated.shape[1]])
+      spec = dataclasses.replace(spec, ee=spec.ee[:generated.shape[1]])
       verdict = judge_lib.judge_video(spec, generated[k])
       record = dict(episode_id=r.episode_id, policy=r.policy, task=r.task, camera=cam,
                     reference=bool(info["reference_success"]), generated=verdict.success,
@@ -392,7 +350,7 @@ def main(argv=None) -> int:
   truth = judge_ground_truth(root, rollouts, camera=args.camera)
   report = dict(seed=int(args.seed), preset=preset_obj.name, policies=_csv(args.policies), tasks=_csv(args.tasks),
                 rollouts_per_pair=int(args.rollouts), embodiments=_csv(args.embodiments), camera=args.camera,
-                judge_on_ground_truth=summarise(truth, "judged"))
+                judge_on_ground_truth=stats.summarise(truth, "judged"))
   rows = [dict(**t) for t in truth]
   if loaded is not None:
     generated = generate_rollouts(root, out, loaded, rollouts, camera=args.camera, batch=args.batch,
@@ -401,7 +359,7 @@ def main(argv=None) -> int:
     for row, gen in zip(rows, generated):
       row.update(generated=gen["generated"], psnr=gen["psnr"])
     report.update(checkpoint=os.path.abspath(args.checkpoint), step=int(loaded.step),
-                  world_model=summarise(rows, "generated"))
+                  world_model=stats.summarise(rows, "generated"))
     stats.scatter_plot(os.path.join(out, "policy_eval.png"), report["world_model"]["pairs"],
                        title=f"open-loop policy evaluation ({os.path.basename(os.path.normpath(args.checkpoint))})")
   stats.scatter_plot(os.path.join(out, "judge_on_ground_truth.png"), report["judge_on_ground_truth"]["pairs"],

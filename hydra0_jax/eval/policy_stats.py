@@ -102,6 +102,41 @@ def ranking(reference: Mapping[str, float], generated: Mapping[str, float]) -> d
               same_order=bool(concordant))
 
 
+def summarise(rows: Sequence[dict], key: str) -> dict:
+  """Per-pair rates of `key` (a bool or None per rollout; None counts as failure) against the reference,
+  with intervals, the agreement across pairs and the policies' ranking."""
+  pairs = []
+  for policy in dict.fromkeys(r["policy"] for r in rows):
+    for task in dict.fromkeys(r["task"] for r in rows):
+      mine = [r for r in rows if r["policy"] == policy and r["task"] == task]
+      if not mine:
+        continue
+      n = len(mine)
+      ref = sum(bool(r["reference"]) for r in mine)
+      gen = sum(bool(r[key]) for r in mine)
+      pairs.append(dict(policy=policy, task=task, rollouts=n, reference_successes=ref, generated_successes=gen,
+                        undecided=sum(r[key] is None for r in mine), reference_rate=ref / n, generated_rate=gen / n,
+                        reference_wilson=wilson_interval(ref, n), generated_wilson=wilson_interval(gen, n),
+                        reference_jeffreys=beta_interval(ref, n),
+                        generated_jeffreys=beta_interval(gen, n)))
+  agree = agreement([p["reference_rate"] for p in pairs], [p["generated_rate"] for p in pairs])
+  by_policy = {}
+  for p in pairs:
+    by_policy.setdefault(p["policy"], []).append(p)
+  ref_policy = {k: float(np.mean([p["reference_rate"] for p in v])) for k, v in by_policy.items()}
+  gen_policy = {k: float(np.mean([p["generated_rate"] for p in v])) for k, v in by_policy.items()}
+  decided = [r for r in rows if r[key] is not None]
+  tp = sum(bool(r[key]) and r["reference"] for r in decided)
+  tn = sum((not r[key]) and not r["reference"] for r in decided)
+  return dict(pairs=pairs, agreement=agree, ranking=ranking(ref_policy, gen_policy),
+              policy_reference_rate=ref_policy, policy_generated_rate=gen_policy,
+              accuracy=(tp + tn) / len(rows) if rows else None,
+              confusion=dict(true_positive=tp, true_negative=tn, false_positive=sum(bool(r[key]) and not r["reference"]
+                                                                                    for r in decided),
+                             false_negative=sum((not r[key]) and r["reference"] for r in decided),
+                             undecided=len(rows) - len(decided)))
+
+
 def scatter_plot(path: str, pairs: Sequence[Mapping], *, title: str = "Open-loop policy evaluation",
                  ylabel: str = "generated success rate (%)") -> str:
   """Reference (x) against generated (y) success rate per policy-task pair, one marker colour per policy,

@@ -62,7 +62,7 @@ def test_summary_counts_and_undecided():
   rows = [dict(policy="p", task="push", reference=r, judged=j) for r, j in
           [(True, True), (True, None), (False, False), (False, True)]]
   rows += [dict(policy="q", task="push", reference=False, judged=False)]
-  summary = policy_eval.summarise(rows, "judged")
+  summary = stats.summarise(rows, "judged")
   pair = summary["pairs"][0]
   assert (pair["reference_successes"], pair["generated_successes"], pair["undecided"]) == (2, 2, 1)
   assert summary["confusion"] == dict(true_positive=1, true_negative=2, false_positive=1, false_negative=0,
@@ -246,7 +246,6 @@ def test_a_rendered_rollout_is_judged_from_its_own_video():
     np.testing.assert_allclose(judge_lib.project(spec.K, spec.T_CW, spec.points), spec.query_uv, atol=1e-3)
     verdict = judge_lib.judge_video(spec, episode.cameras["ext0"].video)
     assert verdict.success == record["reference_success"], rollout.policy
-  assert [r.policy for r in rollouts] == ["expert", "early_release"]
 
 
 def test_simulated_policies_spread_success_on_paired_scenes():

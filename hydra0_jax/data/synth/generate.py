@@ -229,8 +229,8 @@ def place_effectors(rng: np.random.Generator, controller: task_lib.Controller, d
 
 @dataclasses.dataclass
 class Simulated:
-  """One simulated (not yet rendered) episode: the scene, the executed plan and its recorded states.
-  data: the MjData the simulation ran on (at the last frame); xpos / xmat [T, nbody, 3(, 3)] body poses."""
+  """One simulated (not yet rendered) episode: the scene, the executed plan and its recorded states;
+  xpos / xmat [T, nbody, 3(, 3)] the recorded body poses."""
 
   preset: Preset
   seed: int
@@ -240,8 +240,6 @@ class Simulated:
   emb: emb_lib.Embodiment
   specs: list
   model: object  # mujoco.MjModel
-  data: object  # mujoco.MjData
-  controller: task_lib.Controller
   plan: task_lib.Plan
   result: dict
   xpos: np.ndarray
@@ -260,6 +258,8 @@ def simulate_episode(preset: Preset | str, seed: int, index: int, *, embodiment:
   predicate judges the executed episode against the scripted plan's task and goal."""
   import mujoco
 
+  from hydra0_jax.flow import kinematic
+
   preset = get_preset(preset) if isinstance(preset, str) else preset
   rng, name, task, emb, specs, model, data = episode_scene(preset, seed, index, embodiment=embodiment, task=task)
   controller = task_lib.Controller(model, emb)
@@ -276,22 +276,15 @@ def simulate_episode(preset: Preset | str, seed: int, index: int, *, embodiment:
                    sites=sites, objects=specs, duration=duration, fps=FPS, frames=preset.num_frames)
     plan = policy(plan, context)
   result = task_lib.simulate(model, data, controller, plan, sites, preset.num_frames, FPS)
-  xpos, xmat = kinematic_body_poses(model, result)
+  xpos, xmat = kinematic.body_poses_cpu(model, result["qpos"], result["mocap_pos"], result["mocap_quat"])
   if deformable:
     success = deformables.evaluate(model, plan, specs, xpos, xmat)
   else:
     object_ids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, s.name) for s in specs]
     success = task_lib.evaluate(plan, result, xpos[:, object_ids], specs)
   return Simulated(preset=preset, seed=int(seed), index=int(index), name=name, task=task, emb=emb, specs=specs,
-                   model=model, data=data, controller=controller, plan=plan, result=result, xpos=xpos, xmat=xmat,
+                   model=model, plan=plan, result=result, xpos=xpos, xmat=xmat,
                    success=bool(success))
-
-
-def kinematic_body_poses(model, result: dict):
-  """(xpos [T, nbody, 3], xmat [T, nbody, 3, 3]) of the recorded states."""
-  from hydra0_jax.flow import kinematic
-
-  return kinematic.body_poses_cpu(model, result["qpos"], result["mocap_pos"], result["mocap_quat"])
 
 
 def make_episode(preset: Preset | str, seed: int, index: int, *, embodiment: str | None = None,
@@ -302,10 +295,8 @@ def make_episode(preset: Preset | str, seed: int, index: int, *, embodiment: str
   return render_episode(sim, shadows=shadows)
 
 
-def render_episode(sim: Simulated, *, shadows: bool | None = None, extra: dict | None = None):
-  """Renders and tracks a simulated episode into a `layout.Episode` (every camera of the preset);
-  `extra` entries are added to the episode's metadata."""
-  extra_in = extra
+def render_episode(sim: Simulated, *, shadows: bool | None = None):
+  """Renders and tracks a simulated episode into a `layout.Episode` (every camera of the preset)."""
   import mujoco
 
   from hydra0_jax.data import layout
@@ -364,7 +355,6 @@ def render_episode(sim: Simulated, *, shadows: bool | None = None, extra: dict |
   if deformable:  # the grasped rope point / cloth vertex, and the far end / opposite corner (-1: none)
     extra.update(grasp_point=plan.point, other_point=plan.other,
                  segmentation="MuJoCo geom ids, -1 background or a flex (cloth) surface")
-  extra.update(extra_in or {})
   if model.nmocap:  # mocap poses are not in qpos; kept so the tracks can be recomputed from the states
     extra["mocap_pos"] = np.round(result["mocap_pos"], 6).tolist()
     extra["mocap_quat"] = np.round(result["mocap_quat"], 6).tolist()

@@ -96,8 +96,8 @@ def test_a_fresh_change_predicting_model_holds_the_first_frame_still(setup):
 
 def test_a_fresh_warp_prior_model_samples_the_flow_warped_first_frame(setup):
   # prior "warp": the zero head predicts no change beyond the flow's own, so the sampled latents are
-  # M + (1 - g) Z_0 (the first latent frame's features carried along the tracks, Z_0 elsewhere), computed
-  # here from the splat directly; frame 0 stays the first frame.
+  # Z_0 + (M_k - g_k Z_0) - (M_0 - g_0 Z_0) (the first latent frame's features carried along the tracks,
+  # relative to their frame-0 splat), computed here from the splat directly; frame 0 stays the first frame.
   loaded, inputs, _, _ = setup
   model = dataclasses.replace(loaded.job.model, target="change", prediction="sample", prior="warp")
   fresh = world.init_params(model, jax.random.key(5))
@@ -108,7 +108,9 @@ def test_a_fresh_warp_prior_model_samples_the_flow_warped_first_frame(setup):
   latents = np.asarray(rollout_lib.sample_latents(model, settings, fresh, first, cond, inputs["context"],
                                                   jax.random.key(8), num_frames=5), np.float64)
   m, g = (np.asarray(x, np.float64) for x in cond["motion"])
-  warped = m + (1.0 - g[..., None]) * first.astype(np.float64)[:, None]
+  z0 = first.astype(np.float64)[:, None]
+  replaced = m - g[..., None] * z0
+  warped = z0 + replaced - replaced[:, :1]
   np.testing.assert_allclose(latents[:, 1:], warped[:, 1:], atol=1e-4)
   np.testing.assert_allclose(latents[:, 0], first, atol=1e-6)
   assert np.abs(warped[:, 1:] - first[:, None]).max() > 0.1  # the flow moves something in this window

@@ -3,7 +3,8 @@
 One sharded training step of a config on every visible device (issue 7 item 1): the train state is built
 straight into its shardings for `mesh.*` / `mesh.preset` (parallel.py, as `python -m hydra0_jax.train`
 does), the step is the loop's own jitted `train_step` with donation, and the batch is synthetic latents of
-the config's shape (the codec's latent grid for `data.window` frames at `data.resolution`; `data.max_tracks`
+the config's shape (the codec's latent grid for `data.window` frames at `data.resolution`, or the size of
+the `data.generate_preset` corpus when the resolution is the stored one; `data.max_tracks`
 tracks, every flow mode), so no corpus, VAE or text encoder is needed. Parameters are random (timing only):
 a LoRA config still computes every LoRA gradient (B = 0 makes them zero, not absent).
 
@@ -54,10 +55,16 @@ def latent_grid(c) -> tuple[int, int, int, int]:
   """(K, h, w, C) of the config's windows: `data.window` frames at `data.resolution` through its codec."""
   from hydra0_jax.train import config as config_lib  # noqa: PLC0415
 
-  if not tuple(c.data.resolution):
+  size = tuple(c.data.resolution)
+  if not size and c.data.generate_preset:  # the stored size of the built-in corpus is its preset's
+    from hydra0_jax.data.synth.generate import get_preset  # noqa: PLC0415
+
+    preset = get_preset(str(c.data.generate_preset))
+    size = (preset.width, preset.height)
+  if not size:
     raise SystemExit("bench train_step: data.resolution: expected (W, H) (the stored size is unknown without "
-                     "a corpus), got ()")
-  width, height = (int(v) for v in c.data.resolution)
+                     "a corpus or data.generate_preset), got ()")
+  width, height = (int(v) for v in size)
   stride = config_lib.VAE_CODECS[c.model.codec][1] if c.model.codec in config_lib.VAE_CODECS else int(
       c.model.codec_stride)
   if width % stride or height % stride:

@@ -63,9 +63,10 @@ class WorldModel:
     model trained from scratch only has to learn the motion (docs/architecture.md "Recipe for small models
     from scratch"). Pretrained Wan backbones keep the defaults.
   prior: "none", or "warp" (with "change" and "sample", for the motion conditions): the network's predicted
-    change is added to the change the action flow itself implies, M - g Z_0 (the first frame's features
-    carried along the tracks, Z_0 elsewhere: appendix "Motion-Feature Aggregation"), so a fresh model
-    already moves what the flow moves and training learns the rest (disocclusion, objects, appearance).
+    change is added to the change the action flow itself implies (`warp_prior`: the first frame's features
+    carried along the tracks, relative to their splat at frame 0: appendix "Motion-Feature Aggregation"),
+    so a fresh model already moves what the flow moves and training learns the rest (disocclusion,
+    objects, appearance).
   heads: the world action model's action and state heads (paper §2.4, models/action_heads.py), or None;
     their parameters are trainable besides `trainable` and LoRA.
   """
@@ -297,6 +298,22 @@ def _need(cond: Mapping[str, jax.Array], name: str, condition: str):
   return cond[name]
 
 
+def warp_prior(motion_condition, first_latent) -> jax.Array:
+  """The change `[B, K, h, w, C]` the action flow implies (`WorldModel.prior = "warp"`), relative to the
+  first frame's own splat: W_k = (M_k - g_k Z_0) - (M_0 - g_0 Z_0), so W_0 = 0.
+
+  M_k - g_k Z_0 replaces Z_0 by the features carried to where the tracks are at frame k. Its frame-0
+  value is not zero: the splat of features sampled at the tracks' own positions is a blurred, top-k copy
+  of Z_0 on every cell it covers, so with dense tracks (flow mode "all": the scene's tracks cover most of
+  the image) the uncorrected prior blurs a static scene (-2.5 dB PSNR against the first frame held still
+  on the built-in `small` corpus, docs/results.md). Subtracting the frame-0 value makes a track that does
+  not move imply exactly no change, and leaves the carried features' motion."""
+  m, g = motion_condition
+  first = jnp.asarray(first_latent, jnp.float32)[:, None]
+  replaced = jnp.asarray(m, jnp.float32) - g[..., None] * first  # M_k + (1 - g_k) Z_0 - Z_0
+  return replaced - replaced[:, :1]
+
+
 def conditions(model: WorldModel, x0, batch: Mapping[str, jax.Array]) -> dict[str, jax.Array]:
   """The `cond` of `velocity` from clean latents `x0[B, K, h, w, C]` and a batch's `latent_tracks`,
   `latent_visible` (motion conditions) or `actions[B, T, A]` (native action, pooled to latent frames)."""
@@ -304,10 +321,7 @@ def conditions(model: WorldModel, x0, batch: Mapping[str, jax.Array]) -> dict[st
   if model.uses_motion:
     cond["motion"] = motion(model, x0[:, 0], batch["latent_tracks"], batch["latent_visible"])
   if model.prior == "warp":
-    m, g = cond["motion"]
-    first = jnp.asarray(x0[:, :1], jnp.float32)
-    change = m - g[..., None] * first  # M + (1 - g) Z_0 - Z_0: the flow-warped first frame's change
-    cond["prior"] = change.at[:, 0].set(0.0)  # frame 0 is the pinned context
+    cond["prior"] = warp_prior(cond["motion"], x0[:, 0])
   if model.condition == "i2v":
     cond["pristine"] = pristine_condition(x0[:, 0], x0.shape[1])
   if model.condition == "native_action":

@@ -21,6 +21,14 @@ def test_train_step_bench_reports_the_step(capsys):
   assert dp["loss"] > 0 and capsys.readouterr().out.count('"train.step"') == 1
 
 
-def test_missing_resolution_is_named():
+def test_stored_resolution_is_the_preset_size_or_named():
+  from hydra0_jax.data.synth.generate import get_preset
+
+  c = train_step._load_config(["--config", "configs/demo.py"])  # resolution (): the stored one
+  preset = get_preset(c.data.generate_preset)
+  k, h, w, _ = train_step.latent_grid(c)
+  stride = int(c.model.codec_stride)
+  assert (h, w) == (preset.height // stride, preset.width // stride)
+  c = train_step._load_config(["--config", "configs/demo.py", "--config.data.generate_preset="])
   with pytest.raises(SystemExit, match="data.resolution"):
-    train_step.run(["--config", "configs/demo.py"])
+    train_step.latent_grid(c)

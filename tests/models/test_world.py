@@ -104,3 +104,22 @@ def test_sharded_conditioned_dit_equals_unsharded(preset, shape):
   with parallel.use_rules(mesh, preset):
     got = jax.jit(lambda p: _velocity(model, p, x0, batch, context, t))(params)
   np.testing.assert_allclose(np.asarray(got), np.asarray(ref), rtol=2e-5, atol=2e-5)
+
+
+def test_warp_prior_implies_no_change_for_tracks_that_do_not_move():
+  # Dense tracks that stay put (a static scene under flow mode "all") must imply exactly zero change: the
+  # splat of the features at their own positions is a blurred copy of Z_0, not Z_0 (the uncorrected
+  # M - g Z_0 was not zero there). Tracks that move imply a change where they go and where they left.
+  model = world.WorldModel(backbone=BASE, latent_channels=C, target="change", prediction="sample", prior="warp")
+  x0, batch, _, _ = _inputs(jax.random.key(3), n=48)
+  still = jnp.broadcast_to(batch["latent_tracks"][:, :1], batch["latent_tracks"].shape)
+  visible = jnp.ones(batch["latent_visible"].shape, bool)
+  m, g = world.motion(model, x0[:, 0], still, visible)
+  replaced = np.asarray(m, np.float64) - np.asarray(g, np.float64)[..., None] * np.asarray(x0[:, :1], np.float64)
+  assert np.abs(replaced[:, 0]).max() > 1e-2  # the splat alone is not the first frame
+  prior = np.asarray(world.conditions(model, x0, {"latent_tracks": still, "latent_visible": visible})["prior"])
+  np.testing.assert_allclose(prior, 0.0, atol=1e-6)
+  moved = still.at[:, 1:].add(0.3)
+  prior = np.asarray(world.conditions(model, x0, {"latent_tracks": moved, "latent_visible": visible})["prior"])
+  np.testing.assert_allclose(prior[:, 0], 0.0, atol=1e-6)
+  assert np.abs(prior[:, 1:]).max() > 1e-2

@@ -8,9 +8,12 @@
 #   3. each run ends with its held-out evaluation (val + held-out embodiment: PSNR, SSIM, gripper / robot /
 #      object EPE with their references);
 #   4. the paired comparison of each flow run against the native run of the same seed (eval.compare).
+#   5. with EVAL_STEPS (e.g. "1,30"), each run's evaluation again at those sampler steps, with EPE
+#      (python -m hydra0_jax.train.evaluate; $RESULTS/<run>.eval.json): one step is the network's mean
+#      estimate of the change, which scores higher PSNR than a multi-step sample (docs/results.md).
 # Summaries, metrics, per-window scores, sample videos and logs go to $RESULTS.
 # Usage: RESULTS=DIR [EPISODES=240] [STEPS=100000] [MINUTES=6] [RUNS="small_flow:0 small_native:0"]
-#        bash launch/gpu_world_model.sh [--config.key=value ...]   (overrides apply to every run)
+#        [EVAL_STEPS=1,30] bash launch/gpu_world_model.sh [--config.key=value ...]   (overrides apply to every run)
 set -euo pipefail
 : "${RESULTS:?set RESULTS to the folder for the summaries, metrics and videos}"
 EPISODES=${EPISODES:-240}
@@ -56,6 +59,13 @@ for entry in "${runs[@]}"; do
   done
   ls runs/"$name"/samples/*.mp4 >/dev/null 2>&1 && cp "$(ls runs/"$name"/samples/*.mp4 | tail -n 1)" "$RESULTS/$name.mp4"
 done
+if [ -n "${EVAL_STEPS:-}" ]; then
+  for entry in "${runs[@]}"; do
+    name="${entry%%:*}_s${entry##*:}"
+    python3 -m hydra0_jax.train.evaluate "runs/$name" --num-steps "$EVAL_STEPS" --epe \
+      --json "$RESULTS/$name.eval.json" > "$RESULTS/$name.eval.log" 2>&1 || status=$?
+  done
+fi
 # The paired differences over the shared held-out windows (mean, 95% interval, wins), flow vs native per seed.
 for entry in "${runs[@]}"; do
   seed=${entry##*:}

@@ -32,6 +32,7 @@ Batch (B = batch_size, T frames, N = max_tracks, K = 1 + (T - 1) / 4 latent fram
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import math
@@ -72,7 +73,10 @@ class PipelineConfig:
 the per-frame native actions (`models.conditioning.frame_actions`, 10 per end effector) zero-padded to
 that width, for the native-action baseline. `cache_bytes` keeps up to that many bytes of decoded windows in
 memory (first come, first kept), so later epochs of a small corpus skip the video decode. `robot_targets`
-adds the world action model's per-frame action and state targets with their masks (data/targets.py)."""
+adds the world action model's per-frame action and state targets with their masks (data/targets.py).
+`num_threads` / `prefetch`: grain's reader threads and the samples they read ahead; `batch_prefetch`:
+collated batches kept ready by a background thread (0: collate when the consumer asks), so the
+training loop's thread only dispatches steps."""
   batch_size: int = 8
   seed: int = 0
   max_tracks: int = 1024
@@ -92,6 +96,25 @@ adds the world action model's per-frame action and state targets with their mask
   shard_count: int | None = None
   num_threads: int = 2
   prefetch: int = 16
+  batch_prefetch: int = 2
+
+
+@functools.cache
+def _host_device():
+  """The CPU device, None when JAX was started without one (`JAX_PLATFORMS` without cpu)."""
+  try:
+    return jax.devices("cpu")[0]
+  except RuntimeError:
+    return None
+
+
+def on_host():
+  """Context in which the pipeline's own JAX work runs on the CPU (the sample keys, the track sampling, the
+  latent pooling of the tracks). On an accelerator host that work would otherwise go to the default
+  device from the reader threads, queue behind the training step there, and hold each thread until the
+  step finished. jax.random is the same on every backend, so the samples do not change."""
+  device = _host_device()
+  return jax.default_device(device) if device is not None else contextlib.nullcontext()
 
 
 def sample_key(seed: int, dataset: int, epoch: int, record: int) -> jax.Array:
@@ -115,6 +138,7 @@ def check_config(config: PipelineConfig) -> tuple[int, int]:
   _check_int("PipelineConfig.temporal_stride", config.temporal_stride, 1)
   _check_int("PipelineConfig.num_threads", config.num_threads, 0)
   _check_int("PipelineConfig.prefetch", config.prefetch, 1)
+  _check_int("PipelineConfig.batch_prefetch", config.batch_prefetch, 0)
   if config.num_epochs is not None:
     _check_int("PipelineConfig.num_epochs", config.num_epochs, 1)
   if config.action_dim is not None:
@@ -239,48 +263,54 @@ def load_sample(spec: DatasetSpec, name: str, dataset: int, line: int, record: d
   where = (f"{spec.root}: episode {record['episode_id']!r} camera {record['camera']!r} window "
            f"{record['window_index']} (index line {line})")
   try:
-    need_video = config.include_video or config.codec is not None
-    load = lambda: windows.load_window(spec.root, record, load_video=need_video, load_extras=False)  # noqa: E731
-    window = load() if cache is None else cache.get((dataset, line), load)
-    data = window.cameras[record["camera"]]
-    video, tracks, visible = data.video, np.asarray(data.flow.tracks), np.asarray(data.flow.visible)
-    size = data.size
-    if config.resolution is not None and tuple(config.resolution) != size:
-      if config.precomputed_latents is not None:
-        raise ValueError(f"resolution: expected the index's size {size} with precomputed latents (they belong "
-                         f"to the stored frames), got {tuple(config.resolution)}")
-      video, tracks, visible = fit_resolution(video, tracks, visible, size, tuple(config.resolution))
-      size = tuple(config.resolution)
-    category = np.asarray(data.flow.category)
-    mode, selected = sampling.sample_tracks(
-        sample_key(config.seed, dataset, epoch, line), category,
-        probs=sampling.resolve_probs(config.sampling, name, record["camera"]),
-        part_range=config.sampling.part_range, all_range=config.sampling.all_range)
-    chosen = np.flatnonzero(np.asarray(selected))
-    if len(chosen) > config.max_tracks:
-      raise ValueError(f"tracks: expected at most max_tracks = {config.max_tracks} selected, got {len(chosen)}")
-    n, t = config.max_tracks, tracks.shape[0]
-    packed_tracks = np.zeros((t, n, 2), np.float32)
-    packed_tracks[:, :len(chosen)] = tracks[:, chosen]
-    packed_visible = np.zeros((t, n), bool)
-    packed_visible[:, :len(chosen)] = visible[:, chosen]
-    packed_category = np.full(n, PADDING, np.int8)
-    packed_category[:len(chosen)] = category[chosen]
-    sample = dict(tracks=packed_tracks, visible=packed_visible, category=packed_category, mode=int(mode),
-                  num_tracks=len(chosen), size=size, caption=window.caption, episode_id=record["episode_id"],
-                  camera=record["camera"], dataset=dataset, window_index=record["window_index"], record=line,
-                  epoch=epoch)
-    if config.include_video or config.codec is not None:
-      sample["video"] = np.asarray(video, np.uint8)
-    if config.precomputed_latents is not None:
-      sample["latents"] = _precomputed(spec, record, config.precomputed_latents)
-    if config.action_dim is not None:
-      sample["actions"] = _padded_actions(window.states, config.action_dim)
-    if config.robot_targets is not None:
-      sample.update(targets.target_arrays(window.states, config.robot_targets))
-    return sample
+    with on_host():
+      return _load_sample(spec, name, dataset, line, record, epoch, config, cache)
   except ValueError as err:
     raise ValueError(f"{where}: {err}") from err
+
+
+def _load_sample(spec: DatasetSpec, name: str, dataset: int, line: int, record: dict, epoch: int,
+                 config: PipelineConfig, cache: WindowCache | None) -> dict[str, Any]:
+  need_video = config.include_video or config.codec is not None
+  load = lambda: windows.load_window(spec.root, record, load_video=need_video, load_extras=False)  # noqa: E731
+  window = load() if cache is None else cache.get((dataset, line), load)
+  data = window.cameras[record["camera"]]
+  video, tracks, visible = data.video, np.asarray(data.flow.tracks), np.asarray(data.flow.visible)
+  size = data.size
+  if config.resolution is not None and tuple(config.resolution) != size:
+    if config.precomputed_latents is not None:
+      raise ValueError(f"resolution: expected the index's size {size} with precomputed latents (they belong "
+                       f"to the stored frames), got {tuple(config.resolution)}")
+    video, tracks, visible = fit_resolution(video, tracks, visible, size, tuple(config.resolution))
+    size = tuple(config.resolution)
+  category = np.asarray(data.flow.category)
+  mode, selected = sampling.sample_tracks(
+      sample_key(config.seed, dataset, epoch, line), category,
+      probs=sampling.resolve_probs(config.sampling, name, record["camera"]),
+      part_range=config.sampling.part_range, all_range=config.sampling.all_range)
+  chosen = np.flatnonzero(np.asarray(selected))
+  if len(chosen) > config.max_tracks:
+    raise ValueError(f"tracks: expected at most max_tracks = {config.max_tracks} selected, got {len(chosen)}")
+  n, t = config.max_tracks, tracks.shape[0]
+  packed_tracks = np.zeros((t, n, 2), np.float32)
+  packed_tracks[:, :len(chosen)] = tracks[:, chosen]
+  packed_visible = np.zeros((t, n), bool)
+  packed_visible[:, :len(chosen)] = visible[:, chosen]
+  packed_category = np.full(n, PADDING, np.int8)
+  packed_category[:len(chosen)] = category[chosen]
+  sample = dict(tracks=packed_tracks, visible=packed_visible, category=packed_category, mode=int(mode),
+                num_tracks=len(chosen), size=size, caption=window.caption, episode_id=record["episode_id"],
+                camera=record["camera"], dataset=dataset, window_index=record["window_index"], record=line,
+                epoch=epoch)
+  if config.include_video or config.codec is not None:
+    sample["video"] = np.asarray(video, np.uint8)
+  if config.precomputed_latents is not None:
+    sample["latents"] = _precomputed(spec, record, config.precomputed_latents)
+  if config.action_dim is not None:
+    sample["actions"] = _padded_actions(window.states, config.action_dim)
+  if config.robot_targets is not None:
+    sample.update(targets.target_arrays(window.states, config.robot_targets))
+  return sample
 
 
 def _padded_actions(states: layout.States, width: int) -> np.ndarray:
@@ -327,8 +357,9 @@ def collate(samples: Sequence[dict], config: PipelineConfig, encode=None) -> dic
   if (tracks.shape[1] - 1) % config.temporal_stride:
     raise ValueError(f"batch: tracks: expected T = 1 + {config.temporal_stride} (K - 1) frames, got T = "
                      f"{tracks.shape[1]} (episodes {sorted({s['episode_id'] for s in samples})})")
-  tracks_norm, latent_tracks, latent_visible = jax.device_get(
-      _condition(tracks, visible, width=width, height=height, stride=config.temporal_stride))
+  with on_host():
+    tracks_norm, latent_tracks, latent_visible = jax.device_get(
+        _condition(tracks, visible, width=width, height=height, stride=config.temporal_stride))
   batch = dict(tracks=tracks, tracks_norm=tracks_norm, visible=visible, latent_tracks=latent_tracks,
                latent_visible=latent_visible, category=_stack_same(samples, "category"))
   for field, dtype in (("mode", np.int32), ("num_tracks", np.int32), ("dataset", np.int32),
@@ -392,8 +423,13 @@ def build(specs: Sequence[DatasetSpec], config: PipelineConfig) -> grain.IterDat
                                              config, cache))
   encode = None if config.codec is None else jax.jit(config.codec.encode)
   read = grain.ReadOptions(num_threads=config.num_threads, prefetch_buffer_size=config.prefetch)
-  return mixed.to_iter_dataset(read).batch(config.batch_size, drop_remainder=config.drop_remainder,
-                                           batch_fn=functools.partial(collate, config=config, encode=encode))
+  batched = mixed.to_iter_dataset(read).batch(config.batch_size, drop_remainder=config.drop_remainder,
+                                              batch_fn=functools.partial(collate, config=config, encode=encode))
+  if not config.batch_prefetch:
+    return batched
+  # Collated on a background thread; grain records the reader's state with every buffered batch, so
+  # get_state() is that of the last batch handed out (a resume neither skips nor repeats one).
+  return grain.experimental.ThreadPrefetchIterDataset(batched, prefetch_buffer_size=config.batch_prefetch)
 
 
 def make_iterator(specs: Sequence[DatasetSpec], config: PipelineConfig, state: dict | None = None):

@@ -19,6 +19,7 @@ Both return float32 numpy arrays on the host: the context enters the jitted step
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import re
 import zlib
@@ -45,6 +46,16 @@ def _positions(length: int, dim: int) -> np.ndarray:
 
 
 @dataclasses.dataclass(frozen=True)
+@functools.lru_cache(maxsize=65536)
+def _word_vector(word: str, dim: int) -> np.ndarray:
+  """A word's vector, N(0, 1/dim) seeded by its CRC-32 (cached: the loop encodes every batch's captions,
+  and a generator per word costs more than the rest of the encoding). Read-only, as it is shared."""
+  rng = np.random.default_rng(zlib.crc32(word.encode("utf-8")))
+  vector = rng.standard_normal(dim) / math.sqrt(dim)
+  vector.flags.writeable = False
+  return vector
+
+
 class HashedTextEncoder:
   """`encode(captions) -> [B, length, dim]` float32: word vectors N(0, 1/dim) + 0.5 * position codes;
   rows after the last word are zero (the DiT pads its context with zeros to text_len, as Wan does).
@@ -59,8 +70,7 @@ class HashedTextEncoder:
         raise ValueError(f"HashedTextEncoder.{name}: expected a positive integer, got {value!r}")
 
   def word_vector(self, word: str) -> np.ndarray:
-    rng = np.random.default_rng(zlib.crc32(word.encode("utf-8")))
-    return rng.standard_normal(self.dim) / math.sqrt(self.dim)
+    return _word_vector(word, int(self.dim))
 
   def encode(self, captions: Sequence[str]) -> np.ndarray:
     if isinstance(captions, str):

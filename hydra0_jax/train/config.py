@@ -66,6 +66,7 @@ def base_config() -> ml_collections.ConfigDict:
   c.data.probs = sampling.DEFAULT_PROBS  # flow modes none / embodiment / object / all (DESIGN §1.2)
   c.data.num_threads = 2
   c.data.prefetch = 4
+  c.data.batch_prefetch = 2  # collated batches kept ready by a background thread (0: none)
   c.data.cache_gb = 0.0  # keep this many GiB of decoded windows in host memory (small corpora: all of it)
   c.data.eval_splits = ("val", "test")  # held-out windows of the training embodiments
   c.data.heldout_splits = ("train", "val", "test")  # windows of held-out embodiments (zero-shot), any split
@@ -329,7 +330,8 @@ def make_pipeline_config(c: ml_collections.ConfigDict, codec, model: world.World
       temporal_stride=codec.temporal_stride, codec=None, include_video=True,  # encoded on the device
       cache_bytes=int(float(d.cache_gb) * 2**30),
       action_dim=model.action_dim if model.condition == "native_action" else None,
-      robot_targets=robot_targets(c) if stage(c) == "wam" else None, num_threads=int(d.num_threads), prefetch=int(d.prefetch), **overrides)
+      robot_targets=robot_targets(c) if stage(c) == "wam" else None, num_threads=int(d.num_threads), prefetch=int(d.prefetch),
+      batch_prefetch=int(d.batch_prefetch), **overrides)
 
 
 def make_sample_settings(c: ml_collections.ConfigDict, **overrides) -> SampleSettings:

@@ -230,12 +230,16 @@ def test_same_seed_same_batches_other_seed_differs(roots):
   specs = [pipeline.DatasetSpec(roots[0]), pipeline.DatasetSpec(roots[1])]
   first = take(pipeline.make_iterator(specs, config()), 4)
   assert_batches_equal(first, take(pipeline.make_iterator(specs, config(num_threads=0)), 4))
+  # Collated on the consumer's thread (no batch prefetch): the same batches.
+  assert_batches_equal(first, take(pipeline.make_iterator(specs, config(num_threads=0, batch_prefetch=0)), 4))
   other = take(pipeline.make_iterator(specs, config(seed=4)), 4)
   assert any(not np.array_equal(x["record"], y["record"]) or not np.array_equal(x["mode"], y["mode"])
              for x, y in zip(first, other))
 
 
 def test_resume_from_saved_state(roots):
+  # With the default batch prefetch the reader runs ahead of what was handed out; the saved state is
+  # that of the last batch taken.
   specs = [pipeline.DatasetSpec(roots[0], weight=3.0), pipeline.DatasetSpec(roots[1])]
   uninterrupted = pipeline.make_iterator(specs, config())
   take(uninterrupted, 3)
@@ -248,14 +252,14 @@ def test_resume_from_saved_state(roots):
 def test_window_cache_gives_the_same_batches_and_skips_decoding(roots, monkeypatch):
   specs = [pipeline.DatasetSpec(roots[1])]  # 6 windows: two epochs in 3 batches of 4
   expected = take(pipeline.make_iterator(specs, config(num_threads=0)), 3)
-  calls = []
+  calls = []  # counted without the batch prefetch (it reads ahead of what is taken)
   original = windows.load_window
   monkeypatch.setattr(windows, "load_window", lambda *a, **k: calls.append(a[1]["window_index"]) or original(*a, **k))
-  got = take(pipeline.make_iterator(specs, config(num_threads=0, cache_bytes=2**30)), 3)
+  got = take(pipeline.make_iterator(specs, config(num_threads=0, cache_bytes=2**30, batch_prefetch=0)), 3)
   assert_batches_equal(expected, got)
   assert len(calls) == 6  # every window decoded once, the second epoch served from memory
   calls.clear()
-  take(pipeline.make_iterator(specs, config(num_threads=0, cache_bytes=1)), 3)
+  take(pipeline.make_iterator(specs, config(num_threads=0, cache_bytes=1, batch_prefetch=0)), 3)
   assert len(calls) == 12  # a cache too small for one window keeps nothing
 
 

@@ -45,7 +45,6 @@ def _positions(length: int, dim: int) -> np.ndarray:
   return codes
 
 
-@dataclasses.dataclass(frozen=True)
 @functools.lru_cache(maxsize=65536)
 def _word_vector(word: str, dim: int) -> np.ndarray:
   """A word's vector, N(0, 1/dim) seeded by its CRC-32 (cached: the loop encodes every batch's captions,
@@ -56,6 +55,7 @@ def _word_vector(word: str, dim: int) -> np.ndarray:
   return vector
 
 
+@dataclasses.dataclass(frozen=True)
 class HashedTextEncoder:
   """`encode(captions) -> [B, length, dim]` float32: word vectors N(0, 1/dim) + 0.5 * position codes;
   rows after the last word are zero (the DiT pads its context with zeros to text_len, as Wan does).

@@ -27,6 +27,9 @@ THREADS=${THREADS:-$(( $(nproc) / n > 1 ? $(nproc) / n : 1 ))}
 FRACTION=${FRACTION:-$(python3 -c "print(round(0.9 / $n, 3))")}
 mkdir -p "$RESULTS"
 export MUJOCO_GL=${MUJOCO_GL:-egl} PYTHONUNBUFFERED=1
+# Compiled executables persist between chained calls on one warm machine: a resumed run loads its step and
+# sampler instead of compiling them again.
+export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-$PWD/runs/jax-cache}
 
 start=$(date +%s)
 have=$(ls runs/data/small/episodes 2>/dev/null | wc -l || true)

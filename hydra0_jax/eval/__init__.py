@@ -1,3 +1,6 @@
 """Evaluation (paper §4 "Metrics"; DESIGN §1.9): full-reference metrics and track EPE (`metrics`), the
-tracker-based object / gripper EPE of generated video and its tracker floor (`tracking`), and the
-qualitative panels of the paper's figures (`panels`)."""
+perceptual distance LPIPS with AlexNet / VGG16 trunks (`lpips`), the distribution metrics FVD on I3D
+features (`fvd`) and FID on Inception-v3 pool features (`fid`), both through the Fréchet distance of
+`frechet`, the tracker-based object / gripper EPE of generated video and its tracker floor (`tracking`),
+the qualitative panels of the paper's figures (`panels`), paired run comparisons (`compare`) and policy
+evaluation in the world model (`policy`, `policies`, `judge`, `policy_stats`)."""

@@ -12,7 +12,7 @@ paired by position, with a warning. For every split and metric both runs report 
 gripper / robot / object EPE of the final evaluation; not the still-frame, floor and static references,
 which do not depend on the run): the mean difference A - B with a Student-t confidence interval over the
 windows both score (an EPE pool empty in a window is skipped there), and how many windows A wins
-(higher PSNR / SSIM, lower EPE). Prints JSON lines.
+(higher PSNR / SSIM, lower LPIPS / EPE). Prints JSON lines.
 """
 
 from __future__ import annotations
@@ -29,7 +29,8 @@ from scipy import stats
 from hydra0_jax.data.files import fail, read_json
 
 HIGHER_IS_BETTER = ("psnr", "ssim")
-LOWER_IS_BETTER = tuple(f"{kind}_{pool}" for pool in ("gripper", "robot", "object") for kind in ("epe", "epe480"))
+LOWER_IS_BETTER = ("lpips",) + tuple(f"{kind}_{pool}" for pool in ("gripper", "robot", "object")
+                                     for kind in ("epe", "epe480"))
 METRICS = HIGHER_IS_BETTER + LOWER_IS_BETTER
 
 

@@ -12,6 +12,9 @@ from the window's first frame; frames 1.. are scored:
 
 - PSNR and SSIM (eval/metrics.py) of the generated against the ground-truth frames, and of the first
   frame held still (`*_still`: the reference a world model has to beat);
+- at the end (`final`), LPIPS (eval/lpips.py, the trunk `eval.lpips`; lower is better) of the same pairs,
+  with its still-frame reference `lpips_still`; where no LPIPS weights are found it is left out with a
+  warning (eval/lpips.py says where it looks), and `eval.lpips = ""` turns it off;
 - at the end (`final`), the paper's gripper / object EPE and the whole robot's: the generated video is
   tracked from the ground-truth frame-0 positions with the fallback tracker and compared with the exact
   ground-truth tracks of the corpus (every embodiment and object track of the window, not just the
@@ -44,6 +47,7 @@ from jax.sharding import NamedSharding, PartitionSpec
 from hydra0_jax import rollout as rollout_lib
 from hydra0_jax.data import layout, pipeline, windows
 from hydra0_jax.data.video_io import write_mp4
+from hydra0_jax.eval import lpips as lpips_lib
 from hydra0_jax.eval import metrics, panels, tracking
 from hydra0_jax.flow import sampling
 from hydra0_jax.train import config as config_lib
@@ -64,6 +68,22 @@ def held_out_embodiments(root: str) -> set[str]:
 
 
 _ENCODE = jax.jit(lambda codec, video: codec.encode(video))  # the codec (a pytree) is an argument
+
+
+def window_scores(generated: np.ndarray, gt: np.ndarray, lpips_params=None) -> dict[str, np.ndarray]:
+  """Per-window scores of uint8 videos `[N, T, H, W, 3]` over frames 1.. (frame 0 is the given one): PSNR,
+  SSIM and (with `lpips_params`) LPIPS of the generated frames and of the first frame held still, each the
+  mean over the frames, `[N]`."""
+  still = np.broadcast_to(gt[:, :1], gt[:, 1:].shape)
+  scores = {"psnr": metrics.psnr(generated[:, 1:], gt[:, 1:], data_range=255.0).mean,
+            "ssim": metrics.ssim(generated[:, 1:], gt[:, 1:], data_range=255.0).mean,
+            "psnr_still": metrics.psnr(still, gt[:, 1:], data_range=255.0).mean,
+            "ssim_still": metrics.ssim(still, gt[:, 1:], data_range=255.0).mean}
+  if lpips_params is not None:  # one window at a time: [T, H, W, 3] through the trunk bounds the memory
+    for name, video in (("lpips", generated[:, 1:]), ("lpips_still", still)):
+      scores[name] = np.asarray([lpips_lib.lpips_video(lpips_params, video[i], gt[i, 1:]).mean
+                                 for i in range(len(gt))], np.float64)
+  return {k: np.asarray(v, np.float64).reshape(-1) for k, v in scores.items()}
 
 
 def window_id(name: str, record: dict) -> str:
@@ -93,7 +113,20 @@ class Evaluator:
     self.sample_dir = os.path.join(workdir, "samples")
     self.settings = config_lib.make_sample_settings(self.config)
     self._windows = None
+    self._lpips = None  # loaded on the first final evaluation; False: not available (warned once)
     self._rollout = rollout_lib.make_rollout(job.model, job.codec, self.settings)
+
+  def _lpips_params(self):
+    net = str(self.config.eval.get("lpips", ""))
+    if not net:
+      return None
+    if self._lpips is None:
+      try:
+        self._lpips = lpips_lib.load_lpips(net)
+      except ValueError as err:
+        warnings.warn(f"eval.lpips = {net!r}: LPIPS not computed: {err}", stacklevel=2)
+        self._lpips = False
+    return self._lpips or None
 
   def _load(self) -> dict[str, dict]:
     """split -> {"batch": collated pipeline batch, "flows": the windows' full ground-truth flows
@@ -144,14 +177,15 @@ class Evaluator:
       key = jax.random.fold_in(jax.random.key(int(c.seed) + 1), step)
       generated = np.asarray(jax.device_get(rollout_lib.to_uint8(self._rollout(params, key=key, **inputs))))
       gt = np.asarray(video, np.uint8)
-      psnr = metrics.psnr(generated[:, 1:], gt[:, 1:], data_range=255.0).mean
-      ssim = metrics.ssim(generated[:, 1:], gt[:, 1:], data_range=255.0).mean
-      # The reference a world model must beat: the first frame held still.
-      still = np.broadcast_to(gt[:, :1], gt[:, 1:].shape)
-      scores = {"psnr": psnr, "ssim": ssim, "psnr_still": metrics.psnr(still, gt[:, 1:], data_range=255.0).mean,
-                "ssim_still": metrics.ssim(still, gt[:, 1:], data_range=255.0).mean}
+      # Beside each score its reference a world model must beat: the first frame held still (`*_still`).
+      lpips_params = self._lpips_params() if final else None
+      if lpips_params is not None and min(gt.shape[2:4]) < lpips_lib.min_size(lpips_lib.net_of(lpips_params)):
+        warnings.warn(f"{split}: frames {gt.shape[3]} x {gt.shape[2]} are below LPIPS' smallest "
+                      f"({lpips_lib.min_size(lpips_lib.net_of(lpips_params))} px a side): LPIPS not computed",
+                      stacklevel=2)
+        lpips_params = None
+      scores = window_scores(generated, gt, lpips_params)
       for name, per_window in scores.items():
-        per_window = np.asarray(per_window, np.float64).reshape(-1)
         results[f"{split}/{name}"] = float(np.mean(per_window))
         # Per window (the same windows for every run of a corpus: two runs compare pair by pair).
         results[f"{split}/{name}_windows"] = [float(v) for v in per_window]

@@ -39,7 +39,7 @@ flow-demo: install
 
 test: install
 	HYDRA0_ROBOT_ASSETS=$${HYDRA0_ROBOT_ASSETS:-$(VENV)/robot-assets} \
-	HYDRA0_METRIC_ASSETS=$${HYDRA0_METRIC_ASSETS:-$(VENV)/metric-assets} $(BIN)/python -m pytest -q tests
+	HYDRA0_METRIC_ASSETS=$${HYDRA0_METRIC_ASSETS:-$(VENV)/metric-assets} $(BIN)/python -m pytest -q --durations=30 tests
 
 bench-flow: install
 	$(BIN)/python -m hydra0_jax.bench flow

@@ -32,7 +32,7 @@ $(BIN)/.installed: pyproject.toml requirements/cpu-py311.txt
 install: sysdeps $(BIN)/.installed
 
 demo: install
-	$(BIN)/python -m hydra0_jax.train --config configs/demo.py
+	HYDRA0_METRIC_ASSETS=$${HYDRA0_METRIC_ASSETS:-$(VENV)/metric-assets} $(BIN)/python -m hydra0_jax.train --config configs/demo.py
 
 flow-demo: install
 	$(BIN)/python -m hydra0_jax.flow.demo --out runs/flow_demo

@@ -13,7 +13,8 @@ must have evaluated the same windows (`<split>/window_ids`, as eval/compare.py p
 error naming both. Columns: PSNR and SSIM (higher is better), LPIPS, object, gripper and robot EPE, FVD
 (lower is better); a cell is the mean over the windows where that score exists, +- the standard error of
 that mean (sample standard deviation / sqrt(n)), and "-" where no evaluation has it (an evaluation without
-LPIPS weights, a corpus without end-effector flags, FVD before a run of `eval.fvd`). EPE is in pixels of the
+LPIPS weights, a corpus without end-effector flags, an evaluation without `eval.fvd`; FVD is one number per split, no
+standard error). EPE is in pixels of the
 evaluated frames, or with `--epe480` rescaled to a 480-pixel short side (the paper's unit).
 
 Prints the markdown table; `--out` also writes it (atomically), `--json` the numbers.
@@ -36,7 +37,7 @@ COLUMNS = (("PSNR ↑", "psnr", "higher"), ("SSIM ↑", "ssim", "higher"), ("LPI
            ("object EPE ↓", "epe_object", "lower"), ("gripper EPE ↓", "epe_gripper", "lower"),
            ("robot EPE ↓", "epe_robot", "lower"), ("FVD ↓", "fvd", "lower"))
 # Reference rows: (label, prefix or suffix applied to a metric key, the metrics that reference has).
-REFERENCES = (("first frame held still", "{}_still", ("psnr", "ssim", "lpips")),
+REFERENCES = (("first frame held still", "{}_still", ("psnr", "ssim", "lpips", "fvd")),
               ("every track kept at frame 0 (static)", "static_{}", ("epe_object", "epe_gripper", "epe_robot")),
               ("tracker on the ground truth (floor)", "floor_{}", ("epe_object", "epe_gripper", "epe_robot")))
 

@@ -163,6 +163,7 @@ def base_config() -> ml_collections.ConfigDict:
   c.eval.guidance = 0.0
   c.eval.use_ema = True
   c.eval.flow_epe = True  # track generated videos from the GT frame-0 points (gripper / object EPE)
+  c.eval.fvd = False  # final FVD per split (eval/fvd.py: I3D of 16-frame clips; slow on CPU, needs its weights)
   c.eval.lpips = "alex"  # final LPIPS trunk: alex | vgg | "" (none); weights: eval/lpips.py (left out if not found)
   return c
 

@@ -12,6 +12,10 @@ from the window's first frame; frames 1.. are scored:
 
 - PSNR and SSIM (eval/metrics.py) of the generated against the ground-truth frames, and of the first
   frame held still (`*_still`: the reference a world model has to beat);
+- at the end with `eval.fvd`, FVD (eval/fvd.py: I3D logits of the 16-frame clips of every window) of the
+  generated against the ground-truth windows of the split, and of the first frame held still
+  (`fvd_still`), with the clip count (`fvd_clips`); one number per split, not per window (a distance
+  between distributions: a few hundred clips give a biased, rank-deficient estimate, see eval/fvd.py);
 - at the end (`final`), LPIPS (eval/lpips.py, the trunk `eval.lpips`; lower is better) of the same pairs,
   with its still-frame reference `lpips_still`; where no LPIPS weights are found it is left out with a
   warning (eval/lpips.py says where it looks), and `eval.lpips = ""` turns it off;
@@ -86,6 +90,20 @@ def window_scores(generated: np.ndarray, gt: np.ndarray, lpips_params=None) -> d
   return {k: np.asarray(v, np.float64).reshape(-1) for k, v in scores.items()}
 
 
+def fvd_scores(generated: np.ndarray, gt: np.ndarray, i3d) -> dict[str, float]:
+  """FVD of uint8 videos `[N, T, H, W, 3]` against the ground truth, and of the first frame held still
+  (the still reference), from `i3d` (an `eval.fvd.I3D`: its clips, features and Fréchet distance)."""
+  from hydra0_jax.eval import fvd as fvd_lib  # noqa: PLC0415
+
+  def stats(name, videos):
+    return i3d.accumulate(fvd_lib.FeatureStats(name), videos)
+
+  real = stats("FVD ground-truth clips", gt)
+  still = np.broadcast_to(gt[:, :1], gt.shape)
+  return {"fvd": fvd_lib.fvd_from_stats(real, stats("FVD generated clips", generated)),
+          "fvd_still": fvd_lib.fvd_from_stats(real, stats("FVD still clips", still)), "fvd_clips": int(real.count)}
+
+
 def window_id(name: str, record: dict) -> str:
   """A window's id, stable across runs of one corpus: `<dataset>/<episode>/<camera>/<start>:<stop>` (the
   dataset as the pipeline names it, the root's folder name; frames of the index's resampled stream)."""
@@ -114,6 +132,7 @@ class Evaluator:
     self.settings = config_lib.make_sample_settings(self.config)
     self._windows = None
     self._lpips = None  # loaded on the first final evaluation; False: not available (warned once)
+    self._i3d = None  # the same for FVD's I3D
     self._rollout = rollout_lib.make_rollout(job.model, job.codec, self.settings)
 
   def _lpips_params(self):
@@ -127,6 +146,19 @@ class Evaluator:
         warnings.warn(f"eval.lpips = {net!r}: LPIPS not computed: {err}", stacklevel=2)
         self._lpips = False
     return self._lpips or None
+
+  def _fvd_extractor(self):
+    if not bool(self.config.eval.get("fvd", False)):
+      return None
+    if self._i3d is None:
+      from hydra0_jax.eval import fvd as fvd_lib  # noqa: PLC0415
+
+      try:
+        self._i3d = fvd_lib.I3D()
+      except ValueError as err:
+        warnings.warn(f"eval.fvd: FVD not computed: {err}", stacklevel=2)
+        self._i3d = False
+    return self._i3d or None
 
   def _load(self) -> dict[str, dict]:
     """split -> {"batch": collated pipeline batch, "flows": the windows' full ground-truth flows
@@ -193,6 +225,9 @@ class Evaluator:
       results[f"{split}/window_ids"] = list(item["ids"])  # eval/compare.py pairs runs by these
       if final and c.eval.flow_epe:
         results.update(_flow_epe(split, generated, gt, flows))
+      i3d = self._fvd_extractor() if final else None
+      if i3d is not None:
+        results.update({f"{split}/{k}": v for k, v in fvd_scores(generated, gt, i3d).items()})
       if jax.process_index() == 0:
         os.makedirs(self.sample_dir, exist_ok=True)
         rows = [panels.panel(gt[i], generated[i], batch["tracks"][i], batch["visible"][i], batch["category"][i],

@@ -357,3 +357,33 @@ def test_missing_weights_name_every_place_and_the_command(clean_env, monkeypatch
   (clean_env / "notes.txt").write_text("not weights")
   with pytest.raises(ValueError, match=r"weights: expected a .safetensors file, the i3d-kinetics-400 .ckpt pickle"):
     fvd.load_i3d_weights(clean_env / "notes.txt")
+
+
+def test_the_trainers_fvd_scores_with_a_stub_extractor():
+  """train/evaluate.py's FVD wiring: every 16-frame clip of the generated, ground-truth and still videos
+  through the extractor, the distances against the ground truth's, the clip count (an extractor of 3 simple
+  clip statistics instead of I3D: the CPU cannot afford 224-pixel I3D here)."""
+  from hydra0_jax.eval import fvd as fvd_lib  # noqa: PLC0415
+  from hydra0_jax.eval import frechet  # noqa: PLC0415
+  from hydra0_jax.train.evaluate import fvd_scores  # noqa: PLC0415
+
+  class Stub(fvd_lib.I3D):
+    def __init__(self):  # no weights
+      self.batch_size = 4
+
+    def features(self, clips, *, output="logits"):
+      x = np.asarray(clips, np.float64)
+      return np.stack([x.mean(axis=(1, 2, 3, 4)), x[:, -1].std(axis=(1, 2, 3)), (x[:, -1] - x[:, 0]).mean(axis=(1, 2, 3))], 1)
+
+  rng = np.random.default_rng(3)
+  gt = rng.integers(0, 256, (3, 33, 8, 8, 3), dtype=np.uint8)  # 2 clips a window (frames 0-15, 16-31)
+  generated = np.clip(gt.astype(int) + rng.integers(-60, 61, gt.shape), 0, 255).astype(np.uint8)
+  still = np.broadcast_to(gt[:, :1], gt.shape)
+  clips = lambda v: np.concatenate([np.stack([w[0:16], w[16:32]]) for w in v])  # noqa: E731
+  stub = Stub()
+  got = fvd_scores(generated, gt, stub)
+  assert got["fvd_clips"] == 6
+  want = frechet.frechet_distance_features(stub.features(clips(gt)), stub.features(clips(generated)))
+  np.testing.assert_allclose(got["fvd"], want, rtol=1e-9)
+  want_still = frechet.frechet_distance_features(stub.features(clips(gt)), stub.features(clips(still)))
+  np.testing.assert_allclose(got["fvd_still"], want_still, rtol=1e-9)

@@ -47,7 +47,7 @@ _KEYS = {
 
 def load_tracks(path, *, layout: str = "auto", width: int | None = None, height: int | None = None,
                 threshold: float | None = None, visibility_path=None, grid: tuple[int, int] = (128, 128),
-                sampling: str = "bilinear") -> ActionFlow:
+                sampling: str = "bilinear", points=None) -> ActionFlow:
   """Reads tracks from a file into an `ActionFlow` (category 0 scene until labelled).
 
   layout: "cotracker" (tracks [T, N, 2] or [1, T, N, 2] + visibility, optional confidence),
@@ -56,6 +56,8 @@ def load_tracks(path, *, layout: str = "auto", width: int | None = None, height:
   width/height: the video size; required for CoTracker files that do not store it, checked otherwise.
   threshold: visibility threshold; None means 0.6 on vis * conf (0.9 on vis alone for CoTracker
   probabilities without confidence). visibility_path: a `.npy` of visibility for a `.npy` tracks file.
+  points: AllTracker only: `[N, 2]` frame-0 positions (DESIGN §3 pixels) to sample the dense flows at instead
+  of the `grid` (e.g. the query points of an evaluation, eval/tracking.py `ImportedTracks`).
   """
   source = os.fspath(path)
   arrays = _read_arrays(source)
@@ -73,7 +75,7 @@ def load_tracks(path, *, layout: str = "auto", width: int | None = None, height:
   if layout == "cotracker":
     return _cotracker_flow(arrays, source, width, height, threshold)
   if layout == "alltracker":
-    return _alltracker_flow(arrays, source, width, height, threshold, grid, sampling)
+    return _alltracker_flow(arrays, source, width, height, threshold, grid, sampling, points)
   raise ValueError(f"layout: expected 'cotracker', 'alltracker', 'native' or 'auto', got {layout!r}")
 
 
@@ -220,7 +222,7 @@ def _dense_maps(arrays, source: str, key: str) -> np.ndarray:
   return maps
 
 
-def _alltracker_flow(arrays, source, width, height, threshold, grid, sampling) -> ActionFlow:
+def _alltracker_flow(arrays, source, width, height, threshold, grid, sampling, points=None) -> ActionFlow:
   flows = _finite(_dense_maps(arrays, source, "flows"), source, "flows")
   visconf = _dense_maps(arrays, source, "visconf")
   if visconf.shape != flows.shape:
@@ -228,8 +230,14 @@ def _alltracker_flow(arrays, source, width, height, threshold, grid, sampling) -
   visconf = _probabilities(visconf, source, "visconf")
   h, w = flows.shape[2:]
   size = _image_size(arrays, source, width, height, (w, h))
-  rows, cols = _grid_shape(grid)
-  query = _grid_points(h, w, rows, cols)
+  if points is None:
+    rows, cols = _grid_shape(grid)
+    query = _grid_points(h, w, rows, cols)
+  else:
+    query = np.asarray(points, np.float64)
+    if query.ndim != 2 or query.shape[-1] != 2 or not np.isfinite(query).all():
+      raise ValueError(f"points: expected finite [N, 2] (x, y) pixels to sample {source} at, got shape "
+                       f"{query.shape}")
   corners = _corner_weights(query, w, h, sampling)
   flow_at = sum(weight[None, None] * flows[:, :, yi, xi] for yi, xi, weight in corners)  # [T, 2, N]
   # The product is sampled (not vis and conf separately), matching the per-pixel vis * conf rule.

@@ -196,3 +196,51 @@ def test_flow_epe_bad_inputs():
     tracking.flow_epe(video[:1], gt_tracks[:1], gt_visible[:1], category)
   with pytest.raises(ValueError, match=r"flow_epe: end_effector: expected bool of shape \(29,\)"):
     tracking.flow_epe(video, gt_tracks, gt_visible, category, end_effector=end_effector[:3])
+
+
+def _dense_flows(offsets=None):
+  """AllTracker-style flows from frame 0 `[T, 2, H, W]` of `render(offsets)`: each square's frame-0 pixels
+  move with its corner, the background stays."""
+  flows = np.zeros((T, 2, H, W), np.float32)
+  for name in SQUARES:
+    corners = _corners(name, (offsets or {}).get(name, (0, 0)))
+    x0, y0 = corners[0]
+    flows[:, :, y0:y0 + SIDE, x0:x0 + SIDE] = (corners - corners[0]).astype(np.float32)[:, :, None, None]
+  return flows
+
+
+def test_imported_tracks_cotracker_and_alltracker_files(tmp_path):
+  """`ImportedTracks`: the generated video's CoTracker tracks of the queried points (CoTracker's pixel
+  convention, half a pixel off ours) and the ground truth's AllTracker flows sampled at the queries give the
+  EPE of what the files say, exactly: no tracker noise is left between a file and the score."""
+  offset = np.asarray([3.0, -2.0])
+  gt_video, generated = render(), render(offsets={"object": (3, -2)})
+  gt_tracks, gt_visible, category, end_effector = ground_truth()
+  moved = gt_tracks.copy()
+  moved[1:, category == OBJECT] += offset
+  queried = category != SCENE  # the points in a pool (all visible at frame 0): the file tracks those only
+  moved = moved[:, queried]
+  np.savez(tmp_path / "w0.generated.npz", tracks=moved[None] - 0.5, visibility=np.ones((1,) + moved.shape[:2], bool))
+  np.savez(tmp_path / "w0.gt.npz", flows=_dense_flows(), visconf=np.ones((T, 2, H, W), np.float32))
+  tracker = tracking.make_tracker(str(tmp_path))
+  record = tracking.window_epe(generated, gt_video, gt_tracks, gt_visible, category, end_effector=end_effector,
+                               tracker=tracker, name="w0.")
+  assert record["epe_object"] == pytest.approx(np.hypot(*offset), abs=1e-5)
+  assert record["epe_gripper"] == pytest.approx(0.0, abs=1e-5) and record["epe_robot"] == pytest.approx(0.0, abs=1e-5)
+  for pool in ("gripper", "robot", "object"):  # the dense flows are the exact motion of the squares
+    assert record[f"floor_epe_{pool}"] == pytest.approx(0.0, abs=1e-4)
+  # The fallback tracker on the same pair agrees to its own error.
+  lk = tracking.window_epe(generated, gt_video, gt_tracks, gt_visible, category, end_effector=end_effector)
+  assert lk["epe_object"] == pytest.approx(record["epe_object"], abs=0.1)
+  assert isinstance(tracking.make_tracker(""), tracking.LucasKanade)
+  # Bad input names the file and what it expected.
+  with pytest.raises(ValueError, match=r"w1.generated.npz: expected the tracks of video 'w1.generated'"):
+    tracking.window_epe(generated, gt_video, gt_tracks, gt_visible, category, tracker=tracker, name="w1.")
+  np.savez(tmp_path / "w2.generated.npz", tracks=moved[:, :5] - 0.5, visibility=np.ones((T, 5), bool))
+  with pytest.raises(ValueError, match=r"w2.generated.npz: tracks: expected \[T, N, 2\] = \[10, 27, 2\]"):
+    tracking.window_epe(generated, gt_video, gt_tracks, gt_visible, category, tracker=tracker, name="w2.")
+  np.savez(tmp_path / "w3.generated.npz", tracks=moved + 5.0, visibility=np.ones(moved.shape[:2], bool))
+  with pytest.raises(ValueError, match=r"w3.generated.npz: tracks\[0\]: expected the queried points"):
+    tracking.window_epe(generated, gt_video, gt_tracks, gt_visible, category, tracker=tracker, name="w3.")
+  with pytest.raises(ValueError, match="tracks folder .*nowhere: expected a folder"):
+    tracking.make_tracker(str(tmp_path / "nowhere"))

@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 export MUJOCO_GL ?= egl
 export PYTHONUNBUFFERED := 1
 
-.PHONY: demo flow-demo test bench-flow sysdeps install clean
+.PHONY: demo flow-demo test bench-flow sysdeps test-sysdeps install clean
 
 # Debian packages for offscreen MuJoCo rendering through EGL (Mesa on CPU machines).
 sysdeps:
@@ -13,6 +13,12 @@ sysdeps:
 	if [ -n "$$missing" ]; then \
 	  echo "installing$$missing"; SUDO=""; [ "$$(id -u)" = 0 ] || SUDO=sudo; \
 	  $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq $$missing; fi
+
+# The headless browser the evaluation page's test renders it in (tests/eval/test_runner.py); tests only.
+test-sysdeps: sysdeps
+	@if ! command -v chromium-headless-shell >/dev/null 2>&1 && ! command -v chromium >/dev/null 2>&1; then \
+	  echo "installing chromium-headless-shell"; SUDO=""; [ "$$(id -u)" = 0 ] || SUDO=sudo; \
+	  $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq chromium-headless-shell; fi
 
 $(BIN)/.installed: pyproject.toml requirements/cpu-py311.txt
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -37,7 +43,7 @@ demo: install
 flow-demo: install
 	$(BIN)/python -m hydra0_jax.flow.demo --out runs/flow_demo
 
-test: install
+test: install test-sysdeps
 	HYDRA0_ROBOT_ASSETS=$${HYDRA0_ROBOT_ASSETS:-$(VENV)/robot-assets} \
 	HYDRA0_METRIC_ASSETS=$${HYDRA0_METRIC_ASSETS:-$(VENV)/metric-assets} $(BIN)/python -m pytest -q --durations=30 tests
 

@@ -117,7 +117,11 @@ def table(evaluations: list[tuple[str, dict]], splits=("val", "heldout"), *, epe
   return out
 
 
-def _format(c: dict | None, key: str) -> str:
+SPLIT_NAMES = {"val": "val (training embodiments)", "heldout": "held-out embodiment"}
+
+
+def format_cell(c: dict | None, key: str) -> str:
+  """A cell's text: "mean ± s.e." (3 decimals for SSIM / LPIPS, 2 otherwise), "-" when absent."""
   if c is None:
     return "-"
   digits = 3 if key in ("ssim", "lpips") else 2
@@ -127,7 +131,7 @@ def _format(c: dict | None, key: str) -> str:
 
 def markdown(tables: dict, *, epe480: bool = False) -> str:
   """The tables as markdown, one per split, columns only where some row has a value."""
-  names = {"val": "val (training embodiments)", "heldout": "held-out embodiment"}
+  names = SPLIT_NAMES
   parts = []
   for split, t in tables.items():
     columns = [(h, k) for h, k, _ in COLUMNS if any(r[1].get(k) is not None for r in t["rows"])]
@@ -136,9 +140,15 @@ def markdown(tables: dict, *, epe480: bool = False) -> str:
     lines = [f"{title} (mean ± standard error over windows; EPE in {unit})", "",
              "| | " + " | ".join(h for h, _ in columns) + " |", "|---|" + "---|" * len(columns)]
     for label, row in t["rows"]:
-      lines.append(f"| {label} | " + " | ".join(_format(row.get(k), k) for _, k in columns) + " |")
+      lines.append(f"| {label} | " + " | ".join(format_cell(row.get(k), k) for _, k in columns) + " |")
     parts.append("\n".join(lines))
   return "\n\n".join(parts) + "\n"
+
+
+def tables_json(tables: dict) -> dict:
+  """The tables as JSON: {split: {"windows", "rows": [{"label", <metric>: cell or None}]}}."""
+  return {split: {"windows": t["windows"], "rows": [{"label": label, **row} for label, row in t["rows"]]}
+          for split, t in tables.items()}
 
 
 def main(argv=None) -> int:
@@ -164,8 +174,7 @@ def main(argv=None) -> int:
   if args.out:
     write_text(args.out, text)
   if args.json:
-    write_json(args.json, {split: {"windows": t["windows"], "rows": [{"label": label, **row} for label, row in t["rows"]]}
-                           for split, t in tables.items()})
+    write_json(args.json, tables_json(tables))
   return 0
 
 

@@ -141,6 +141,22 @@ def _check_video_and_tracks(video, gt_tracks, gt_visible, category, name: str):
   return video, gt_tracks, gt_visible, category
 
 
+def _queried(gt_visible, category, end_effector, pools) -> np.ndarray:
+  in_pool = np.zeros(np.shape(category), bool)
+  for ids in pools.values():
+    in_pool |= np.asarray(pool_mask(category, end_effector, ids))
+  return np.asarray(gt_visible)[0] & in_pool
+
+
+def queried_points(gt_visible, category, end_effector=None, categories=None) -> np.ndarray:
+  """[N] bool: the points `flow_epe` tracks (visible at frame 0, in a pool of `categories`, None: the default
+  pools); an external tracker is given exactly these, in this order (`ImportedTracks`)."""
+  from hydra0_jax.eval.metrics import _check_categories, default_categories  # noqa: PLC0415
+
+  pools = _check_categories(default_categories(end_effector) if categories is None else categories)
+  return _queried(gt_visible, category, end_effector, pools)
+
+
 def flow_epe(generated_video, gt_tracks, gt_visible, category, *,
              categories: Mapping[str, int | Sequence[int]] | None = None, end_effector=None, from_frame: int = 1,
              tracker: Tracker | None = None, name: str = "", **lk_options) -> FlowEPE:
@@ -159,10 +175,7 @@ def flow_epe(generated_video, gt_tracks, gt_visible, category, *,
   t, h, w, _ = video.shape
   pools = check_epe_inputs(gt_tracks, gt_tracks, gt_visible, category, width=w, height=h, from_frame=from_frame,
                            categories=categories, end_effector=end_effector, name="flow_epe")
-  in_pool = np.zeros(category.shape, bool)
-  for ids in pools.values():
-    in_pool |= np.asarray(pool_mask(category, end_effector, ids))
-  queried = gt_visible[0] & in_pool
+  queried = _queried(gt_visible, category, end_effector, pools)
   tracks = np.array(gt_tracks, np.float32)
   visible = np.zeros(gt_visible.shape, bool)
   ids = np.flatnonzero(queried)

@@ -123,6 +123,61 @@ def reference_flow(root: str, record: dict, resolution) -> dict:
           "end_effector": None if data.end_effector is None else np.asarray(data.end_effector, bool)}
 
 
+SPLITS = ("val", "heldout")  # the evaluation splits (module docstring)
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalWindow:
+  """One evaluation window: where it is in the index (`pipeline.load_sample`'s arguments) and its id."""
+
+  spec: pipeline.DatasetSpec
+  name: str  # the dataset's name (its root's folder)
+  dataset: int  # its position in data.roots
+  line: int  # the record's line in the window index
+  record: dict
+  id: str  # window_id
+
+
+def eval_windows(c, tag: str, limit: int) -> list[EvalWindow]:
+  """The first `limit` windows of split `tag` ("val": the `data.eval_splits` of the training embodiments;
+  "heldout": the `data.heldout_splits` of the held-out ones), in index order over `data.roots`."""
+  if tag not in SPLITS:
+    raise ValueError(f"split: expected one of {SPLITS}, got {tag!r}")
+  splits = tuple(c.data.eval_splits) if tag == "val" else tuple(c.data.heldout_splits)
+  out = []
+  for dataset, root in enumerate(c.data.roots):
+    spec = pipeline.DatasetSpec(root=root, split=None, keep_only=bool(c.data.eval_keep_only),
+                                cameras=tuple(c.data.cameras) or None)  # the cameras the run trains on
+    name = os.path.basename(os.path.normpath(root))
+    held = held_out_embodiments(root)
+    for line, record in pipeline.load_records(spec):
+      if len(out) == limit:
+        return out
+      if record["split"] in splits and (record["embodiment_id"] in held) == (tag == "heldout"):
+        out.append(EvalWindow(spec, name, dataset, line, record, window_id(name, record)))
+  return out
+
+
+def load_windows(entries, pcfg, *, with_flows: bool) -> tuple[list, list]:
+  """(pipeline samples, `reference_flow`s (empty unless with_flows)) of `eval_windows` entries."""
+  samples, flows = [], []
+  for e in entries:
+    samples.append(pipeline.load_sample(e.spec, e.name, e.dataset, e.line, e.record, 0, pcfg))
+    if with_flows:
+      flows.append(reference_flow(e.spec.root, e.record, pcfg.resolution))
+      if flows[-1]["end_effector"] is None:
+        warnings.warn(f"{e.spec.root}: tracks.npz: no per-track end_effector flags (a corpus written before they "
+                      f"were recorded): no gripper EPE, the robot and object EPE only", stacklevel=2)
+  return samples, flows
+
+
+def eval_pipeline_config(c, job):
+  """The pipeline settings of evaluation: one window at a time in index order, with its video, conditioned
+  on the robot's own flow only."""
+  pcfg = config_lib.make_pipeline_config(c, job.codec, job.model, batch_size=1, shuffle=False)
+  return dataclasses.replace(pcfg, include_video=True, sampling=sampling.SamplingConfig(probs=EMBODIMENT_ONLY))
+
+
 class Evaluator:
   """`run(state, frozen, step, final) -> {metric: value}` over the fixed evaluation windows."""
 
@@ -166,32 +221,14 @@ class Evaluator:
     if self._windows is not None:
       return self._windows
     c, job = self.config, self.job
-    pcfg = config_lib.make_pipeline_config(c, job.codec, job.model, batch_size=1, shuffle=False)
-    pcfg = dataclasses.replace(pcfg, include_video=True, sampling=sampling.SamplingConfig(probs=EMBODIMENT_ONLY))
+    pcfg = eval_pipeline_config(c, job)
     out = {}
-    for tag, splits, held_out in (("val", tuple(c.data.eval_splits), False),
-                                  ("heldout", tuple(c.data.heldout_splits), True)):
-      samples, flows, ids = [], [], []
-      for dataset, root in enumerate(c.data.roots):
-        spec = pipeline.DatasetSpec(root=root, split=None, keep_only=bool(c.data.eval_keep_only),
-                                    cameras=tuple(c.data.cameras) or None)  # the cameras the run trains on
-        name = os.path.basename(os.path.normpath(root))
-        held = held_out_embodiments(root)
-        for line, record in pipeline.load_records(spec):
-          if len(samples) == int(c.eval.num_windows):
-            break
-          if record["split"] not in splits or (record["embodiment_id"] in held) != held_out:
-            continue
-          samples.append(pipeline.load_sample(spec, name, dataset, line, record, 0, pcfg))
-          ids.append(window_id(name, record))
-          if c.eval.flow_epe:
-            flows.append(reference_flow(root, record, pcfg.resolution))
-            if flows[-1]["end_effector"] is None:
-              warnings.warn(f"{root}: tracks.npz: no per-track end_effector flags (a corpus written before they "
-                            f"were recorded): no gripper EPE, the robot and object EPE only", stacklevel=2)
-      if samples:
+    for tag in SPLITS:
+      entries = eval_windows(c, tag, int(c.eval.num_windows))
+      if entries:
+        samples, flows = load_windows(entries, pcfg, with_flows=bool(c.eval.flow_epe))
         out[tag] = {"batch": pipeline.collate(samples, pcfg, encode=functools.partial(_ENCODE, job.codec)),
-                    "flows": flows, "ids": ids}
+                    "flows": flows, "ids": [e.id for e in entries]}
     self._windows = out
     return out
 

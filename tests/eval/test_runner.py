@@ -181,3 +181,46 @@ def test_the_page_shows_the_table_and_plays_every_video(evaluated):
   # The training curves the run logged (two periodic evaluations), as images the page references.
   for name in ("val_psnr.png", "heldout_ssim.png", "loss.png"):
     assert f'src="plots/{name}"' in dom and (evaluated / "plots" / name).stat().st_size > 1000
+
+
+def test_fvd_over_the_windows_features(run, tmp_path, monkeypatch):
+  """--fvd: each window's clip features are stored as it is scored and the split's FVD is the Fréchet
+  distance of all of them, against the ground truth's, with the still-frame reference (an extractor of 3
+  clip statistics instead of I3D: the CPU cannot afford 224-pixel I3D here; the I3D itself is
+  tests/eval/test_fvd.py's)."""
+  import warnings  # noqa: PLC0415
+
+  from hydra0_jax.eval import frechet, fvd  # noqa: PLC0415
+
+  def stats(clips):
+    x = np.asarray(clips, np.float64)
+    return np.stack([x.mean(axis=(1, 2, 3, 4)), x[:, -1].std(axis=(1, 2, 3)), (x[:, -1] - x[:, 0]).mean(axis=(1, 2, 3))], 1)
+
+  class Stub:
+    def features(self, clips):
+      return stats(clips)
+
+  monkeypatch.setattr(runner.CheckpointEvaluation, "_load_i3d", lambda self: Stub() if self.settings.fvd else None)
+  out = tmp_path / "fvd"
+  argv = ["--checkpoint", run, "--windows", str(WINDOWS), "--batch", str(BATCH), "--panels", "0", "--devices", "1",
+          "--quiet", "--lpips", "none", "--no-epe", "--fvd", "--export-tracking", "--out", str(out)]
+  with warnings.catch_warnings():
+    warnings.simplefilter("ignore", frechet.FewSamplesWarning)
+    assert runner.main(argv) == 0
+    folder = out / "tiny"
+    summary = json.loads((folder / "summary.json").read_text())["eval"]
+    for split in ("val", "heldout"):
+      features = {"generated": [], "gt": [], "still": []}
+      for index in range(summary[f"{split}/windows"]):
+        base = folder / "tracking" / split / f"{index:04d}"
+        gt = _read_video(f"{base}.gt.mp4")
+        for name, video in (("generated", _read_video(f"{base}.generated.mp4")), ("gt", gt),
+                            ("still", np.broadcast_to(gt[:1], gt.shape))):
+          features[name].append(stats(fvd.video_clips(video)))
+      want = {k: np.concatenate(v) for k, v in features.items()}
+      assert summary[f"{split}/fvd_clips"] == len(want["gt"]) >= summary[f"{split}/windows"]
+      assert summary[f"{split}/fvd"] == pytest.approx(frechet.frechet_distance_features(want["gt"], want["generated"]),
+                                                      rel=1e-6)
+      assert summary[f"{split}/fvd_still"] == pytest.approx(frechet.frechet_distance_features(want["gt"], want["still"]),
+                                                            rel=1e-6)
+  assert "| FVD ↓ |" in (out / "report.md").read_text()

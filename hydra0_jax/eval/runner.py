@@ -2,7 +2,8 @@
 
     python -m hydra0_jax.eval --checkpoint RUN[@STEP] [--checkpoint RUN2 ...] [--name NAME ...]
         [--split val,heldout] [--windows 100] [--out DIR] [--batch 8] [--num-steps N] [--no-epe]
-        [--lpips alex|vgg|none] [--fvd] [--tracks DIR] [--export-tracking] [--panels 8] [--devices N]
+        [--lpips alex|vgg|none] [--fvd] [--tracks DIR] [--export-tracking] [--videos-from OUT] [--panels 8]
+        [--devices N]
 
 RUN: a training run's workdir (its latest step, or `@STEP`) or a shipped weights folder. Every checkpoint is
 evaluated on the same windows as the trainer's final evaluation (train/evaluate.py: the first `--windows`
@@ -28,7 +29,8 @@ Written to DIR (default `<first RUN>/eval`):
   `--panels` windows; with `--export-tracking`, `<name>/tracking/<split>/<index>.{generated,gt}.mp4` and
   `<index>.queries.npy` (CoTracker's query layout `[N, 3]` = (frame 0, x, y) in its pixel convention) for
   an external tracker, whose outputs `<index>.generated.npz` / `<index>.gt.npz` in `<TRACKS>/<split>/`
-  `--tracks TRACKS` then reads.
+  `--tracks TRACKS` then reads; `--videos-from EARLIER_OUT` scores those exported videos (bit-exact) instead
+  of generating them again, when EARLIER_OUT's evaluation of the same name had the same generation settings.
 - `report.md` / `report.json`: the paper-style table of every checkpoint and the references (eval/report.py);
   `index.html` with the table, the plots of the metrics against training step for runs that logged periodic
   evaluations (`plots/*.png`), and each evaluation's panels playable side by side (eval/html.py).
@@ -54,7 +56,9 @@ SCHEMA = 1
 WINDOWS_FILE = "windows.jsonl"
 # Settings that may differ on resume: more windows extend the evaluation (window i is generated from the same
 # batch and key whatever the total), the panel count and splits only choose what is written.
-RESUMABLE = ("windows", "splits", "panels", "export_tracking", "name")
+RESUMABLE = ("windows", "splits", "panels", "export_tracking", "name", "videos_from")
+# What decides the generated videos: an evaluation may take them from another (`--videos-from`) that agrees.
+GENERATION = ("run", "step", "num_steps", "batch", "seed", "use_ema")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -74,6 +78,7 @@ class Settings:
   fvd: bool
   panels: int
   export_tracking: bool
+  videos_from: str = ""  # an earlier evaluation folder whose exported videos stand in for generation
 
   def record(self) -> dict:
     return {"schema": SCHEMA, **dataclasses.asdict(self), "splits": list(self.splits)}
@@ -98,6 +103,19 @@ def check_settings(folder: str, settings: Settings) -> None:
         fail(path, key, f"{old.get(key)!r} (the evaluation in this folder; use another --out to evaluate "
              f"with other settings)", repr(value))
   write_json(path, new)
+
+
+def check_videos_from(folder: str, settings: Settings) -> None:
+  """`--videos-from`: the folder's evaluation generated what this one would (GENERATION) and exported it."""
+  path = os.path.join(folder, "settings.json")
+  if not os.path.isfile(path):
+    fail(folder, "settings.json", "an evaluation folder of eval/runner.py (--videos-from)", "no such file")
+  old, new = read_json(path), settings.record()
+  for key in GENERATION:
+    if old.get(key) != new[key]:
+      fail(path, key, f"{new[key]!r} (what this evaluation would generate)", repr(old.get(key)))
+  if not old.get("export_tracking"):
+    fail(path, "export_tracking", "true (its generated videos exported losslessly)", old.get("export_tracking"))
 
 
 def read_windows(path: str) -> dict[tuple[str, str], dict]:
@@ -188,6 +206,19 @@ class CheckpointEvaluation:
 
     return fvd_lib.I3D()  # --fvd asks for it: missing weights are an error (eval/fvd.py says where it looks)
 
+  def _exported(self, split: str, indices) -> np.ndarray:
+    """The generated videos of windows `indices` from the `videos_from` evaluation's lossless export."""
+    from hydra0_jax.data.video_io import read_video  # noqa: PLC0415
+
+    out = []
+    for index in indices:
+      path = os.path.join(self.settings.videos_from, "tracking", split, f"{index:04d}.generated.mp4")
+      if not os.path.isfile(path):
+        fail(path, "file", "the window's exported generated video (an evaluation run with --export-tracking "
+             "over at least these windows)", "no such file")
+      out.append(np.asarray(read_video(path)[0], np.uint8))
+    return np.stack(out)
+
   def _generate(self, split_index: int, chunk: int, batch) -> np.ndarray:
     from hydra0_jax import rollout as rollout_lib  # noqa: PLC0415
     from hydra0_jax.train import evaluate  # noqa: PLC0415
@@ -270,6 +301,8 @@ class CheckpointEvaluation:
     s, c = self.settings, self.config
     os.makedirs(self.folder, exist_ok=True)
     check_settings(self.folder, s)
+    if s.videos_from:
+      check_videos_from(s.videos_from, s)
     lines_path = os.path.join(self.folder, WINDOWS_FILE)
     done = read_windows(lines_path)
     pcfg = evaluate.eval_pipeline_config(c, self.job)
@@ -290,7 +323,10 @@ class CheckpointEvaluation:
         # One compiled shape: the last, partial batch is padded with its last window (outputs dropped).
         samples = samples + [samples[-1]] * (s.batch - len(samples))
         batch = pipeline.collate(samples, pcfg, encode=encode)
-        generated = self._generate(split_index, chunk, batch)[:len(indices)]
+        if s.videos_from:  # the same generation, already done and exported bit-exactly
+          generated = self._exported(split, indices)
+        else:
+          generated = self._generate(split_index, chunk, batch)[:len(indices)]
         if jax.process_index() == 0:
           keep = [indices.index(i) for i in todo]
           sub = {k: _rows(v, keep) for k, v in batch.items()}
@@ -417,6 +453,9 @@ def main(argv=None) -> int:
   parser.add_argument("--lpips", default="alex", help="LPIPS trunk: alex, vgg or none")
   parser.add_argument("--fvd", action="store_true", help="FVD per split (I3D; needs its weights, eval/fvd.py)")
   parser.add_argument("--tracks", default="", help="a folder of imported tracks (eval/tracking.py ImportedTracks)")
+  parser.add_argument("--videos-from", default="",
+                      help="an earlier output folder (run with --export-tracking) whose generated videos to score "
+                           "instead of generating them again, e.g. with --tracks; evaluations matched by name")
   parser.add_argument("--export-tracking", action="store_true",
                       help="write each window's videos and queries for an external tracker")
   parser.add_argument("--panels", type=int, default=8, help="windows per split with a video panel")
@@ -452,7 +491,9 @@ def main(argv=None) -> int:
                           use_ema=not args.no_ema, epe=not args.no_epe,
                           tracker=os.path.abspath(args.tracks) if args.tracks else "lucas_kanade",
                           lpips="" if args.lpips in ("", "none") else args.lpips, fvd=args.fvd,
-                          panels=args.panels, export_tracking=args.export_tracking)
+                          panels=args.panels, export_tracking=args.export_tracking,
+                          videos_from=os.path.join(os.path.abspath(args.videos_from), safe_name(name))
+                          if args.videos_from else "")
       folder = os.path.join(out, safe_name(name))
       summary = CheckpointEvaluation(loaded, settings, folder, progress=not args.quiet, compiled=compiled).run()
       evaluations.append((name, summary))

@@ -136,9 +136,10 @@ def test_a_killed_evaluation_resumes_to_the_same_numbers(run, evaluated, tmp_pat
   assert "settings.json: num_steps: expected 2" in err and "got 3" in err
 
 
-def test_imported_tracks_of_the_exported_videos_give_the_fallback_epe(run, evaluated, tmp_path):
+def test_imported_tracks_of_the_exported_videos_give_the_fallback_epe(run, evaluated, tmp_path, monkeypatch):
   """An external tracker's files: here the fallback tracker itself run on the exported videos and written
-  in CoTracker's layout; scoring them must reproduce the evaluation's own EPE."""
+  in CoTracker's layout; scoring them (on the exported videos, `--videos-from`: nothing is generated again)
+  must reproduce the evaluation's own EPE, and its PSNR exactly."""
   tracks = tmp_path / "tracks"
   folder = evaluated / NAMES[1]
   counts = {s: json.loads((folder / "summary.json").read_text())["eval"][f"{s}/windows"] for s in ("val", "heldout")}
@@ -152,12 +153,18 @@ def test_imported_tracks_of_the_exported_videos_give_the_fallback_epe(run, evalu
         uv, visible = tracking.track_video(video, queries[:, 1:] + 0.5)
         np.savez(tracks / split / f"{index:04d}.{kind}.npz", tracks=uv - 0.5, visibility=visible)
   out = tmp_path / "imported"
-  argv = ["--checkpoint", run, "--windows", str(WINDOWS), "--batch", str(BATCH), "--panels", "0", "--devices", "1",
-          "--quiet", "--lpips", "none", "--out", str(out), "--tracks", str(tracks)]
-  assert runner.main(argv) == 0
+  argv = ["--checkpoint", run, "--name", NAMES[1], "--windows", str(WINDOWS), "--batch", str(BATCH), "--panels", "0",
+          "--devices", "1", "--quiet", "--lpips", "none", "--out", str(out), "--tracks", str(tracks)]
+  monkeypatch.setattr(runner.CheckpointEvaluation, "_generate", lambda *a: pytest.fail("generated again"))
+  assert runner.main(argv + ["--videos-from", str(evaluated)]) == 0
   ours = json.loads((folder / "summary.json").read_text())["eval"]
-  imported = json.loads((out / "tiny" / "summary.json").read_text())["eval"]
-  assert json.loads((out / "tiny" / "settings.json").read_text())["tracker"] == str(tracks)
+  imported = json.loads((out / NAMES[1] / "summary.json").read_text())["eval"]
+  assert json.loads((out / NAMES[1] / "settings.json").read_text())["tracker"] == str(tracks)
+  assert imported["val/psnr_windows"] == ours["val/psnr_windows"]
+  stored = {k: v for k, v in json.loads((out / NAMES[1] / "settings.json").read_text()).items() if k != "schema"}
+  other = runner.Settings(**{**stored, "seed": 1, "splits": tuple(stored["splits"])})
+  with pytest.raises(ValueError, match=r"settings.json: seed: expected 1 \(what this evaluation would generate\), got 0"):
+    runner.check_videos_from(str(folder), other)
   for split in ("val", "heldout"):
     for key in ("epe_robot", "floor_epe_robot", "epe_object", "floor_epe_object"):
       if f"{split}/{key}" in ours:

@@ -496,6 +496,8 @@ def main(argv=None) -> int:
                           if args.videos_from else "")
       folder = os.path.join(out, safe_name(name))
       summary = CheckpointEvaluation(loaded, settings, folder, progress=not args.quiet, compiled=compiled).run()
+      if not summary:  # another process than 0 of a multi-host evaluation: it generated, process 0 writes
+        continue
       evaluations.append((name, summary))
       headline = {k: v for k, v in summary["eval"].items() if not isinstance(v, list)}
       print(json.dumps({"name": name, "step": settings.step, "folder": folder, **headline}), flush=True)

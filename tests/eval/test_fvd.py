@@ -326,16 +326,15 @@ class _Hostile:
     return (os.system, ("touch hostile-marker",))
 
 
-def test_unpickler_refuses_other_globals(clean_env, monkeypatch):
+def test_loader_refuses_a_code_running_pickle(clean_env, monkeypatch):
+  """A user's .ckpt goes through the restricted unpickler (its own tests: test_weight_files.py)."""
   monkeypatch.chdir(clean_env)
   path = clean_env / "hostile.ckpt"
   path.write_bytes(pickle.dumps({"params": {"x": _Hostile()}}, protocol=4))
-  with pytest.raises(pickle.UnpicklingError, match=rf"{path}: refused pickle global posix\.system"):
+  with pytest.raises(pickle.UnpicklingError, match=rf"{path}: expected a pickle of plain numpy arrays and dicts, "
+                                                   r"got the global posix\.system, refused"):
     fvd.load_i3d_weights(path)
-  assert not (clean_env / "hostile-marker").exists()
-  path.write_bytes(pickle.dumps({"params": {"x": {1, 2}}}, protocol=4))  # a set: no global, but not an array
-  with pytest.raises(ValueError, match=r"hostile.ckpt: expected a numpy array at params/x, got set"):
-    fvd.load_i3d_weights(path)
+  assert not (clean_env / "hostile-marker").exists() and not (clean_env / "cache").exists()
 
 
 def test_missing_weights_name_every_place_and_the_command(clean_env, monkeypatch):

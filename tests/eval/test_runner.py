@@ -46,10 +46,30 @@ def _argv(run, out, *extra):
           "--panels", str(PANELS), "--devices", "1", "--quiet", "--lpips", "none", "--out", str(out), *extra]
 
 
+def _clip_stats(clips) -> np.ndarray:
+  """3 statistics per clip: the FVD extractor of these tests (the CPU cannot afford 224-pixel I3D here;
+  the I3D itself is tests/eval/test_fvd.py's)."""
+  x = np.asarray(clips, np.float64)
+  return np.stack([x.mean(axis=(1, 2, 3, 4)), x[:, -1].std(axis=(1, 2, 3)), (x[:, -1] - x[:, 0]).mean(axis=(1, 2, 3))], 1)
+
+
+class _StubI3D:
+  def features(self, clips):
+    return _clip_stats(clips)
+
+
 @pytest.fixture(scope="module")
 def evaluated(run, tmp_path_factory):
+  """Both checkpoints evaluated with every metric (FVD through `_StubI3D`) and the tracking export."""
+  import warnings  # noqa: PLC0415
+
+  from hydra0_jax.eval import frechet  # noqa: PLC0415
+
   out = tmp_path_factory.mktemp("eval_out") / "eval"
-  assert runner.main(_argv(run, out, "--export-tracking")) == 0
+  with pytest.MonkeyPatch.context() as patch, warnings.catch_warnings():
+    patch.setattr(runner.CheckpointEvaluation, "_load_i3d", lambda self: _StubI3D() if self.settings.fvd else None)
+    warnings.simplefilter("ignore", frechet.FewSamplesWarning)  # 3 clips of 3 features
+    assert runner.main(_argv(run, out, "--export-tracking", "--fvd")) == 0
   return out
 
 
@@ -116,22 +136,23 @@ def test_a_killed_evaluation_resumes_to_the_same_numbers(run, evaluated, tmp_pat
   val = [line for line in lines if '"split": "val"' in line]
   (folder / runner.WINDOWS_FILE).write_text("".join(val[:2]) + val[2][:40])
   os.remove(folder / "summary.json")
+  monkeypatch.setattr(runner.CheckpointEvaluation, "_load_i3d", lambda self: _StubI3D() if self.settings.fvd else None)
   calls = []
   original = runner.CheckpointEvaluation._generate
   monkeypatch.setattr(runner.CheckpointEvaluation, "_generate",
                       lambda self, *a: calls.append((self.settings.name, a[:2])) or original(self, *a))
-  assert runner.main(_argv(run, out)) == 0
+  assert runner.main(_argv(run, out, "--fvd")) == 0
   # tiny@2 was complete; tiny@4 generates val batch 1 (its window 2) and the heldout batches (2 windows: one).
   assert calls == [(NAMES[1], (0, 1)), (NAMES[1], (1, 0))]
   before = json.loads((evaluated / NAMES[1] / "summary.json").read_text())["eval"]
   after = json.loads((folder / "summary.json").read_text())["eval"]
   for key, value in before.items():
-    if key.endswith("_windows") or key in ("val/psnr", "heldout/psnr", "val/epe_robot"):
+    if key.endswith("_windows") or key in ("val/psnr", "heldout/psnr", "val/epe_robot", "val/fvd", "heldout/fvd"):
       np.testing.assert_allclose(np.asarray(after[key], np.float64), np.asarray(value, np.float64), rtol=1e-5,
                                  err_msg=key)
   # Other settings into the same folder: an error naming the file, the field and both values.
   capsys.readouterr()
-  assert runner.main(_argv(run, out, "--num-steps", "3")) == 2
+  assert runner.main(_argv(run, out, "--fvd", "--num-steps", "3")) == 2
   err = capsys.readouterr().err
   assert "settings.json: num_steps: expected 2" in err and "got 3" in err
 
@@ -190,44 +211,25 @@ def test_the_page_shows_the_table_and_plays_every_video(evaluated):
     assert f'src="plots/{name}"' in dom and (evaluated / "plots" / name).stat().st_size > 1000
 
 
-def test_fvd_over_the_windows_features(run, tmp_path, monkeypatch):
-  """--fvd: each window's clip features are stored as it is scored and the split's FVD is the Fréchet
-  distance of all of them, against the ground truth's, with the still-frame reference (an extractor of 3
-  clip statistics instead of I3D: the CPU cannot afford 224-pixel I3D here; the I3D itself is
-  tests/eval/test_fvd.py's)."""
-  import warnings  # noqa: PLC0415
-
+def test_fvd_over_the_windows_features(evaluated):
+  """--fvd: each window's clip features are stored as it is scored, and the split's FVD is the Fréchet
+  distance of all of them against the ground truth's, with the still-frame reference."""
   from hydra0_jax.eval import frechet, fvd  # noqa: PLC0415
 
-  def stats(clips):
-    x = np.asarray(clips, np.float64)
-    return np.stack([x.mean(axis=(1, 2, 3, 4)), x[:, -1].std(axis=(1, 2, 3)), (x[:, -1] - x[:, 0]).mean(axis=(1, 2, 3))], 1)
-
-  class Stub:
-    def features(self, clips):
-      return stats(clips)
-
-  monkeypatch.setattr(runner.CheckpointEvaluation, "_load_i3d", lambda self: Stub() if self.settings.fvd else None)
-  out = tmp_path / "fvd"
-  argv = ["--checkpoint", run, "--windows", str(WINDOWS), "--batch", str(BATCH), "--panels", "0", "--devices", "1",
-          "--quiet", "--lpips", "none", "--no-epe", "--fvd", "--export-tracking", "--out", str(out)]
-  with warnings.catch_warnings():
-    warnings.simplefilter("ignore", frechet.FewSamplesWarning)
-    assert runner.main(argv) == 0
-    folder = out / "tiny"
-    summary = json.loads((folder / "summary.json").read_text())["eval"]
-    for split in ("val", "heldout"):
-      features = {"generated": [], "gt": [], "still": []}
-      for index in range(summary[f"{split}/windows"]):
-        base = folder / "tracking" / split / f"{index:04d}"
-        gt = _read_video(f"{base}.gt.mp4")
-        for name, video in (("generated", _read_video(f"{base}.generated.mp4")), ("gt", gt),
-                            ("still", np.broadcast_to(gt[:1], gt.shape))):
-          features[name].append(stats(fvd.video_clips(video)))
-      want = {k: np.concatenate(v) for k, v in features.items()}
-      assert summary[f"{split}/fvd_clips"] == len(want["gt"]) >= summary[f"{split}/windows"]
-      assert summary[f"{split}/fvd"] == pytest.approx(frechet.frechet_distance_features(want["gt"], want["generated"]),
-                                                      rel=1e-6)
-      assert summary[f"{split}/fvd_still"] == pytest.approx(frechet.frechet_distance_features(want["gt"], want["still"]),
-                                                            rel=1e-6)
-  assert "| FVD ↓ |" in (out / "report.md").read_text()
+  folder = evaluated / NAMES[1]
+  summary = json.loads((folder / "summary.json").read_text())["eval"]
+  for split in ("val", "heldout"):
+    features = {"generated": [], "gt": [], "still": []}
+    for index in range(summary[f"{split}/windows"]):
+      base = folder / "tracking" / split / f"{index:04d}"
+      gt = _read_video(f"{base}.gt.mp4")
+      for name, video in (("generated", _read_video(f"{base}.generated.mp4")), ("gt", gt),
+                          ("still", np.broadcast_to(gt[:1], gt.shape))):
+        features[name].append(_clip_stats(fvd.video_clips(video)))
+    want = {k: np.concatenate(v) for k, v in features.items()}
+    assert summary[f"{split}/fvd_clips"] == len(want["gt"]) >= summary[f"{split}/windows"]
+    assert summary[f"{split}/fvd"] == pytest.approx(frechet.frechet_distance_features(want["gt"], want["generated"]),
+                                                    rel=1e-6)
+    assert summary[f"{split}/fvd_still"] == pytest.approx(frechet.frechet_distance_features(want["gt"], want["still"]),
+                                                          rel=1e-6)
+  assert "| FVD ↓ |" in (evaluated / "report.md").read_text()

@@ -49,8 +49,17 @@ import warnings
 
 import jax
 import numpy as np
+from tqdm import tqdm
 
+from hydra0_jax import rollout as rollout_lib
+from hydra0_jax.data import pipeline
 from hydra0_jax.data.files import fail, read_json, write_json, write_text
+from hydra0_jax.data.video_io import read_video, write_mp4
+from hydra0_jax.eval import frechet, html, panels, plots, report, tracking
+from hydra0_jax.eval import fvd as fvd_lib
+from hydra0_jax.eval import lpips as lpips_lib
+from hydra0_jax.train import config as config_lib
+from hydra0_jax.train import evaluate, inference
 
 SCHEMA = 1
 WINDOWS_FILE = "windows.jsonl"
@@ -152,10 +161,9 @@ def append_lines(path: str, records: list[dict]) -> None:
     os.fsync(handle.fileno())
 
 
-def queried_queries(flow: dict) -> np.ndarray:
+def cotracker_queries(flow: dict) -> np.ndarray:
   """CoTracker queries `[N, 3]` (0, x, y) of the points the EPE tracks (tracking.queried_points), in
   CoTracker's pixel convention (a pixel's centre at its integer index: ours minus 0.5)."""
-  from hydra0_jax.eval import tracking  # noqa: PLC0415
 
   ids = np.flatnonzero(tracking.queried_points(flow["visible"], flow["category"], flow["end_effector"]))
   uv = flow["tracks"][0, ids].astype(np.float32) - 0.5
@@ -164,12 +172,7 @@ def queried_queries(flow: dict) -> np.ndarray:
 
 class CheckpointEvaluation:
   """Evaluates one checkpoint into `folder` (module docstring); `run()` returns its summary."""
-
   def __init__(self, loaded, settings: Settings, folder: str, *, progress: bool = True, compiled: dict | None = None):
-    from hydra0_jax import rollout as rollout_lib  # noqa: PLC0415
-    from hydra0_jax.eval import tracking  # noqa: PLC0415
-    from hydra0_jax.train import config as config_lib  # noqa: PLC0415
-
     self.loaded, self.settings, self.folder, self.progress = loaded, settings, folder, progress
     c = loaded.config.unlock()
     c.eval.num_steps = settings.num_steps
@@ -189,8 +192,6 @@ class CheckpointEvaluation:
     self.i3d = self._load_i3d()
 
   def _load_lpips(self):
-    from hydra0_jax.eval import lpips as lpips_lib  # noqa: PLC0415
-
     if not self.settings.lpips:
       return None
     try:
@@ -202,14 +203,11 @@ class CheckpointEvaluation:
   def _load_i3d(self):
     if not self.settings.fvd:
       return None
-    from hydra0_jax.eval import fvd as fvd_lib  # noqa: PLC0415
 
     return fvd_lib.I3D()  # --fvd asks for it: missing weights are an error (eval/fvd.py says where it looks)
 
   def _exported(self, split: str, indices) -> np.ndarray:
     """The generated videos of windows `indices` from the `videos_from` evaluation's lossless export."""
-    from hydra0_jax.data.video_io import read_video  # noqa: PLC0415
-
     out = []
     for index in indices:
       path = os.path.join(self.settings.videos_from, "tracking", split, f"{index:04d}.generated.mp4")
@@ -220,9 +218,6 @@ class CheckpointEvaluation:
     return np.stack(out)
 
   def _generate(self, split_index: int, chunk: int, batch) -> np.ndarray:
-    from hydra0_jax import rollout as rollout_lib  # noqa: PLC0415
-    from hydra0_jax.train import evaluate  # noqa: PLC0415
-
     video = batch["video"]
     context = self.job.text_encoder.encode([str(s) for s in batch["caption"]])
     inputs = dict(first_frame=video[:, 0], tracks_px=batch["tracks"], visible=batch["visible"], context=context,
@@ -232,9 +227,6 @@ class CheckpointEvaluation:
     return np.asarray(jax.device_get(rollout_lib.to_uint8(self.rollout(self.loaded.params, key=key, **inputs))))
 
   def _score(self, split: str, indices, entries, batch, generated, flows) -> list[dict]:
-    from hydra0_jax.eval import lpips as lpips_lib  # noqa: PLC0415
-    from hydra0_jax.train import evaluate  # noqa: PLC0415
-
     gt = np.asarray(batch["video"], np.uint8)
     lpips_params = self.lpips
     if lpips_params is not None and min(gt.shape[2:4]) < lpips_lib.min_size(lpips_lib.net_of(lpips_params)):
@@ -257,14 +249,10 @@ class CheckpointEvaluation:
     return records
 
   def _epe(self, generated, gt, flow, name) -> dict:
-    from hydra0_jax.eval import tracking  # noqa: PLC0415
-
     return tracking.window_epe(generated, gt, flow["tracks"], flow["visible"], flow["category"],
                                end_effector=flow["end_effector"], tracker=self.tracker, name=name)
 
   def _write_media(self, split: str, indices, batch, generated, flows) -> None:
-    from hydra0_jax.eval import panels  # noqa: PLC0415
-
     fps = float(self.config.data.fps)
     gt = np.asarray(batch["video"], np.uint8)
     for i, index in enumerate(indices):
@@ -279,25 +267,20 @@ class CheckpointEvaluation:
         os.makedirs(os.path.dirname(base), exist_ok=True)
         _atomic_mp4(base + ".generated.mp4", generated[i], fps, lossless=True)
         _atomic_mp4(base + ".gt.mp4", gt[i], fps, lossless=True)
-        _atomic_npy(base + ".queries.npy", queried_queries(flows[i]))
+        _atomic_npy(base + ".queries.npy", cotracker_queries(flows[i]))
 
   def _write_features(self, split: str, indices, batch, generated) -> None:
     """Each window's I3D logits (generated, ground truth, still) for the split's FVD at the end."""
     gt = np.asarray(batch["video"], np.uint8)
     for i, index in enumerate(indices):
       still = np.broadcast_to(gt[i, :1], gt[i].shape)
-      arrays = {name: self.i3d.features(_clips(video)) for name, video in
+      arrays = {name: self.i3d.features(fvd_lib.video_clips(video)) for name, video in
                 (("generated", generated[i]), ("gt", gt[i]), ("still", still))}
       path = os.path.join(self.folder, "features", split, f"{index:04d}.npz")
       os.makedirs(os.path.dirname(path), exist_ok=True)
       _atomic_npz(path, arrays)
 
   def run(self) -> dict:
-    from tqdm import tqdm  # noqa: PLC0415
-
-    from hydra0_jax.data import pipeline  # noqa: PLC0415
-    from hydra0_jax.train import evaluate  # noqa: PLC0415
-
     s, c = self.settings, self.config
     os.makedirs(self.folder, exist_ok=True)
     check_settings(self.folder, s)
@@ -370,8 +353,6 @@ class CheckpointEvaluation:
             "eval": results}
 
   def _fvd(self, split: str, count: int) -> dict:
-    from hydra0_jax.eval import frechet  # noqa: PLC0415
-
     stats = {name: frechet.FeatureStats(f"FVD {name} clips ({split})") for name in ("gt", "generated", "still")}
     for index in range(count):
       path = os.path.join(self.folder, "features", split, f"{index:04d}.npz")
@@ -391,12 +372,6 @@ def _rows(value, keep: list[int]):
   return value
 
 
-def _clips(video: np.ndarray) -> np.ndarray:
-  from hydra0_jax.eval import fvd as fvd_lib  # noqa: PLC0415
-
-  return fvd_lib.video_clips(video)
-
-
 def _atomic(path: str, write) -> None:
   tmp = os.path.join(os.path.dirname(path), ".tmp-" + os.path.basename(path))
   write(tmp)
@@ -404,8 +379,6 @@ def _atomic(path: str, write) -> None:
 
 
 def _atomic_mp4(path: str, frames, fps: float, **options) -> None:
-  from hydra0_jax.data.video_io import write_mp4  # noqa: PLC0415
-
   _atomic(path, lambda tmp: write_mp4(tmp, frames, fps, **options))  # tmp keeps the .mp4 ending
 
 
@@ -425,8 +398,6 @@ def _atomic_npz(path: str, arrays: dict) -> None:
 
 def write_reports(out: str, evaluations: list[tuple[str, dict]], runs: list[str], splits) -> dict:
   """report.md / report.json / plots / index.html of `evaluations` [(name, summary)] in `out`."""
-  from hydra0_jax.eval import html, plots, report  # noqa: PLC0415
-
   tables = report.table([(name, summary["eval"]) for name, summary in evaluations], tuple(splits))
   text = report.markdown(tables)
   write_text(os.path.join(out, "report.md"), text)
@@ -462,7 +433,6 @@ def main(argv=None) -> int:
   parser.add_argument("--devices", type=int, default=0, help="local devices to use (default: all)")
   parser.add_argument("--quiet", action="store_true", help="no progress bar")
   args = parser.parse_args(argv)
-  from hydra0_jax.train import inference  # noqa: PLC0415
 
   try:
     if args.name and len(args.name) != len(args.checkpoint):

@@ -248,10 +248,10 @@ class Evaluator:
       gt = np.asarray(video, np.uint8)
       # Beside each score its reference a world model must beat: the first frame held still (`*_still`).
       lpips_params = self._lpips_params() if final else None
-      if lpips_params is not None and min(gt.shape[2:4]) < lpips_lib.min_size(lpips_lib.net_of(lpips_params)):
-        warnings.warn(f"{split}: frames {gt.shape[3]} x {gt.shape[2]} are below LPIPS' smallest "
-                      f"({lpips_lib.min_size(lpips_lib.net_of(lpips_params))} px a side): LPIPS not computed",
-                      stacklevel=2)
+      smallest = lpips_lib.min_size(lpips_lib.net_of(lpips_params)) if lpips_params is not None else 0
+      if min(gt.shape[2:4]) < smallest:
+        warnings.warn(f"{split}: frames {gt.shape[3]} x {gt.shape[2]} are below LPIPS' smallest ({smallest} px a "
+                      f"side): LPIPS not computed", stacklevel=2)
         lpips_params = None
       scores = window_scores(generated, gt, lpips_params)
       for name, per_window in scores.items():

@@ -3,7 +3,8 @@ against the native-action baseline, or any two checkpoints).
 
     python -m hydra0_jax.eval.compare RUN_A RUN_B [--confidence 0.95]
 
-RUN_A, RUN_B: workdirs (or their summary.json). `train/evaluate.py` writes each window's score as
+RUN_A, RUN_B: workdirs (or their summary.json), evaluation folders of `python -m hydra0_jax.eval`, or
+`train.evaluate --json` files of one setting. `train/evaluate.py` writes each window's score as
 `<split>/<metric>_windows` and the windows' ids as `<split>/window_ids`, so the comparison is per window:
 the windows of B are matched to A's by id (a run's window order may differ, e.g. after another
 eval.num_windows or corpus order), and two runs that did not evaluate the same set of windows are an
@@ -19,14 +20,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import warnings
 
 import numpy as np
 from scipy import stats
 
-from hydra0_jax.data.files import fail, read_json
+from hydra0_jax.data.files import fail
+from hydra0_jax.eval.report import load_evaluations
 
 HIGHER_IS_BETTER = ("psnr", "ssim")
 LOWER_IS_BETTER = ("lpips",) + tuple(f"{kind}_{pool}" for pool in ("gripper", "robot", "object")
@@ -35,13 +36,14 @@ METRICS = HIGHER_IS_BETTER + LOWER_IS_BETTER
 
 
 def _summary(path: str) -> dict:
-  file = path if path.endswith(".json") else os.path.join(path, "summary.json")
-  if not os.path.isfile(file):
-    fail(path, "summary.json", "a run's workdir (or its summary.json) after its final evaluation", "no such file")
-  summary = read_json(file)
-  if "eval" not in summary:
-    fail(file, "eval", "the final evaluation's scores", f"keys {sorted(summary)}")
-  return summary
+  """{"eval": scores, "workdir": path} of one RUN argument: a training run's workdir or summary.json, an
+  evaluation folder of `python -m hydra0_jax.eval`, or a `train.evaluate --json` file of one setting (read by
+  eval/report.py's `load_evaluations`)."""
+  evaluations = load_evaluations(path)
+  if len(evaluations) != 1:
+    fail(path, "settings", "one evaluation to compare (a train.evaluate --json file of one sampler setting)",
+         f"{len(evaluations)}: {[label for label, _ in evaluations]}")
+  return {"eval": evaluations[0][1], "workdir": path}
 
 
 def paired(a, b, *, confidence: float = 0.95, higher_is_better: bool = True) -> dict:

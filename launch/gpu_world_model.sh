@@ -13,7 +13,8 @@
 #      estimate of the change, which scores higher PSNR than a multi-step sample (docs/results.md).
 # Summaries, metrics, per-window scores, sample videos and logs go to $RESULTS.
 # Usage: RESULTS=DIR [EPISODES=240] [STEPS=100000] [MINUTES=6] [RUNS="small_flow:0 small_native:0"]
-#        [EVAL_STEPS=1,30] bash launch/gpu_world_model.sh [--config.key=value ...]   (overrides apply to every run)
+#        [EVAL_STEPS=1,30] [EVAL_WINDOWS=64 [EVAL_NUM_STEPS=1] [EVAL_BATCH=16]]
+#        bash launch/gpu_world_model.sh [--config.key=value ...]   (overrides apply to every run)
 set -euo pipefail
 : "${RESULTS:?set RESULTS to the folder for the summaries, metrics and videos}"
 EPISODES=${EPISODES:-240}
@@ -68,6 +69,17 @@ if [ -n "${EVAL_STEPS:-}" ]; then
     python3 -m hydra0_jax.train.evaluate "runs/$name" --num-steps "$EVAL_STEPS" --epe \
       --json "$RESULTS/$name.eval.json" > "$RESULTS/$name.eval.log" 2>&1 || status=$?
   done
+fi
+# 6. with EVAL_WINDOWS (e.g. 64), every run through the evaluation entry point (python -m hydra0_jax.eval: the
+#    paper-style table, per-window lines, the page with curves and panels) into $RESULTS/eval, at the sampler
+#    steps of EVAL_NUM_STEPS (default the runs' own); resumable, so a later call with more windows extends it.
+if [ -n "${EVAL_WINDOWS:-}" ]; then
+  checkpoints=()
+  for entry in "${runs[@]}"; do checkpoints+=(--checkpoint "runs/${entry%%:*}_s${entry##*:}"); done
+  python3 -m hydra0_jax.eval "${checkpoints[@]}" --windows "$EVAL_WINDOWS" --batch "${EVAL_BATCH:-16}" \
+    ${EVAL_NUM_STEPS:+--num-steps "$EVAL_NUM_STEPS"} --out "$RESULTS/eval" --quiet \
+    > "$RESULTS/eval.log" 2>&1 || status=$?
+  tail -n 2 "$RESULTS/eval.log"
 fi
 # The paired differences over the shared held-out windows (mean, 95% interval, wins), flow vs native per seed.
 for entry in "${runs[@]}"; do

@@ -153,6 +153,9 @@ def base_config() -> ml_collections.ConfigDict:
   c.train.sample_every = 500  # 0: only at the end
   c.train.progress = True
   c.train.max_minutes = 0.0  # stop (checkpoint + final eval) once this much time is spent, checked at log steps; 0: none
+  # XLA options ("KEY=VALUE") for the trainer's own jits (init, train step), e.g. "xla_backend_optimization_level=0":
+  # the same numerics with much faster CPU compiles, for smoke runs and the tests' tiny models.
+  c.train.compiler_options = ()
 
   c.eval = ml_collections.ConfigDict()
   c.eval.num_windows = 4  # held-out windows per split sampled for PSNR / SSIM / EPE

@@ -120,9 +120,19 @@ def _abstract(job: Job):
   return state, frozen
 
 
+def _compiler_options(c) -> dict | None:
+  """`train.compiler_options` ("KEY=VALUE" strings) as `jax.jit`'s compiler_options (None: XLA's defaults)."""
+  options = tuple(c.train.get("compiler_options", ()))
+  pairs = [str(o).split("=", 1) for o in options]
+  if any(len(p) != 2 for p in pairs):
+    raise ValueError(f"train.compiler_options: expected KEY=VALUE strings, got {options}")
+  return dict(pairs) or None
+
+
 def _fresh(job: Job, key, backbone=None):
   """Parameters and state created straight into their shardings (from `backbone` when pretrained)."""
-  return jax.jit(_init_fn(job), out_shardings=(job.state_shardings, job.frozen_shardings))(key, backbone)
+  return jax.jit(_init_fn(job), out_shardings=(job.state_shardings, job.frozen_shardings),
+                 compiler_options=_compiler_options(job.config))(key, backbone)
 
 
 def _new_stage(job: Job, restored: dict, key) -> dict:
@@ -134,7 +144,7 @@ def _new_stage(job: Job, restored: dict, key) -> dict:
   init = lambda p, k: step_lib.init_state(p, job.tx, k, ema=job.optim.ema_decay is not None)  # noqa: E731
   if _distilling(job):  # student, critic and real score from the causal run's parameters
     init = functools.partial(_distill_state, job)
-  return jax.jit(init, out_shardings=job.state_shardings)(params, key)
+  return jax.jit(init, out_shardings=job.state_shardings, compiler_options=_compiler_options(job.config))(params, key)
 
 
 def _load_backbone(job: Job, path: str):
@@ -309,7 +319,8 @@ def run(c) -> dict:
 
   with parallel.use_rules(job.mesh, job.rules):
     jitted = jax.jit(train_step, in_shardings=(job.state_shardings, job.frozen_shardings, None, None),
-                     out_shardings=(job.state_shardings, None), donate_argnums=(0,))
+                     out_shardings=(job.state_shardings, None), donate_argnums=(0,),
+                     compiler_options=_compiler_options(c))
   # 7. loop
   total = int(c.train.steps)
   log = logs.TrainLog(workdir, total_steps=total, start_step=start_step, enabled=jax.process_index() == 0,

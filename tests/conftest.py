@@ -25,3 +25,20 @@ def tiny_corpus(tmp_path_factory):
   generate.generate(root, "tiny", 8, seed=0, workers=1, progress=False)  # skips finished episodes
   return root
 
+
+
+@pytest.fixture
+def compile_cache(tmp_path):
+  """A persistent compilation cache in `tmp_path` for this one test, so that a second in-process run of the
+  same program (a resumed training run re-jits its step) loads the executable instead of compiling it again.
+  Only for tests that compile a program twice: a suite-wide cache was measured slower (docs/perf.md)."""
+  from jax._src import compilation_cache  # noqa: PLC0415
+
+  previous = jax.config.jax_compilation_cache_dir
+  jax.config.update("jax_compilation_cache_dir", str(tmp_path / "jax_cache"))
+  compilation_cache.reset_cache()  # the cache is set up on the next compile, in the new folder
+  try:
+    yield tmp_path / "jax_cache"
+  finally:
+    jax.config.update("jax_compilation_cache_dir", previous)
+    compilation_cache.reset_cache()

@@ -6,6 +6,10 @@ from __future__ import annotations
 import os
 import shutil
 
+# XLA options for the trainer's jits (train.compiler_options) in tests: the same numerics, compiles ~3x faster on
+# CPU. Only where the program is a tiny model's train step: the MJX and tracker programs compute, and run slower.
+FAST_COMPILE = ("xla_backend_optimization_level=0",)
+
 # The settings every tiny CLI run shares: the built-in tiny corpus, a 1-block 32-wide DiT, 2-sample batches.
 BASE = {
     "data.generate_preset": "tiny", "data.generate_episodes": 8, "data.generate_workers": 1, "data.batch_size": 2,

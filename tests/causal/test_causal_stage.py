@@ -30,6 +30,7 @@ def _config(workdir, root, **changes):
   c.optim.warmup_steps, c.optim.learning_rate, c.optim.ema_decay = 2, 1e-3, 0.5
   c.train.steps, c.train.log_every, c.train.checkpoint_every = 3, 1, 3
   c.train.progress, c.train.async_checkpoint = False, False
+  c.train.compiler_options = tiny_run.FAST_COMPILE  # the train steps' compiles were most of this test's time
   c.eval.num_windows, c.eval.num_steps, c.eval.flow_epe = 0, 1, False
   for key, value in changes.items():
     section, name = key.split("__")
@@ -37,7 +38,7 @@ def _config(workdir, root, **changes):
   return c.lock()
 
 
-def test_teacher_forced_stage_from_a_bidirectional_run(tmp_path, tiny_corpus):
+def test_teacher_forced_stage_from_a_bidirectional_run(tmp_path, tiny_corpus, compile_cache):
   first, causal = tmp_path / "bidirectional", tmp_path / "causal"
   root = tiny_run.copy_corpus(tiny_corpus, tmp_path / "data")
   assert loop.run(_config(first, root))["steps"] == 3

@@ -16,7 +16,7 @@ BASE = {
     "data.num_threads": 1, "model.dim": 32, "model.ffn_dim": 64, "model.num_heads": 2, "model.num_layers": 1,
     "model.text_dim": 16, "model.text_len": 8, "model.trainable": (".*",), "optim.warmup_steps": 2,
     "optim.learning_rate": 1e-3, "train.progress": False, "eval.num_windows": 1, "eval.num_steps": 2,
-    "eval.flow_epe": False,
+    "eval.flow_epe": False, "train.compiler_options": FAST_COMPILE,
 }
 
 

@@ -27,15 +27,24 @@ from hydra0_jax.train import step as step_lib
 from hydra0_jax.train.loop import NonFiniteLoss, _check_finite
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+FAST_COMPILE = {"xla_backend_optimization_level": 0}  # the same numerics, much faster CPU compiles
+
+
+def _flat(draw, key, shape, **kwargs):
+  """`draw(key, shape)` (jax.random.normal / uniform) drawn flat and reshaped: the same values (threefry is
+  partitionable), but XLA's CPU compile of a random draw of rank >= 4 takes ~15 s on the 2-core machine, flat 0.4 s."""
+  return draw(key, (int(np.prod(shape)),), **kwargs).reshape(shape)
+
+
 TINY = dit_configs.DiTConfig(in_channels=12, out_channels=12, dim=32, ffn_dim=64, num_heads=4, num_layers=2,
                              text_dim=16, text_len=8, dtype="float32", attention="xla")
 
 
 def _batch(key, b=4, k=3, n=6, action_dim=20):
   keys = jax.random.split(key, 3)
-  return dict(latents=jax.random.normal(keys[0], (b, k, 4, 4, 12)),
+  return dict(latents=_flat(jax.random.normal, keys[0], (b, k, 4, 4, 12)),
               context=jax.random.normal(keys[1], (b, 5, 16)),
-              latent_tracks=jax.random.uniform(keys[2], (b, k, n, 2), minval=-1, maxval=1),
+              latent_tracks=_flat(jax.random.uniform, keys[2], (b, k, n, 2), minval=-1, maxval=1),
               latent_visible=jnp.ones((b, k, n), bool), actions=jnp.zeros((b, 1 + 4 * (k - 1), action_dim)),
               mode=jnp.arange(b) % 4, dataset=jnp.zeros((b,), jnp.int32))
 
@@ -48,7 +57,7 @@ def _setup(condition="side_input", lora_rank=None, trainable=(".*",), ema=None, 
   tx = step_lib.make_tx(optim)
   trainable_state, frozen = step_lib.split_params(model, world.init_params(model, jax.random.key(0)))
   state = step_lib.init_state(trainable_state, tx, jax.random.key(1), ema=ema is not None)
-  step = jax.jit(step_lib.make_train_step(model, objective_lib.Objective(), tx, optim))
+  step = jax.jit(step_lib.make_train_step(model, objective_lib.Objective(), tx, optim), compiler_options=FAST_COMPILE)
   return model, state, frozen, step
 
 
@@ -56,8 +65,8 @@ def test_frozen_part_and_optimizer_state_follow_the_filter():
   # A pretrained-like backbone: a non-zero head, so LoRA gets gradients (Wan's zero head gives none).
   model, state, frozen, step = _setup(lora_rank=4, trainable=world.lora.DEFAULT_TRAINABLE, ema=0.15)
   frozen = nnx.from_flat_state([
-      (p, v.replace(v.get_value() + 0.05 * jax.random.normal(jax.random.key(3), v.shape)) if isinstance(v, nnx.Param)
-       else v) for p, v in nnx.to_flat_state(frozen)])
+      (p, v.replace(v.get_value() + 0.05 * _flat(jax.random.normal, jax.random.key(3), v.shape))
+       if isinstance(v, nnx.Param) else v) for p, v in nnx.to_flat_state(frozen)])
   paths = {".".join(map(str, p)) for p, _ in nnx.to_flat_state(state["params"])}
   assert paths and all("lora" in p or p.startswith(("patch_embedding", "adapter")) for p in paths), paths
   assert not any(isinstance(v, nnx.LoRAParam) for _, v in nnx.to_flat_state(frozen))
@@ -149,25 +158,29 @@ def test_change_target_with_sample_prediction_is_the_v_loss_of_the_change():
   model = world.WorldModel(TINY, condition="side_input", latent_channels=12, lora_spec=None, trainable=(".*",),
                            target="change", prediction="sample")
   params = world.init_params(model, jax.random.key(0))
-  params = nnx.from_flat_state([(p, v.replace(v.get_value() + 0.05 * jax.random.normal(jax.random.key(i), v.shape)))
-                                if isinstance(v, nnx.Param) else (p, v)
-                                for i, (p, v) in enumerate(nnx.to_flat_state(params))])
+  noise = lambda i, shape: 0.05 * _flat(jax.random.normal, jax.random.key(i), shape)  # noqa: E731
+  params = nnx.from_flat_state([(p, v.replace(v.get_value() + noise(i, v.shape))) if isinstance(v, nnx.Param)
+                                else (p, v) for i, (p, v) in enumerate(nnx.to_flat_state(params))])
   batch = _batch(jax.random.key(9))
   key = jax.random.key(10)
   objective = objective_lib.Objective()
-  loss, _ = objective_lib.loss_terms(model, objective, params, batch, key)
+  # Jitted (fast compile): op by op, its rank-5 noise draw alone compiles for ~15 s on CPU.
+  loss_terms = jax.jit(lambda p, b, k: objective_lib.loss_terms(model, objective, p, b, k)[0],
+                       compiler_options=FAST_COMPILE)
+  loss = loss_terms(params, batch, key)
 
   z = np.asarray(batch["latents"], np.float64)
   y = np.concatenate([z[:, :1], z[:, 1:] - z[:, :1]], axis=1)
   k_sigma, k_eps, _ = jax.random.split(key, 3)
   sigma = np.asarray(objective_lib.training_sigmas(objective, k_sigma, 4, 3), np.float64)
   sigma[:, 0] = 0.0
-  eps = np.asarray(jax.random.normal(k_eps, z.shape, jnp.float32), np.float64)
+  eps = np.asarray(_flat(jax.random.normal, k_eps, z.shape, dtype=jnp.float32), np.float64)  # = the objective's draw
   noisy = (1 - sigma[..., None, None, None]) * y + sigma[..., None, None, None] * eps
   cond = world.conditions(model, jnp.asarray(z, jnp.float32), batch)
   t = jnp.asarray(1000 * sigma, jnp.float32)
-  sample = np.asarray(world._network(model, params, jnp.asarray(noisy, jnp.float32), t, jnp.asarray(batch["context"]),
-                                     cond), np.float64)
+  network = jax.jit(lambda p, x, t, ctx, cond: world._network(model, p, x, t, ctx, cond), compiler_options=FAST_COMPILE)
+  sample = np.asarray(network(params, jnp.asarray(noisy, jnp.float32), t, jnp.asarray(batch["context"]), cond),
+                      np.float64)
   v = (noisy - sample) / np.maximum(sigma, 0.05)[..., None, None, None]
   expected = np.mean((v - (eps - y))[:, 1:] ** 2)
   np.testing.assert_allclose(float(loss), expected, rtol=2e-4)

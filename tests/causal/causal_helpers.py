@@ -7,11 +7,21 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import nnx
 
 from hydra0_jax.models import conditioning, configs, world
 
 C, CHUNK, MAX_FRAMES, K = 6, 2, 6, 8  # 4 chunks; the cap (sink + 2 chunks) drops chunk 1 for chunk 3
+FAST_COMPILE = {"xla_backend_optimization_level": 0}  # the tests' own jits: the same numerics, faster CPU compiles
+
+
+def flat_draw(draw, key, shape, *args, **kwargs):
+  """`draw(key, shape, ...)` (jax.random.normal / uniform) drawn flat and reshaped: the same values (threefry is
+  partitionable), but XLA's CPU compile of a rank >= 4 random draw takes ~15 s on the 2-core machine, flat 0.4 s."""
+  return draw(key, (int(np.prod(shape)),), *args, **kwargs).reshape(shape)
+
+
 BASE = configs.DiTConfig(in_channels=C, out_channels=C, dim=32, ffn_dim=64, num_heads=4, num_layers=2,
                          text_dim=16, text_len=8, dtype="float32", attention="xla")
 
@@ -26,14 +36,14 @@ def live_params(model, seed=0, scale=0.05):
   """A 'trained' model: every parameter perturbed, so zero-initialised heads and adapters are live."""
   flat = nnx.to_flat_state(world.init_params(model, jax.random.key(seed)))
   keys = jax.random.split(jax.random.key(seed + 1), len(flat))
-  return nnx.from_flat_state([(p, v.replace(v.get_value() + scale * jax.random.normal(k, v.shape, v.dtype)))
+  return nnx.from_flat_state([(p, v.replace(v.get_value() + scale * flat_draw(jax.random.normal, k, v.shape, v.dtype)))
                               if isinstance(v, nnx.Param) else (p, v) for (p, v), k in zip(flat, keys)])
 
 
 def tiny_inputs(seed=0, b=2, n=6):
   keys = jax.random.split(jax.random.key(seed), 5)
-  first = jax.random.normal(keys[0], (b, 4, 4, C))
-  batch = dict(latent_tracks=jax.random.uniform(keys[1], (b, K, n, 2), minval=-0.9, maxval=0.9),
+  first = flat_draw(jax.random.normal, keys[0], (b, 4, 4, C))
+  batch = dict(latent_tracks=flat_draw(jax.random.uniform, keys[1], (b, K, n, 2), minval=-0.9, maxval=0.9),
                latent_visible=jax.random.bernoulli(keys[2], 0.8, (b, K, n)),
                actions=jax.random.normal(keys[3], (b, 1 + 4 * (K - 1), 20)))
   return first, batch, jax.random.normal(keys[4], (b, 5, 16))

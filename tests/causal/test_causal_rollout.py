@@ -11,7 +11,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from causal_helpers import CHUNK, MAX_FRAMES, C, K, window_cond, tiny_inputs, tiny_model, live_params
+from causal_helpers import (CHUNK, FAST_COMPILE, MAX_FRAMES, C, K, flat_draw, live_params, tiny_inputs, tiny_model,
+                            window_cond)
 
 from hydra0_jax import rollout
 from hydra0_jax.causal import rollout as causal
@@ -25,7 +26,7 @@ def _reference(model, params, first, cond, context, key):
   """Chunk by chunk without a cache: the velocity of chunk c comes from one forward over [clean chunks
   < c (t = 0) ; x (t)] under the capped block-causal mask, with the condition of those frames."""
   b = first.shape[0]
-  noise = np.asarray(jax.random.normal(key, (K // CHUNK, b, CHUNK, 4, 4, C), jnp.float32))
+  noise = np.asarray(flat_draw(jax.random.normal, key, (K // CHUNK, b, CHUNK, 4, 4, C), jnp.float32))
   grid = schedule.inference_schedule(SETTINGS.num_steps, SETTINGS.shift, grid=SETTINGS.grid)
   done = []
   for c in range(K // CHUNK):
@@ -55,7 +56,8 @@ def test_cached_rollout_equals_the_masked_full_sequence_reference(condition):
   cond = window_cond(model, first, batch)
   key = jax.random.key(7)
   # Through rollout.sample_latents: SampleSettings.chunk_frames selects the causal sampler.
-  sample = jax.jit(lambda p, f, cd, ctx, k: rollout.sample_latents(model, SETTINGS, p, f, cd, ctx, k, num_frames=K))
+  sample = jax.jit(lambda p, f, cd, ctx, k: rollout.sample_latents(model, SETTINGS, p, f, cd, ctx, k, num_frames=K),
+                   compiler_options=FAST_COMPILE)
   got = np.asarray(sample(params, first, cond, context, key))
   want = _reference(model, params, first, cond, context, key)
   assert got.shape == (2, K, 4, 4, C) and np.isfinite(got).all()

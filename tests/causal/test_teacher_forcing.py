@@ -10,7 +10,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from causal_helpers import CHUNK, MAX_FRAMES, K, live_params, tiny_inputs, tiny_model, window_cond
+from causal_helpers import (CHUNK, FAST_COMPILE, MAX_FRAMES, K, flat_draw, live_params, tiny_inputs, tiny_model,
+                            window_cond)
 
 from hydra0_jax.causal import teacher_forcing
 from hydra0_jax.models import masks, world
@@ -25,12 +26,13 @@ def test_noisy_stream_equals_the_per_chunk_block_causal_forward(condition):
   params = live_params(model, seed=5)
   first, batch, context = tiny_inputs(seed=2)
   keys = jax.random.split(jax.random.key(4), 2)
-  clean = jax.random.normal(keys[0], (2, K, 4, 4, 6)).at[:, 0].set(first)
-  noisy = clean + jax.random.normal(keys[1], clean.shape)
+  clean = flat_draw(jax.random.normal, keys[0], (2, K, 4, 4, 6)).at[:, 0].set(first)
+  noisy = clean + flat_draw(jax.random.normal, keys[1], clean.shape)
   t = jnp.repeat(jnp.array([[900.0, 500.0, 250.0, 700.0], [100.0, 990.0, 400.0, 10.0]]), CHUNK, axis=1)
   cond = window_cond(model, first, batch)
   got = np.asarray(jax.jit(lambda p, a, b_, tt, ctx, cd: teacher_forcing.velocity(
-      model, p, a, b_, tt, ctx, cd, chunk_frames=CHUNK, max_frames=MAX_FRAMES))(params, clean, noisy, t, context, cond))
+      model, p, a, b_, tt, ctx, cd, chunk_frames=CHUNK, max_frames=MAX_FRAMES), compiler_options=FAST_COMPILE)(
+          params, clean, noisy, t, context, cond))
   assert got.shape == noisy.shape
   for c in range(K // CHUNK):
     lo, hi = c * CHUNK, (c + 1) * CHUNK
@@ -70,7 +72,7 @@ def test_teacher_forced_training_step_learns_and_configures_causal_sampling():
   loss_bi, _ = objective_lib.loss_terms(model, objective_lib.Objective(chunk_frames=CHUNK), params, batch,
                                         jax.random.key(2))
   assert np.isfinite(float(loss_tf)) and not np.isclose(float(loss_tf), float(loss_bi))  # the two-stream forward
-  step = jax.jit(step_lib.make_train_step(model, causal, tx, optim))
+  step = jax.jit(step_lib.make_train_step(model, causal, tx, optim), compiler_options=FAST_COMPILE)
   losses = []
   for _ in range(30):
     state, metrics = step(state, frozen, batch)

@@ -26,7 +26,6 @@ def tiny_corpus(tmp_path_factory):
   return root
 
 
-
 @pytest.fixture
 def compile_cache(tmp_path):
   """A persistent compilation cache in `tmp_path` for this one test, so that a second in-process run of the

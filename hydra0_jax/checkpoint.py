@@ -36,6 +36,7 @@ renames a complete temporary folder into place the same way.
 from __future__ import annotations
 
 import json
+import logging
 import os
 import shutil
 from typing import Any, NamedTuple
@@ -50,6 +51,20 @@ from jax.experimental import multihost_utils
 from orbax.checkpoint import checkpoint_managers as policies
 
 from hydra0_jax.data.files import fail, read_json, write_json
+
+
+class _ReadOnlyNotes(logging.Filter):
+  """Drops Orbax's notes that a read-only CheckpointManager is read-only ("read_only=True, setting
+  save_interval_steps=0", "Given directory is read only"): every restore for sampling (`generate`, the
+  notebook, evaluation) made one, printed three absl warnings about what it had asked for."""
+
+  def filter(self, record: logging.LogRecord) -> bool:
+    message = record.getMessage()
+    return not (message.startswith("CheckpointManagerOptions.read_only=True")
+                or message.startswith("Given directory is read only"))
+
+
+logging.getLogger("absl").addFilter(_ReadOnlyNotes())
 
 CHECKPOINTS, FROZEN, FINGERPRINT = "checkpoints", "frozen", "fingerprint.json"
 CONVERTED = "hydra0_converted.json"  # the manifest of a `python -m hydra0_jax.convert` output

@@ -342,3 +342,18 @@ def test_a_killed_async_save_leaves_the_previous_step(tmp_path):
     writer.wait()
     assert writer.all_steps() == sorted({1, latest, 3})
   assert sorted(os.listdir(tmp_path)) == sorted(str(s) for s in {1, latest, 3})
+
+
+def test_a_read_only_reader_prints_no_orbax_notes(tmp_path, caplog):
+  """Restoring for sampling opens a read-only manager; Orbax's notes that it is read-only are dropped
+  (they printed three warnings on every `generate`), other absl warnings still pass."""
+  import logging  # noqa: PLC0415
+
+  with checkpoint.Checkpointer(tmp_path, async_save=False) as writer:
+    writer.save(1, {"x": jnp.ones(2)}, force=True)
+  with caplog.at_level(logging.INFO, logger="absl"):
+    with checkpoint.Checkpointer(tmp_path, read_only=True) as reader:
+      assert reader.all_steps() == [1]
+    logging.getLogger("absl").warning("another note")
+  warned = [r.getMessage() for r in caplog.records if r.name == "absl" and r.levelno >= logging.WARNING]
+  assert warned == ["another note"], warned

@@ -355,14 +355,17 @@ def _leaf_stats(x: jax.Array) -> jax.Array:
   return jnp.stack([jnp.sum(jnp.abs(x)), jnp.sum(x), jnp.sum(x * x), jnp.sum(x * w)])
 
 
-def fingerprint(params, *, checked_leaves: int = 4) -> dict:
-  """{"leaves": path/shape/dtype of every leaf, "checksums": {path: 4 sums} of the `checked_leaves`
-  largest leaves}: cheap next to writing the weights (one pass over a few kernels), and enough to tell
-  two backbones of one architecture apart (all their kernels differ)."""
+def fingerprint(params, *, checked_leaves: int | None = None) -> dict:
+  """{"leaves": path/shape/dtype of every leaf, "checksums": {path: 4 sums}} of every leaf (or of the
+  `checked_leaves` largest): one reduction pass over the weights, cheap next to writing them, and it tells
+  apart two backbones of one architecture and a base with one corrupt or swapped tensor."""
   leaves, _ = _walk(params, "params")
-  sizes = [-int(np.prod(v.shape)) for _, _, v in leaves]
+  chosen = range(len(leaves))
+  if checked_leaves is not None:
+    sizes = [-int(np.prod(v.shape)) for _, _, v in leaves]
+    chosen = sorted(np.argsort(sizes, kind="stable")[:checked_leaves])
   checksums = {}
-  for i in sorted(np.argsort(sizes, kind="stable")[:checked_leaves]):
+  for i in chosen:
     names, _, value = leaves[i]
     value = jax.random.key_data(value) if _is_key(value.dtype) else value
     checksums["/".join(names)] = [float(s) for s in np.asarray(_leaf_stats(value))]
@@ -370,11 +373,15 @@ def fingerprint(params, *, checked_leaves: int = 4) -> dict:
 
 
 def check_fingerprint(expected: dict, actual: dict, where: str, what: str = "expected") -> None:
-  """Raises (naming the first differing leaf) unless two fingerprints describe the same weights; the
-  sums agree to 1e-4 of their scale (fp32 reduction order differs between shardings)."""
+  """Raises (naming the first differing leaf) unless two fingerprints describe the same weights: the same
+  leaves, and every leaf `expected` has a checksum of is summed in `actual` too and agrees to 1e-4 of its
+  scale (fp32 reduction order differs between shardings). Fingerprints written before every leaf was
+  summed (the 4 largest) are checked on those."""
   _compare(actual["leaves"], expected["leaves"], where, what)
   for path, want in expected["checksums"].items():
-    have = actual["checksums"].get(path, want)  # the same tree picks the same leaves
+    have = actual["checksums"].get(path)
+    if have is None:
+      fail(where, f"leaf {path!r} checksum", f"a checksum of it ({what} has one)", "none in the fingerprint")
     scale = np.array([want[0], want[0], want[2], 3 * want[0]]) + 1e-30
     if np.any(np.abs(np.subtract(want, have)) > 1e-4 * scale):
       raise ValueError(f"{where}: leaf {path!r} checksum: expected {want} ({what}), got {have}: "

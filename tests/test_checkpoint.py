@@ -221,10 +221,17 @@ def test_frozen_base_and_fingerprint(run, tmp_path):
   ref = {"/".join(map(str, path)): v.get_value() for path, v in nnx.to_flat_state(frozen)}
   assert {e["path"]: (tuple(e["shape"]), e["dtype"]) for e in fp["leaves"]} == {
       p: (x.shape, str(x.dtype)) for p, x in ref.items()}
-  fourth = sorted((x.size for x in ref.values()), reverse=True)[3]
-  assert len(fp["checksums"]) == 4 and all(ref[p].size >= fourth for p in fp["checksums"])
+  assert set(fp["checksums"]) == set(ref)  # every leaf summed
   for path, sums in fp["checksums"].items():
     np.testing.assert_allclose(sums, _stats64(ref[path]), rtol=1e-5, atol=1e-4)
+  # A fingerprint of the earlier form (the 4 largest leaves) is checked on those; a checksum the other side
+  # lacks is an error, not a pass.
+  old = checkpoint.fingerprint(frozen, checked_leaves=4)
+  assert len(old["checksums"]) == 4
+  checkpoint.check_fingerprint(old, fp, "here")
+  with pytest.raises(ValueError, match=r"here: leaf '.*' checksum: expected a checksum of it \(expected has one\), "
+                                       r"got none in the fingerprint"):
+    checkpoint.check_fingerprint(fp, old, "here")
 
   mesh = jax.make_mesh((8,), ("fsdp",))
   restored = checkpoint.restore_frozen(target, _abstract(frozen, lambda s: _fsdp(mesh, s)), expect=fp)
@@ -240,6 +247,13 @@ def test_frozen_base_and_fingerprint(run, tmp_path):
     checkpoint.save_frozen(target, other)
   with pytest.raises(ValueError, match=f"{re.escape(target)}: leaf .* checksum: .*resumed run's backbone"):
     checkpoint.restore_frozen(target, jax.eval_shape(lambda: frozen), expect=checkpoint.fingerprint(other))
+  # One small leaf changed (the smallest float leaf, not one of the 4 largest the fingerprint used to sum).
+  floats = [p for p, x in ref.items() if np.issubdtype(x.dtype, np.floating)]
+  smallest = min(floats, key=lambda p: ref[p].size)
+  nudged = nnx.from_flat_state({path: (v.replace(v.get_value() + 0.01) if "/".join(map(str, path)) == smallest else v)
+                                for path, v in nnx.to_flat_state(frozen)})
+  with pytest.raises(ValueError, match=f"{re.escape(target)}: leaf '{re.escape(smallest)}' checksum: .*different"):
+    checkpoint.save_frozen(target, nudged)
   # Another architecture: the first differing leaf, both shapes.
   wider = dit.abstract_params(dataclasses.replace(configs.CONFIGS["tiny"], ffn_dim=40))
   with pytest.raises(ValueError, match=rf"{re.escape(target)}: leaf 'blocks/ffn/fc1/\w+': .*40.*32"):
@@ -248,7 +262,7 @@ def test_frozen_base_and_fingerprint(run, tmp_path):
   tampered = str(tmp_path / "tampered")
   shutil.copytree(target, tampered)
   record = files.read_json(os.path.join(tampered, "fingerprint.json"))
-  first = next(iter(record["checksums"]))
+  first = next(p for p, sums in record["checksums"].items() if sums[0] > 0)  # not an all-zero leaf
   record["checksums"][first][1] += 0.5 * record["checksums"][first][0]
   files.write_json(os.path.join(tampered, "fingerprint.json"), record)
   with pytest.raises(ValueError, match=f"{re.escape(tampered)}: leaf '{first}' checksum: .*fingerprint.json"):

@@ -280,6 +280,10 @@ class CommandRollout:
     self.loaded, self.spec, self.traces = loaded, spec, 0
     self.category = np.asarray(points.category)
     mjx_model, self.proxies = mjx_compatible(scene.model)
+    if self.proxies:  # said once per rollout built (a generate call builds one)
+      print(f"note: MJX has no cylinder-box collision: {len(self.proxies)} colliding cylinder geom(s) "
+            f"{self.proxies[:6]} are simulated as their bounding boxes; the rendering keeps the cylinders",
+            file=sys.stderr)
     try:
       self.command_to_flow = command_lib.make_command_to_flow(mjx_model, points, scene.camera, scene.width,
                                                               scene.height, spec, visibility="ray")

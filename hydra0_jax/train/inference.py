@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import warnings
 
 import jax
 import ml_collections
@@ -130,8 +131,10 @@ def _local_mesh(c: ml_collections.ConfigDict, devices: int | None) -> ml_collect
     shape = dict(mesh.shape)
     if devices is not None and mesh.size != count:
       raise ValueError("uses fewer devices than asked")
-  except ValueError:
+  except ValueError as err:
     shape = {**{a: 1 for a in parallel.MESH_AXES}, "data": count}
+    warnings.warn(f"{c.workdir}: mesh {stored} of the run does not fit {count} local device(s) ({err}): "
+                  f"sampling data-parallel on {count}", stacklevel=3)
   c = c.unlock()
   for axis in parallel.MESH_AXES:
     c.mesh[axis] = int(shape[axis])

@@ -47,6 +47,27 @@ def write_json(path: str, record: dict) -> None:
   write_text(path, json.dumps(record, indent=1, sort_keys=False, allow_nan=False))
 
 
+def read_jsonl(path: str) -> tuple[list, bool]:
+  """(records, torn) of a JSON-lines file ([] without one). A last line that does not parse and has no
+  newline after it is the tail of an append cut by a kill: it is dropped and `torn` is True. Any other line
+  that does not parse is an error naming the file and the line."""
+  if not os.path.isfile(path):
+    return [], False
+  with open(path) as handle:
+    lines = handle.read().split("\n")
+  records = []
+  for i, line in enumerate(lines):
+    if not line.strip():
+      continue
+    try:
+      records.append(json.loads(line))
+    except json.JSONDecodeError as err:
+      if i == len(lines) - 1:
+        return records, True
+      fail(f"{path}:{i + 1}", "line", "a JSON object", f"{type(err).__name__}: {err}")
+  return records, False
+
+
 def read_json(path: str):
   if not os.path.isfile(path):
     fail(path, "file", "a JSON file", "no such file")

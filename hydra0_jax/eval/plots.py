@@ -8,10 +8,11 @@ weights folder, or a run evaluated only at its end) adds no line; a metric no ru
 
 from __future__ import annotations
 
-import json
 import os
 
 import numpy as np
+
+from hydra0_jax.data.files import read_jsonl
 
 # (metric key, label, its reference key or None): the panels, per split.
 CURVES = (("psnr", "PSNR (dB) ↑", "psnr_still"), ("ssim", "SSIM ↑", "ssim_still"), ("lpips", "LPIPS ↓", "lpips_still"),
@@ -23,24 +24,12 @@ REFERENCE_LABELS = {"psnr": "first frame held still", "ssim": "first frame held 
 
 
 def read_log(run: str) -> tuple[list[tuple[int, dict]], list[tuple[int, float]]]:
-  """([(step, eval record)], [(step, loss)]) of a run's metrics.jsonl ([] and [] without one). A torn last
-  line (a run killed mid-write) is skipped; other unreadable lines are an error naming the file and line."""
-  path = os.path.join(run, "metrics.jsonl")
+  """([(step, eval record)], [(step, loss)]) of a run's metrics.jsonl ([] and [] without one; a torn last
+  line, a run killed mid-write, is skipped: data/files.py `read_jsonl`)."""
+  records, _ = read_jsonl(os.path.join(run, "metrics.jsonl"))
   evals, losses = [], []
-  if not os.path.isfile(path):
-    return evals, losses
-  with open(path) as handle:
-    lines = handle.read().split("\n")
-  for i, line in enumerate(lines):
-    if not line.strip():
-      continue
-    try:
-      record = json.loads(line)
-    except json.JSONDecodeError as err:
-      if i == len(lines) - 1:
-        break
-      raise ValueError(f"{path}:{i + 1}: expected a JSON object per line, got {type(err).__name__}: {err}") from None
-    step = record.get("step")
+  for record in records:
+    step = record.get("step") if isinstance(record, dict) else None
     if not isinstance(step, int):
       continue
     if isinstance(record.get("eval"), dict):

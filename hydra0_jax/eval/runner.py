@@ -53,7 +53,7 @@ from tqdm import tqdm
 
 from hydra0_jax import rollout as rollout_lib
 from hydra0_jax.data import pipeline
-from hydra0_jax.data.files import fail, read_json, write_json, write_text
+from hydra0_jax.data.files import fail, read_json, read_jsonl, write_json, write_text
 from hydra0_jax.data.video_io import read_video, write_mp4
 from hydra0_jax.eval import frechet, html, panels, plots, report, tracking
 from hydra0_jax.eval import fvd as fvd_lib
@@ -130,24 +130,13 @@ def check_videos_from(folder: str, settings: Settings) -> None:
 def read_windows(path: str) -> dict[tuple[str, str], dict]:
   """{(split, window_id): line} of a windows.jsonl. A torn last line (a kill mid-write) is cut off the file,
   so that the next append starts a line of its own; its batch is evaluated again."""
+  records, torn = read_jsonl(path)
+  if torn:
+    write_text(path, "".join(json.dumps(r, allow_nan=False) + "\n" for r in records))
   out = {}
-  if not os.path.isfile(path):
-    return out
-  with open(path) as handle:
-    text = handle.read()
-  lines = text.split("\n")
-  for i, line in enumerate(lines):
-    if not line.strip():
-      continue
-    try:
-      record = json.loads(line)
-    except json.JSONDecodeError as err:
-      if i == len(lines) - 1:  # no newline after it: the tail of an interrupted append
-        write_text(path, "".join(f"{kept}\n" for kept in lines[:i] if kept.strip()))
-        break
-      fail(f"{path}:{i + 1}", "line", "a JSON object", f"{type(err).__name__}: {err}")
+  for i, record in enumerate(records):
     if not isinstance(record, dict) or not {"split", "window_id"} <= set(record):
-      fail(f"{path}:{i + 1}", "line", "a window's record with 'split' and 'window_id'", str(record)[:80])
+      fail(path, f"record {i}", "a window's record with 'split' and 'window_id'", str(record)[:80])
     out[(record["split"], record["window_id"])] = record
   return out
 
@@ -261,12 +250,12 @@ class CheckpointEvaluation:
         os.makedirs(os.path.dirname(path), exist_ok=True)
         frames = panels.panel(gt[i], generated[i], batch["tracks"][i], batch["visible"][i], batch["category"][i],
                               labels=("action flow", "generated", "ground truth"))
-        _atomic_mp4(path, frames, fps)
+        write_mp4(path, frames, fps)
       if self.settings.export_tracking and flows:
         base = os.path.join(self.folder, "tracking", split, f"{index:04d}")
         os.makedirs(os.path.dirname(base), exist_ok=True)
-        _atomic_mp4(base + ".generated.mp4", generated[i], fps, lossless=True)
-        _atomic_mp4(base + ".gt.mp4", gt[i], fps, lossless=True)
+        write_mp4(base + ".generated.mp4", generated[i], fps, lossless=True)
+        write_mp4(base + ".gt.mp4", gt[i], fps, lossless=True)
         _atomic_npy(base + ".queries.npy", cotracker_queries(flows[i]))
 
   def _write_features(self, split: str, indices, batch, generated) -> None:
@@ -376,10 +365,6 @@ def _atomic(path: str, write) -> None:
   tmp = os.path.join(os.path.dirname(path), ".tmp-" + os.path.basename(path))
   write(tmp)
   os.replace(tmp, path)
-
-
-def _atomic_mp4(path: str, frames, fps: float, **options) -> None:
-  _atomic(path, lambda tmp: write_mp4(tmp, frames, fps, **options))  # tmp keeps the .mp4 ending
 
 
 def _atomic_npy(path: str, array) -> None:

@@ -110,13 +110,15 @@ def velocity_target(x0, eps):
   return jnp.asarray(eps, jnp.float32) - jnp.asarray(x0, jnp.float32)
 
 
-def flow_matching_loss(v_pred, x0, eps, *, weights=None, mask=None):
+def flow_matching_loss(v_pred, x0, eps, *, weights=None, mask=None, per_sample: bool = False):
   """Mean squared error |v_pred - (eps - x0)|^2 in fp32 (paper Eq. flow_matching_objective).
 
   weights: optional per-sample [B] / per-frame [B, T] / full-shape factors (e.g. a timestep weighting),
     multiplied into the squared error.
   mask: optional 0/1 (or bool) array of the same prefix shapes; the loss is the mean over the masked-in
     elements only (e.g. the I2V frame 0 or padded frames left out), 0 where nothing is masked in.
+  per_sample: return `[B]`, each sample's own mean (the trainer logs and groups them), instead of the
+    mean over the whole batch.
   """
   v_pred = jnp.asarray(v_pred)
   x0 = jnp.asarray(x0)
@@ -126,11 +128,12 @@ def flow_matching_loss(v_pred, x0, eps, *, weights=None, mask=None):
   if weights is not None:
     _check_prefix("weights", weights, x0.shape)
     err = err * _expand(jnp.asarray(weights, jnp.float32), x0.ndim)
+  axes = tuple(range(1, x0.ndim)) if per_sample else None
   if mask is None:
-    return jnp.mean(err)
+    return jnp.mean(err, axis=axes)
   _check_prefix("mask", mask, x0.shape)
   m = jnp.broadcast_to(_expand(jnp.asarray(mask, jnp.float32), x0.ndim), x0.shape)
-  return jnp.sum(err * m) / jnp.maximum(jnp.sum(m), 1.0)
+  return jnp.sum(err * m, axis=axes) / jnp.maximum(jnp.sum(m, axis=axes), 1.0)
 
 
 # --- training timestep sampling ---------------------------------------------------------------------

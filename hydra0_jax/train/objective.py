@@ -122,15 +122,14 @@ def loss_terms(model: world.WorldModel, objective: Objective, params, batch: Map
     if features:
       clean_features = world.final_features(model, params, x0, context.astype(dtype), cond)
 
-  predicted = jnp.arange(k) >= (1 if model.pins_first_frame else 0)  # [K]
-  err = jnp.square(v.astype(jnp.float32) - schedule.velocity_target(x0, eps))
+  predicted = jnp.arange(k) >= (1 if model.pins_first_frame else 0)  # [K]: the pinned first frame is context
+  weights = None
   if objective.loss_space == "sample":
     # sigma^2 || v - v* ||^2 = || Z_0-hat - Z_0 ||^2 for a sample-predicting network (the x-loss: every noise
     # level weighted alike instead of 1 / sigma^2), sigma floored as in the velocity it implies.
-    floor = jnp.maximum(sigma, model.min_sigma)
-    err = err * jnp.square(floor)[:, :, None, None, None]
-  per_frame = jnp.mean(err, axis=(2, 3, 4))  # [B, K]
-  per_sample = jnp.sum(per_frame * predicted, axis=1) / jnp.sum(predicted)
+    weights = jnp.square(jnp.maximum(sigma, model.min_sigma))  # [B, K]
+  per_sample = schedule.flow_matching_loss(v, x0, eps, weights=weights, mask=jnp.broadcast_to(predicted, (b, k)),
+                                           per_sample=True)
   first = 1 if model.pins_first_frame else 0
   aux = {"loss": per_sample, "sigma": sigma[:, first]}
   if features:

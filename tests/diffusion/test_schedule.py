@@ -130,6 +130,12 @@ def test_add_noise_target_and_loss_match_numpy():
   np.testing.assert_allclose(schedule.flow_matching_loss(v, x0, eps, weights=weights, mask=mask),
                              (se * weights[..., None, None, None])[mask].mean(), rtol=1e-5)
   assert float(schedule.flow_matching_loss(v, x0, eps, mask=np.zeros((2,)))) == 0.0
+  # Per sample: each sample's own masked mean (what the trainer logs), in float64 by hand.
+  per_sample = schedule.flow_matching_loss(v, x0, eps, weights=weights, mask=mask, per_sample=True)
+  weighted = se * weights[..., None, None, None]
+  np.testing.assert_allclose(per_sample, [weighted[i][mask[i]].mean() for i in range(2)], rtol=1e-5)
+  np.testing.assert_allclose(schedule.flow_matching_loss(v, x0, eps, per_sample=True),
+                             se.reshape(2, -1).mean(axis=1), rtol=1e-5)
   # bf16 predictions are compared in fp32.
   loss_bf16 = schedule.flow_matching_loss(jnp.asarray(v, jnp.bfloat16), x0, eps)
   assert loss_bf16.dtype == jnp.float32

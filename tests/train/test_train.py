@@ -4,6 +4,8 @@ plan of the paper-scale configs against an independent parameter count."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import json
 import os
 import signal
@@ -164,10 +166,13 @@ def test_change_target_with_sample_prediction_is_the_v_loss_of_the_change():
   batch = _batch(jax.random.key(9))
   key = jax.random.key(10)
   objective = objective_lib.Objective()
-  # Jitted (fast compile): op by op, its rank-5 noise draw alone compiles for ~15 s on CPU.
-  loss_terms = jax.jit(lambda p, b, k: objective_lib.loss_terms(model, objective, p, b, k)[0],
+  # Jitted (fast compile): op by op, its rank-5 noise draw alone compiles for ~15 s on CPU. Both loss spaces in
+  # one compile: the v-loss and the sigma^2-weighted x-loss share the draws.
+  x_objective = dataclasses.replace(objective, loss_space="sample")
+  loss_terms = jax.jit(lambda p, b, k: (objective_lib.loss_terms(model, objective, p, b, k)[0],
+                                        objective_lib.loss_terms(model, x_objective, p, b, k)[1]["loss"]),
                        compiler_options=FAST_COMPILE)
-  loss = loss_terms(params, batch, key)
+  loss, x_loss = loss_terms(params, batch, key)
 
   z = np.asarray(batch["latents"], np.float64)
   y = np.concatenate([z[:, :1], z[:, 1:] - z[:, :1]], axis=1)
@@ -184,6 +189,8 @@ def test_change_target_with_sample_prediction_is_the_v_loss_of_the_change():
   v = (noisy - sample) / np.maximum(sigma, 0.05)[..., None, None, None]
   expected = np.mean((v - (eps - y))[:, 1:] ** 2)
   np.testing.assert_allclose(float(loss), expected, rtol=2e-4)
+  x_expected = np.mean(((v - (eps - y)) * np.maximum(sigma, 0.05)[..., None, None, None])[:, 1:] ** 2, axis=(1, 2, 3, 4))
+  np.testing.assert_allclose(np.asarray(x_loss), x_expected, rtol=2e-4)
 
 
 # ------------------------------------------------------------------------------------------ the CLI

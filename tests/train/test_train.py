@@ -5,7 +5,6 @@ plan of the paper-scale configs against an independent parameter count."""
 from __future__ import annotations
 
 import dataclasses
-
 import json
 import os
 import signal

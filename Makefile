@@ -41,7 +41,7 @@ demo: install
 	HYDRA0_METRIC_ASSETS=$${HYDRA0_METRIC_ASSETS:-$(VENV)/metric-assets} $(BIN)/python -m hydra0_jax.train --config configs/demo.py
 
 flow-demo: install
-	$(BIN)/python -m hydra0_jax.flow.demo --out runs/flow_demo
+	$(BIN)/python -m hydra0_jax.flow_demo --out runs/flow_demo
 
 test: install test-sysdeps
 	HYDRA0_ROBOT_ASSETS=$${HYDRA0_ROBOT_ASSETS:-$(VENV)/robot-assets} \

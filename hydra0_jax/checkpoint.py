@@ -50,7 +50,7 @@ from flax import nnx
 from jax.experimental import multihost_utils
 from orbax.checkpoint import checkpoint_managers as policies
 
-from hydra0_jax.data.files import fail, read_json, write_json
+from hydra0_jax.files import fail, is_int, read_json, write_json
 
 
 class _ReadOnlyNotes(logging.Filter):
@@ -225,9 +225,8 @@ def _check_json(field: str, value):
 
 
 def _check_step(step) -> int:
-  is_int = isinstance(step, (int, np.integer)) or (
-      isinstance(step, jax.Array) and jnp.issubdtype(step.dtype, jnp.integer))
-  if isinstance(step, bool) or not is_int or np.ndim(step):
+  integral = is_int(step) or (isinstance(step, jax.Array) and jnp.issubdtype(step.dtype, jnp.integer))
+  if not integral or np.ndim(step):
     fail("step", "type", "a non-negative integer", repr(step))
   if int(step) < 0:
     fail("step", "value", "a non-negative integer", int(step))
@@ -257,7 +256,7 @@ class Checkpointer:
 
   def __init__(self, directory, *, keep: int | None = 3, interval: int = 1, async_save: bool = True,
                read_only: bool = False):
-    positive = lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= 1  # noqa: E731
+    positive = lambda v: is_int(v) and v >= 1  # noqa: E731
     if not (keep is None or positive(keep)):
       fail("Checkpointer", "keep", "a positive integer or None", keep)
     if not positive(interval):

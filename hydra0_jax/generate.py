@@ -54,7 +54,7 @@ import numpy as np  # noqa: E402
 
 from hydra0_jax import rollout as rollout_lib  # noqa: E402
 from hydra0_jax.data import layout, pipeline, windows  # noqa: E402
-from hydra0_jax.data.files import read_json, write_json  # noqa: E402
+from hydra0_jax.files import read_json, write_json  # noqa: E402
 from hydra0_jax.data.video_io import write_mp4  # noqa: E402
 from hydra0_jax.eval import metrics, panels, tracking  # noqa: E402
 from hydra0_jax.flow import draw  # noqa: E402

@@ -34,6 +34,8 @@ import numpy as np
 from flax import nnx
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from hydra0_jax.files import is_int
+
 MESH_AXES = ("data", "fsdp", "tensor", "context")
 # Every logical name the model uses (layers.py, attention.py, dit.py, lora.py, conditioning.py,
 # kv_cache.py); every preset has a rule for each of them.
@@ -84,7 +86,7 @@ def make_mesh(shape: Mapping[str, int], devices: Sequence[Any] | None = None) ->
   sizes = {}
   for axis in MESH_AXES:
     size = shape.get(axis, 1)
-    if isinstance(size, bool) or not isinstance(size, (int, np.integer)) or not (size >= 1 or size == -1):
+    if not is_int(size) or not (size >= 1 or size == -1):
       raise ValueError(f"mesh shape.{axis}: expected a positive integer or -1, got {size!r}")
     sizes[axis] = int(size)
   free = [a for a, s in sizes.items() if s == -1]

@@ -29,6 +29,7 @@ import jax.numpy as jnp
 
 from hydra0_jax.causal import rollout as causal_rollout
 from hydra0_jax.diffusion import samplers, schedule
+from hydra0_jax.files import is_int
 from hydra0_jax.flow.motion import pool_to_latent
 from hydra0_jax.flow.tracks import to_normalized
 from hydra0_jax.models import world
@@ -57,7 +58,7 @@ class SampleSettings:
   def __post_init__(self):
     if self.sampler not in SAMPLERS:
       raise ValueError(f"SampleSettings.sampler: expected one of {SAMPLERS}, got {self.sampler!r}")
-    if isinstance(self.num_steps, bool) or not isinstance(self.num_steps, int) or self.num_steps < 1:
+    if not is_int(self.num_steps) or self.num_steps < 1:
       raise ValueError(f"SampleSettings.num_steps: expected an integer >= 1, got {self.num_steps!r}")
     if self.chunk_frames is not None:
       if self.chunk_frames < 1:

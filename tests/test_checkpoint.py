@@ -24,7 +24,7 @@ from flax import nnx
 from jax.sharding import NamedSharding, PartitionSpec as P, SingleDeviceSharding
 
 from hydra0_jax import checkpoint
-from hydra0_jax.data import files
+from hydra0_jax import files
 from hydra0_jax.models import configs, dit, lora
 
 _DATA = grain.MapDataset.range(40).shuffle(seed=3).to_iter_dataset()
@@ -323,7 +323,7 @@ _KILLED_SAVE = r"""
 import os, signal, sys
 import jax.numpy as jnp, numpy as np
 from hydra0_jax import checkpoint
-from hydra0_jax.data import files
+from hydra0_jax import files
 directory, size = sys.argv[1], int(sys.argv[2])
 ckpt = checkpoint.Checkpointer(directory, async_save=True)
 ckpt.save(1, {"w": jnp.full((4,), 1.0), "big": jnp.zeros((size,), jnp.float32)}, data_state={"at": 1})

@@ -37,7 +37,7 @@ import orbax.checkpoint as ocp
 from flax import nnx
 
 from hydra0_jax import checkpoint
-from hydra0_jax.data.files import fail, read_json, write_json
+from hydra0_jax.files import fail, read_json, write_json
 
 MANIFEST = checkpoint.CONVERTED
 BACKBONE = "backbone"

@@ -68,3 +68,16 @@ def integrate_ee_action(ee_pose0, action, gripper0) -> tuple[np.ndarray, np.ndar
     rotations.append(rotations[-1] @ R_rel[t])
   poses = np.concatenate([np.stack(positions), matrix_to_quat(np.stack(rotations))], -1)
   return poses, np.concatenate([np.asarray(gripper0, np.float64)[None], action[..., 9]], 0)
+
+
+def frame_actions(ee_pose, gripper) -> np.ndarray:
+  """Per-frame native actions `[T, E * 10]` (numpy float32): frame f >= 1 carries the relative 6D
+  end-effector action + gripper of the transition f-1 -> f (`relative_ee_action`),
+  frame 0 the zero action. ee_pose `[T, 7]` or `[T, E, 7]` (position + quaternion wxyz), gripper
+  `[T]` or `[T, E]`; end effectors are concatenated on the last axis."""
+  pose = np.asarray(ee_pose, np.float64)
+  if pose.ndim == 2:
+    pose, gripper = pose[:, None], np.asarray(gripper)[:, None]
+  relative = relative_ee_action(pose, gripper)  # [T-1, E, 10]
+  per_frame = np.concatenate([np.zeros_like(relative[:1]), relative], axis=0)
+  return per_frame.reshape(per_frame.shape[0], -1).astype(np.float32)

@@ -24,15 +24,13 @@ import os
 import re
 import shutil
 import tempfile
-import zipfile
-import zlib
 from typing import Any, Sequence
 
 import av
 import numpy as np
 
 from hydra0_jax.data import actions, video_io
-from hydra0_jax.data.files import NPY_LOCK, fail, fsync_dir, fsync_tree, load_npz, read_json, require_keys, write_json
+from hydra0_jax.files import NPY_LOCK, fail, fsync_dir, fsync_tree, is_int, is_real, load_npz, read_json, require_keys, write_json
 from hydra0_jax.flow import video as flow_video
 from hydra0_jax.flow.camera import check_camera
 from hydra0_jax.flow.tracks import EMBODIMENT, ActionFlow, validate_flow
@@ -294,10 +292,10 @@ def _manifest_from_record(record: dict, path: str) -> Manifest:
     fail(path, "format/format_version", f"{FORMAT!r} version {FORMAT_VERSION}",
          f"{record['format']!r} version {record['format_version']!r}")
   fps, resolution = record["fps"], record["resolution"]
-  if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not fps > 0:
+  if not is_real(fps) or not fps > 0:
     fail(path, "fps", "a positive frame rate", repr(fps))
   if not (isinstance(resolution, list) and len(resolution) == 2
-          and all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in resolution)):
+          and all(is_int(v) and v > 0 for v in resolution)):
     fail(path, "resolution", "[W, H] positive integers", repr(resolution))
   embodiments, cameras, splits = record["embodiments"], record["cameras"], record["splits"]
   if not isinstance(embodiments, dict) or not all(isinstance(v, str) for v in embodiments.values()):
@@ -441,9 +439,9 @@ def read_episode_info(root, episode_id: str) -> dict:
     fail(path, "format_version", FORMAT_VERSION, repr(record["format_version"]))
   if record["episode_id"] != episode_id:
     fail(path, "episode_id", f"the folder's name {episode_id!r}", repr(record["episode_id"]))
-  if isinstance(record["num_frames"], bool) or not isinstance(record["num_frames"], int) or record["num_frames"] < 1:
+  if not is_int(record["num_frames"]) or record["num_frames"] < 1:
     fail(path, "num_frames", "an integer >= 1", repr(record["num_frames"]))
-  if isinstance(record["fps"], bool) or not isinstance(record["fps"], (int, float)) or not record["fps"] > 0:
+  if not is_real(record["fps"]) or not record["fps"] > 0:
     fail(path, "fps", "a positive frame rate", repr(record["fps"]))
   for key, kinds, expected in (("caption", (str,), "a string"),
                                 ("success", (bool, type(None)), "true, false or null"),
@@ -531,7 +529,7 @@ def _read_camera(folder: str, name: str, details: dict, t: int, fps: float, load
     if not os.path.isfile(path):
       fail(path, "file", f"the latents listed in episode.json cameras.{name}.latents", "no such file")
     try:
-      with NPY_LOCK:  # the header parse is not thread-safe on Python 3.11 (data/files.py)
+      with NPY_LOCK:  # the header parse is not thread-safe on Python 3.11 (files.py)
         data.latents[codec] = np.load(path, allow_pickle=False)
     except (ValueError, OSError, EOFError) as err:
       fail(path, "file", "a readable .npy array", f"{type(err).__name__}: {err}")

@@ -40,7 +40,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from hydra0_jax.data import layout, video_io
-from hydra0_jax.data.files import fail, load_npz, read_json, require_keys
+from hydra0_jax.files import fail, is_real, load_npz, read_json, require_keys
 from hydra0_jax.flow import video as flow_video
 from hydra0_jax.flow.camera import intrinsics_from_fovy
 
@@ -148,7 +148,7 @@ def open_dataset(root) -> Source:
   version = version[:2]
   require_keys(info_path, info, ("data_path", "video_path") + (("chunks_size",) if version == "v2" else ()))
   fps = info["fps"]
-  if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not fps > 0:
+  if not is_real(fps) or not fps > 0:
     fail(info_path, "fps", "a positive frame rate", repr(fps))
   cameras, sizes = {}, {}
   for key, feature in info["features"].items():

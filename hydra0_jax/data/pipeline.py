@@ -44,12 +44,14 @@ import grain
 import jax
 import numpy as np
 
-from hydra0_jax.data import files, layout, targets, windows
+from hydra0_jax import files
+from hydra0_jax.data import layout, targets, windows
+from hydra0_jax.data.actions import frame_actions
+from hydra0_jax.files import is_int, is_real
 from hydra0_jax.flow import sampling
 from hydra0_jax.flow.motion import pool_to_latent
 from hydra0_jax.flow.tracks import PADDING, to_normalized
 from hydra0_jax.models.codec import num_latent_frames
-from hydra0_jax.models.conditioning import frame_actions
 
 
 @dataclasses.dataclass(frozen=True)
@@ -70,7 +72,7 @@ class PipelineConfig:
   """`resolution` (W, H) of the model input, None: the index's. `codec` encodes the video into latents;
   `precomputed_latents` names the codec whose stored latents are read instead (not both). Shards default
   to `jax.process_index()` of `jax.process_count()`. `num_epochs` None repeats forever. `action_dim` adds
-the per-frame native actions (`models.conditioning.frame_actions`, 10 per end effector) zero-padded to
+the per-frame native actions (`data.actions.frame_actions`, 10 per end effector) zero-padded to
 that width, for the native-action baseline. `cache_bytes` keeps up to that many bytes of decoded windows in
 memory (first come, first kept), so later epochs of a small corpus skip the video decode. `robot_targets`
 adds the world action model's per-frame action and state targets with their masks (data/targets.py).
@@ -126,7 +128,7 @@ def sample_key(seed: int, dataset: int, epoch: int, record: int) -> jax.Array:
 
 
 def _check_int(name: str, value, low: int) -> int:
-  if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
+  if not is_int(value) or value < low:
     raise ValueError(f"{name}: expected an integer >= {low}, got {value!r}")
   return int(value)
 
@@ -213,7 +215,7 @@ def _precomputed(spec: DatasetSpec, record: dict, codec: str) -> np.ndarray:
                       f"{codec}.npy")
   if not os.path.isfile(path):
     raise ValueError(f"{path}: file: expected the precomputed latents of codec {codec!r}, got no such file")
-  with files.NPY_LOCK:  # the header parse is not thread-safe on Python 3.11 (data/files.py)
+  with files.NPY_LOCK:  # the header parse is not thread-safe on Python 3.11 (files.py)
     latents = np.load(path, mmap_mode="r", allow_pickle=False)
   k = num_latent_frames(record["length"])
   if latents.ndim == 5:  # one encoding per window, in the camera's window order
@@ -403,7 +405,7 @@ def build(specs: Sequence[DatasetSpec], config: PipelineConfig) -> grain.IterDat
   for dataset, spec in enumerate(specs):
     if not isinstance(spec, DatasetSpec):
       raise ValueError(f"specs[{dataset}]: expected a DatasetSpec, got {type(spec).__name__}")
-    if isinstance(spec.weight, bool) or not isinstance(spec.weight, (int, float)) or not (
+    if not is_real(spec.weight) or not (
         math.isfinite(spec.weight) and spec.weight > 0):
       raise ValueError(f"specs[{dataset}].weight: expected a finite number > 0, got {spec.weight!r}")
     names.append(spec.name if spec.name is not None else layout.read_manifest(spec.root).name)

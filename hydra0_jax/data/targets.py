@@ -7,7 +7,7 @@ False on padded dimensions and on frames where the target does not exist:
 
   actions  "joint_targets"  the commanded joint (actuator) targets [T, nu]: what the controller executes
            "ee_action"      the relative 6D end-effector action + gripper of the transition into each frame
-                            (`models.conditioning.frame_actions`, 10 per end effector); frame 0 has none
+                            (`data.actions.frame_actions`, 10 per end effector); frame 0 has none
   states   "ee_state"       end-effector pose (position + quaternion wxyz) + gripper, 8 per end effector
            "qpos"           the generalised positions [T, nq] (in the built-in corpus these include the
                             objects' free joints, so they are not the robot's state alone)
@@ -25,6 +25,8 @@ from typing import Sequence
 import numpy as np
 
 from hydra0_jax.data import layout
+from hydra0_jax.data.actions import frame_actions
+from hydra0_jax.files import is_int
 
 ACTIONS = ("joint_targets", "ee_action")
 STATES = ("ee_state", "qpos")
@@ -46,7 +48,7 @@ class RobotTargets:
       raise ValueError(f"RobotTargets.state: expected one of {STATES}, got {self.state!r}")
     for name in ("action_dim", "state_dim"):
       value = getattr(self, name)
-      if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+      if not is_int(value) or value < 1:
         raise ValueError(f"RobotTargets.{name}: expected a positive integer, got {value!r}")
 
 
@@ -62,7 +64,6 @@ def frame_values(states: layout.States, kind: str) -> tuple[np.ndarray, np.ndarr
     pose, grip = np.asarray(states.ee_pose, np.float64), np.asarray(states.gripper, np.float64)
     values = np.concatenate([pose, grip[..., None]], axis=-1).reshape(t, -1)
   elif kind == "ee_action":
-    from hydra0_jax.models.conditioning import frame_actions  # noqa: PLC0415
 
     values = np.asarray(frame_actions(states.ee_pose, states.gripper), np.float64) if t >= 2 else np.zeros((t, 0))
     valid[0] = False  # no transition into the first frame

@@ -13,7 +13,7 @@ from fractions import Fraction
 import av
 import numpy as np
 
-from hydra0_jax.data.files import fail
+from hydra0_jax.files import fail
 
 
 def write_mp4(path: str | os.PathLike, frames, fps: float = 16.0, *, lossless: bool = False, crf: int = 18) -> str:

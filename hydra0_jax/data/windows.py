@@ -42,7 +42,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from hydra0_jax.data import actions, layout
-from hydra0_jax.data.files import write_text
+from hydra0_jax.files import is_int, write_text
 from hydra0_jax.flow import video as flow_video
 from hydra0_jax.flow.camera import scale_intrinsics
 from hydra0_jax.flow.tracks import EMBODIMENT
@@ -65,7 +65,7 @@ def target_size(width: int, height: int, size) -> tuple[int, int]:
   an even number of pixels for H.264)."""
   if size is None:
     return int(width), int(height)
-  if isinstance(size, (int, np.integer)) and not isinstance(size, bool):
+  if is_int(size):
     if size < 1:
       raise ValueError(f"size: expected a positive short side, got {size}")
     long_side = 2 * max(1, int(round(max(width, height) * size / min(width, height) / 2)))

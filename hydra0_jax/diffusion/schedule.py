@@ -43,6 +43,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax.scipy import special
 
+from hydra0_jax.files import is_int, is_real
+
 NUM_TRAIN_TIMESTEPS = 1000
 DEFAULT_SHIFT = 5.0
 GRIDS = ("wan", "wan_exact", "diffusers", "diffusers_euler")
@@ -50,7 +52,7 @@ METHODS = ("uniform", "logit_normal", "shifted")
 
 
 def _check_shift(shift) -> float:
-  if isinstance(shift, bool) or not isinstance(shift, (int, float, np.floating, np.integer)) or not shift > 0:
+  if not is_real(shift) or not shift > 0:
     raise ValueError(f"shift: expected a number > 0, got {shift!r}")
   return float(shift)
 
@@ -176,7 +178,7 @@ def sample_sigmas(key, batch_size: int, *, method: str = "shifted", shift: float
   """
   if not isinstance(key, jax.Array) or not jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key):
     raise ValueError(f"key: expected a typed key from jax.random.key, got {getattr(key, 'dtype', type(key))}")
-  if isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
+  if not is_int(batch_size) or batch_size < 1:
     raise ValueError(f"batch_size: expected an integer >= 1, got {batch_size!r}")
   if method not in METHODS:
     raise ValueError(f"method: expected one of {METHODS}, got {method!r}")
@@ -187,7 +189,7 @@ def sample_sigmas(key, batch_size: int, *, method: str = "shifted", shift: float
     raise ValueError(f"num_frames, chunk_size: expected both or neither, got {num_frames!r}, {chunk_size!r}")
   if num_frames is not None:
     for name, value in (("num_frames", num_frames), ("chunk_size", chunk_size)):
-      if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+      if not is_int(value) or value < 1:
         raise ValueError(f"{name}: expected an integer >= 1, got {value!r}")
   u_lo, u_hi = 0.0, 1.0
   if t_range is not None:
@@ -226,7 +228,7 @@ def inference_schedule(num_steps: int, shift: float = DEFAULT_SHIFT, *, grid: st
                        num_train_timesteps: int = NUM_TRAIN_TIMESTEPS) -> Schedule:
   """The sampling grid of n = `num_steps` steps (module docstring: "wan", "wan_exact", "diffusers",
   "diffusers_euler")."""
-  if isinstance(num_steps, bool) or not isinstance(num_steps, (int, np.integer)) or num_steps < 1:
+  if not is_int(num_steps) or num_steps < 1:
     raise ValueError(f"num_steps: expected an integer >= 1, got {num_steps!r}")
   shift = _check_shift(shift)
   n, big_n = int(num_steps), int(num_train_timesteps)

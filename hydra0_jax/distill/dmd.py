@@ -47,6 +47,7 @@ from flax import nnx
 from hydra0_jax.causal import rollout as causal_rollout
 from hydra0_jax.causal import teacher_forcing
 from hydra0_jax.diffusion import schedule
+from hydra0_jax.files import is_int
 from hydra0_jax.models import world
 from hydra0_jax.train import objective as objective_lib
 from hydra0_jax.train import step as step_lib
@@ -64,7 +65,7 @@ class DMDConfig:
   exit_step: str = "random"
 
   def __post_init__(self):
-    if isinstance(self.critic_updates, bool) or int(self.critic_updates) < 1:
+    if not is_int(self.critic_updates) or self.critic_updates < 1:
       raise ValueError(f"DMDConfig.critic_updates: expected an integer >= 1, got {self.critic_updates!r}")
     if self.exit_step not in EXIT_STEPS:
       raise ValueError(f"DMDConfig.exit_step: expected one of {EXIT_STEPS}, got {self.exit_step!r}")

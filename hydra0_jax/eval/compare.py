@@ -26,7 +26,7 @@ import warnings
 import numpy as np
 from scipy import stats
 
-from hydra0_jax.data.files import fail
+from hydra0_jax.files import fail
 from hydra0_jax.eval.report import load_evaluations
 
 HIGHER_IS_BETTER = ("psnr", "ssim")

@@ -18,7 +18,7 @@ from __future__ import annotations
 import html
 import os
 
-from hydra0_jax.data.files import write_text
+from hydra0_jax.files import write_text
 from hydra0_jax.eval import report
 
 STYLE = """

@@ -47,6 +47,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from hydra0_jax.files import is_int, is_real
 from hydra0_jax.flow.tracks import EMBODIMENT, OBJECT, SCENE
 
 SSIM_SIGMA = 1.5
@@ -85,7 +86,7 @@ class EPE(NamedTuple):
 
 
 def _check_range(name: str, value, *, dtype) -> float:
-  if isinstance(value, bool) or not isinstance(value, numbers.Real) or not np.isfinite(value) or value <= 0:
+  if not is_real(value) or not np.isfinite(value) or value <= 0:
     raise ValueError(f"{name}: expected a positive finite Python number, got {value!r}")
   if dtype == np.uint8 and float(value) != 255.0:
     raise ValueError(f"{name}: expected 255 for uint8 videos, got {value!r}")
@@ -185,7 +186,7 @@ def ssim(a, b, *, data_range: float = 2.0, low: float | None = None) -> VideoSco
                      f"-1 only for the [-1, 1] range, data_range 2), got None")
   if low is None:
     low = 0.0 if a.dtype == jnp.uint8 else -1.0
-  elif isinstance(low, bool) or not isinstance(low, numbers.Real) or not np.isfinite(low):
+  elif not is_real(low) or not np.isfinite(low):
     raise ValueError(f"low: expected a finite Python number or None, got {low!r}")
   return _score(_ssim_frames(a, b, low=float(low), data_range=r))
 
@@ -227,7 +228,7 @@ def _check_categories(categories) -> dict[str, tuple[int, ...]]:
   pools = {}
   for name, ids in categories.items():
     ids = (ids,) if isinstance(ids, numbers.Integral) else tuple(ids)
-    if not ids or any(isinstance(i, bool) or not isinstance(i, numbers.Integral) or int(i) not in POOL_IDS
+    if not ids or any(not is_int(i) or int(i) not in POOL_IDS
                       for i in ids):
       raise ValueError(f"categories[{name!r}]: expected category ids in {{0 scene, 1 embodiment, 2 object, "
                        f"3 end effector}}, got {ids!r}")
@@ -268,10 +269,10 @@ def check_epe_inputs(pred, gt, visible, category, *, width, height, from_frame, 
     raise ValueError(f"{name}: category: expected integers of shape {expected}, got {category.dtype} "
                      f"{category.shape}")
   for field, value in (("width", width), ("height", height)):
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value <= 0:
+    if not is_int(value) or value <= 0:
       raise ValueError(f"{name}: {field}: expected a positive int (pixels), got {value!r}")
   t = gt.shape[-3]
-  if isinstance(from_frame, bool) or not isinstance(from_frame, numbers.Integral) or not 0 <= from_frame < t:
+  if not is_int(from_frame) or not 0 <= from_frame < t:
     raise ValueError(f"{name}: from_frame: expected an int in [0, {t - 1}] (T = {t}), got {from_frame!r}")
   if end_effector is not None:
     end_effector = jnp.asarray(end_effector)

@@ -16,6 +16,7 @@ from typing import Sequence
 import numpy as np
 
 from hydra0_jax.data.video_io import write_mp4
+from hydra0_jax.files import is_int
 from hydra0_jax.flow.draw import draw_tracks, label
 
 ROW_LABELS = ("action flow", "generated", "ground truth")
@@ -88,9 +89,9 @@ def grid(panels: Sequence, *, gap: int = 0, gap_value: int = 255) -> np.ndarray:
   for i, p in enumerate(panels[1:], 1):
     if p.shape[:2] != first[:2]:
       raise ValueError(f"panels[{i}]: expected T, H = {first[:2]} (those of panels[0]), got {p.shape[:2]}")
-  if isinstance(gap, bool) or not isinstance(gap, int) or gap < 0:
+  if not is_int(gap) or gap < 0:
     raise ValueError(f"gap: expected an int >= 0 (pixels), got {gap!r}")
-  if isinstance(gap_value, bool) or not isinstance(gap_value, int) or not 0 <= gap_value <= 255:
+  if not is_int(gap_value) or not 0 <= gap_value <= 255:
     raise ValueError(f"gap_value: expected an int in [0, 255], got {gap_value!r}")
   spacer = np.full((first[0], first[1], gap, 3), gap_value, np.uint8)
   columns = []
@@ -103,7 +104,7 @@ def timeline(video, num_frames: int = 6) -> np.ndarray:
   """A still [H, num_frames W, 3]: `num_frames` uniformly spaced frames (first and last included) of a
   panel or grid video side by side, the synchronized timestamps of the paper's figures."""
   video = _check_video("video", video)
-  if isinstance(num_frames, bool) or not isinstance(num_frames, int) or not 1 <= num_frames <= video.shape[0]:
+  if not is_int(num_frames) or not 1 <= num_frames <= video.shape[0]:
     raise ValueError(f"num_frames: expected an int in [1, {video.shape[0]}] (T), got {num_frames!r}")
   index = np.round(np.linspace(0, video.shape[0] - 1, num_frames)).astype(int)
   return np.concatenate(list(video[index]), axis=1)

@@ -12,7 +12,7 @@ import os
 
 import numpy as np
 
-from hydra0_jax.data.files import read_jsonl
+from hydra0_jax.files import read_jsonl
 
 # (metric key, label, its reference key or None): the panels, per split.
 CURVES = (("psnr", "PSNR (dB) ↑", "psnr_still"), ("ssim", "SSIM ↑", "ssim_still"), ("lpips", "LPIPS ↓", "lpips_still"),
@@ -25,7 +25,7 @@ REFERENCE_LABELS = {"psnr": "first frame held still", "ssim": "first frame held 
 
 def read_log(run: str) -> tuple[list[tuple[int, dict]], list[tuple[int, float]]]:
   """([(step, eval record)], [(step, loss)]) of a run's metrics.jsonl ([] and [] without one; a torn last
-  line, a run killed mid-write, is skipped: data/files.py `read_jsonl`)."""
+  line, a run killed mid-write, is skipped: files.py `read_jsonl`)."""
   records, _ = read_jsonl(os.path.join(run, "metrics.jsonl"))
   evals, losses = [], []
   for record in records:

@@ -49,7 +49,7 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 import numpy as np  # noqa: E402
 
 from hydra0_jax.data import layout  # noqa: E402
-from hydra0_jax.data.files import read_json, write_json, write_text  # noqa: E402
+from hydra0_jax.files import read_json, write_json, write_text  # noqa: E402
 from hydra0_jax.eval import judge as judge_lib  # noqa: E402
 from hydra0_jax.eval import policies as policy_lib  # noqa: E402
 from hydra0_jax.eval import policy_stats as stats  # noqa: E402

@@ -22,14 +22,13 @@ Prints the markdown table; `--out` also writes it (atomically), `--json` the num
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import sys
 
 import numpy as np
 
-from hydra0_jax.data.files import fail, read_json, write_json, write_text
+from hydra0_jax.files import fail, is_real, read_json, write_json, write_text
 
 # (column header, metric key, better): the paper's columns in its order.
 COLUMNS = (("PSNR ↑", "psnr", "higher"), ("SSIM ↑", "ssim", "higher"), ("LPIPS ↓", "lpips", "lower"),
@@ -75,7 +74,7 @@ def cell(scores: dict, split: str, key: str) -> dict | None:
     sem = float(np.std(values, ddof=1) / math.sqrt(values.size)) if values.size > 1 else None
     return {"mean": float(np.mean(values)), "sem": sem, "n": int(values.size)}
   mean = scores.get(f"{split}/{key}")
-  if isinstance(mean, (int, float)) and not isinstance(mean, bool) and math.isfinite(mean):
+  if is_real(mean) and math.isfinite(mean):
     return {"mean": float(mean), "sem": None, "n": None}
   return None
 

@@ -53,7 +53,7 @@ from tqdm import tqdm
 
 from hydra0_jax import rollout as rollout_lib
 from hydra0_jax.data import pipeline
-from hydra0_jax.data.files import fail, read_json, read_jsonl, write_json, write_text
+from hydra0_jax.files import fail, read_json, read_jsonl, write_json, write_text
 from hydra0_jax.data.video_io import read_video, write_mp4
 from hydra0_jax.eval import frechet, html, panels, plots, report, tracking
 from hydra0_jax.eval import fvd as fvd_lib

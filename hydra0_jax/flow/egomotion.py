@@ -24,6 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from hydra0_jax.files import is_int
 from hydra0_jax.flow import camera
 from hydra0_jax.flow.visibility import depth_test
 from hydra0_jax.flow.tracks import PADDING, SCENE, ActionFlow, concat_flows, inside_image
@@ -39,7 +40,7 @@ def query_grid(height: int, width: int, rows: int, cols: int) -> np.ndarray:
   at that pixel; the snap moves a point by at most half a pixel from the exact cell centre.
   """
   for name, value in (("height", height), ("width", width), ("rows", rows), ("cols", cols)):
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+    if not is_int(value) or value < 1:
       raise ValueError(f"query_grid: {name} expected a positive integer, got {value!r}")
   if rows > height or cols > width:
     raise ValueError(f"query_grid: expected rows <= height and cols <= width, got rows={rows} cols={cols} "
@@ -162,7 +163,7 @@ def egomotion_flow(depth0, K, T_CW, *, query_uv=None, static_mask=None, depth_bu
       depth0, K, T_CW, query_uv, static_mask, depth_buffers, width, height)
   if not (np.isfinite(tol) and tol >= 0):
     raise ValueError(f"egomotion_flow: tol expected a finite depth tolerance >= 0 metres, got {tol}")
-  if isinstance(window, bool) or not isinstance(window, (int, np.integer)) or window < 1 or window % 2 == 0:
+  if not is_int(window) or window < 1 or window % 2 == 0:
     raise ValueError(f"egomotion_flow: window expected an odd positive integer, got {window!r}")
   uv, visible, category = _flow_arrays(depth0, K, T_CW, query_uv, static_mask, depth_buffers, width=width,
                                        height=height, tol=float(tol), window=int(window))

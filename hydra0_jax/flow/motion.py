@@ -27,6 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from hydra0_jax.files import is_int, is_real
 from hydra0_jax.flow.tracks import OBJECT, to_normalized
 
 # The scatter path drops weights below this; it fixes the splat window (`splat_window_radius`).
@@ -46,7 +47,7 @@ def pool_to_latent(tracks, visible, temporal_stride: int = 4):
   stride*k - (stride - 1) .. stride*k. A pooled track is visible if any frame of its window is; its
   position is the mean of its visible positions, 0 where none is (masked downstream).
   """
-  if isinstance(temporal_stride, bool) or not isinstance(temporal_stride, (int, np.integer)) or temporal_stride < 1:
+  if not is_int(temporal_stride) or temporal_stride < 1:
     raise ValueError(f"temporal_stride: expected an integer >= 1, got {temporal_stride!r}")
   stride = int(temporal_stride)
   tracks = jnp.asarray(tracks)
@@ -247,10 +248,10 @@ def _check_propagate_inputs(first_latent, tracks_norm, visible, beta, top_k, imp
     raise ValueError(f"tracks_norm: expected a floating dtype, got {tracks_norm.dtype}")
   if visible.shape != tracks_norm.shape[:2]:
     raise ValueError(f"visible: expected shape [K, N] = {tracks_norm.shape[:2]}, got {_shape(visible)}")
-  if isinstance(beta, bool) or not isinstance(beta, (int, float, np.floating, np.integer)) \
+  if not is_real(beta) \
       or not math.isfinite(beta) or beta <= 0:
     raise ValueError(f"beta: expected a finite Python number > 0 (it fixes the splat window), got {beta!r}")
-  if isinstance(top_k, bool) or not isinstance(top_k, (int, np.integer)) or top_k < 1:
+  if not is_int(top_k) or top_k < 1:
     raise ValueError(f"top_k: expected an integer >= 1, got {top_k!r}")
   if impl not in IMPLS:
     raise ValueError(f"impl: expected one of {IMPLS}, got {impl!r}")

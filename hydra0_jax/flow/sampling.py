@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import math
 from types import MappingProxyType
 from typing import Mapping
 
@@ -24,6 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from hydra0_jax.files import is_int
 from hydra0_jax.flow.tracks import EMBODIMENT, OBJECT, ActionFlow
 
 MODE_NONE, MODE_EMBODIMENT, MODE_OBJECT, MODE_ALL = 0, 1, 2, 3
@@ -57,7 +57,7 @@ def check_range(count_range, *, name: str) -> Range:
     lo, hi = count_range
   except (TypeError, ValueError):
     raise ValueError(f"{name}: expected a pair (lo, hi) with 1 <= lo <= hi, got {count_range!r}") from None
-  if any(isinstance(x, bool) or not isinstance(x, (int, np.integer)) for x in (lo, hi)):
+  if any(not is_int(x) for x in (lo, hi)):
     raise ValueError(f"{name}: expected integer bounds, got {count_range!r}")
   lo, hi = int(lo), int(hi)
   if not 1 <= lo <= hi:

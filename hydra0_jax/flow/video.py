@@ -23,7 +23,7 @@ import cv2
 import jax.numpy as jnp
 import numpy as np
 
-from hydra0_jax.data.files import NPY_LOCK
+from hydra0_jax.files import NPY_LOCK
 from hydra0_jax.flow.tracks import (EMBODIMENT, OBJECT, PADDING, SCENE, ActionFlow, inside_image,
                                     validate_flow)
 
@@ -105,7 +105,7 @@ def save_tracks(path, flow: ActionFlow) -> None:
 
 def _read_arrays(source: str) -> dict[str, np.ndarray]:
   """`.npy` -> {"tracks": array}; `.npz` -> its arrays under canonical names. Never unpickles."""
-  with NPY_LOCK:  # numpy's header parse is not thread-safe on Python 3.11 (data/files.py)
+  with NPY_LOCK:  # numpy's header parse is not thread-safe on Python 3.11 (files.py)
     try:
       loaded = np.load(source, allow_pickle=False)
     except ValueError as err:  # object arrays need pickle, which we refuse

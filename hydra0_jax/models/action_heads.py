@@ -37,6 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from hydra0_jax.files import is_int
 from hydra0_jax.models.layers import Dense, LayerNorm, make_param
 
 HEADS_KEY = "action_heads"
@@ -55,7 +56,7 @@ class HeadsSpec:
   def __post_init__(self):
     for name in ("action_dim", "state_dim", "hidden", "slots"):
       value = getattr(self, name)
-      if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+      if not is_int(value) or value < 1:
         raise ValueError(f"HeadsSpec.{name}: expected a positive integer, got {value!r}")
 
 

@@ -29,6 +29,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from hydra0_jax.files import is_int
+
 
 @runtime_checkable
 class Codec(Protocol):
@@ -47,7 +49,7 @@ class Codec(Protocol):
 
 def num_latent_frames(num_frames: int, temporal_stride: int = 4) -> int:
   """K for T video frames, T = 1 + stride (K - 1); a ValueError for other T."""
-  if isinstance(num_frames, bool) or not isinstance(num_frames, (int, np.integer)) or num_frames < 1 \
+  if not is_int(num_frames) or num_frames < 1 \
       or (num_frames - 1) % temporal_stride:
     raise ValueError(f"num_frames: expected T = 1 + {temporal_stride} (K - 1) for some K >= 1 "
                      f"(1, {1 + temporal_stride}, {1 + 2 * temporal_stride}, ...), got {num_frames!r}")
@@ -56,7 +58,7 @@ def num_latent_frames(num_frames: int, temporal_stride: int = 4) -> int:
 
 def num_video_frames(num_latents: int, temporal_stride: int = 4) -> int:
   """T = 1 + stride (K - 1) video frames for K latent frames."""
-  if isinstance(num_latents, bool) or not isinstance(num_latents, (int, np.integer)) or num_latents < 1:
+  if not is_int(num_latents) or num_latents < 1:
     raise ValueError(f"num_latents: expected an integer >= 1, got {num_latents!r}")
   return 1 + temporal_stride * (int(num_latents) - 1)
 
@@ -74,7 +76,7 @@ class PixelShuffleCodec:
   def __post_init__(self):
     for name in ("spatial_stride", "temporal_stride"):
       value = getattr(self, name)
-      if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+      if not is_int(value) or value < 1:
         raise ValueError(f"{name}: expected an integer >= 1, got {value!r}")
 
   @property
@@ -155,7 +157,7 @@ class DCTCodec:
   def __post_init__(self):
     PixelShuffleCodec(self.spatial_stride, self.temporal_stride)  # validates the strides
     full = self.temporal_stride * 3 * self.spatial_stride ** 2
-    if isinstance(self.channels, bool) or not isinstance(self.channels, (int, np.integer)) or not 1 <= self.channels <= full:
+    if not is_int(self.channels) or not 1 <= self.channels <= full:
       raise ValueError(f"channels: expected an integer in [1, {full}] (4 x 3 x s^2 for s = {self.spatial_stride}), "
                        f"got {self.channels!r}")
 

@@ -37,12 +37,13 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from hydra0_jax.files import is_int
 from hydra0_jax.models import configs, dit
 from hydra0_jax.models.layers import Dense
 
 ADAPTER_KEY = "adapter"  # matched by lora.DEFAULT_TRAINABLE's r"(^|\.)adapters?(\.|_|$)"
 I2V_MASK_CHANNELS = 4  # Wan's I2V mask: one channel per pixel frame of a 4-frame latent window
-ACTION_DIM = 10  # per end effector: translation 3 + 6D rotation 6 + gripper 1 (data/actions.py)
+ACTION_DIM = 10  # per end effector: translation 3 + 6D rotation 6 + gripper 1 (data/actions.py `frame_actions`)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -76,7 +77,7 @@ class NativeAction:
 def _check_positive(spec, *names):
   for name in names:
     value = getattr(spec, name)
-    if value is not None and (isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1):
+    if value is not None and (not is_int(value) or value < 1):
       raise ValueError(f"{type(spec).__name__}.{name}: expected a positive integer, got {value!r}")
 
 
@@ -336,7 +337,7 @@ def widen_patch_embedding(config: configs.DiTConfig, params, extra_channels: int
 
   params: one expert's state, or a two-expert `{name: state}` (each widened). A LoRA on the patch
   embedding gets zero rows in A too."""
-  if isinstance(extra_channels, bool) or not isinstance(extra_channels, (int, np.integer)) or extra_channels < 1:
+  if not is_int(extra_channels) or extra_channels < 1:
     raise ValueError(f"extra_channels: expected a positive integer, got {extra_channels!r}")
   if isinstance(params, Mapping) and config.experts and set(params.keys()) == set(config.experts):
     new_config = None
@@ -365,29 +366,14 @@ def widen_for_side_concat(config: configs.DiTConfig, params, spec: SideConcat = 
 
 
 # ---------------------------------------------------------------------------------------------------
-# 4. Native action: per-frame actions and their latent-frame pooling
-
-
-def frame_actions(ee_pose, gripper) -> np.ndarray:
-  """Per-frame native actions `[T, E * 10]` (numpy float32): frame f >= 1 carries the relative 6D
-  end-effector action + gripper of the transition f-1 -> f (`data.actions.relative_ee_action`),
-  frame 0 the zero action. ee_pose `[T, 7]` or `[T, E, 7]` (position + quaternion wxyz), gripper
-  `[T]` or `[T, E]`; end effectors are concatenated on the last axis."""
-  from hydra0_jax.data.actions import relative_ee_action  # noqa: PLC0415
-
-  pose = np.asarray(ee_pose, np.float64)
-  if pose.ndim == 2:
-    pose, gripper = pose[:, None], np.asarray(gripper)[:, None]
-  relative = relative_ee_action(pose, gripper)  # [T-1, E, 10]
-  per_frame = np.concatenate([np.zeros_like(relative[:1]), relative], axis=0)
-  return per_frame.reshape(per_frame.shape[0], -1).astype(np.float32)
+# 4. Native action: the latent-frame pooling of the per-frame actions (`data.actions.frame_actions`)
 
 
 def pool_actions(actions, temporal_stride: int = 4) -> jax.Array:
   """Per-frame actions `[..., T, A]` -> latent-frame actions `[..., K, A]` (float32), with the windows
   of `flow.motion.pool_to_latent` (DESIGN §3 "Latent time"): latent 0 <- frame 0 (the zero action of
-  `frame_actions`), latent k >= 1 <- mean of frames stride*k - (stride-1) .. stride*k."""
-  if isinstance(temporal_stride, bool) or not isinstance(temporal_stride, (int, np.integer)) or temporal_stride < 1:
+  `data.actions.frame_actions`), latent k >= 1 <- mean of frames stride*k - (stride-1) .. stride*k."""
+  if not is_int(temporal_stride) or temporal_stride < 1:
     raise ValueError(f"temporal_stride: expected an integer >= 1, got {temporal_stride!r}")
   a_shape, stride = _shape(actions), int(temporal_stride)
   if len(a_shape) < 2 or a_shape[-2] < 1 or (a_shape[-2] - 1) % stride:

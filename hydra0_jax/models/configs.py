@@ -10,8 +10,8 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
+from hydra0_jax.files import is_int
 from hydra0_jax.models import attention
 
 # Remat policy names -> `jax.checkpoint` policies ("none": no remat; "full": save nothing, recompute all).
@@ -60,7 +60,7 @@ class DiTConfig:
     for name in ("in_channels", "out_channels", "dim", "ffn_dim", "num_heads", "num_layers", "text_dim",
                  "text_len", "freq_dim"):
       value = getattr(self, name)
-      if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+      if not is_int(value) or value < 1:
         raise ValueError(f"DiTConfig.{name}: expected a positive integer, got {value!r}")
     object.__setattr__(self, "patch", tuple(int(p) for p in self.patch))
     object.__setattr__(self, "experts", tuple(self.experts))

@@ -27,6 +27,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from hydra0_jax.files import is_int
+
 _WORD = re.compile(r"[a-z0-9]+")
 
 
@@ -66,7 +68,7 @@ class HashedTextEncoder:
   def __post_init__(self):
     for name in ("dim", "length"):
       value = getattr(self, name)
-      if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+      if not is_int(value) or value < 1:
         raise ValueError(f"HashedTextEncoder.{name}: expected a positive integer, got {value!r}")
 
   def word_vector(self, word: str) -> np.ndarray:
@@ -89,7 +91,7 @@ class StoredTextEmbeddings:
   path: str
 
   def __post_init__(self):
-    from hydra0_jax.data.files import load_npz  # noqa: PLC0415 (models do not need data at import)
+    from hydra0_jax.files import load_npz  # noqa: PLC0415 
 
     arrays = load_npz(self.path, ("captions", "embeddings"))
     captions, embeddings = arrays["captions"], arrays["embeddings"]

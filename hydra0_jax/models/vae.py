@@ -31,6 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from hydra0_jax.files import is_int
 from hydra0_jax.models import vae_blocks as blocks
 
 # Wan2_1_VAE / diffusers' AutoencoderKLWan defaults; Wan2_2_VAE / diffusers' `vae22_diffusers_config`.
@@ -81,7 +82,7 @@ class VAEConfig:
   def __post_init__(self):
     for name in ("base_dim", "z_dim", "num_res_blocks", "patch_size"):
       value = getattr(self, name)
-      if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+      if not is_int(value) or value < 1:
         raise ValueError(f"VAEConfig.{name}: expected a positive integer, got {value!r}")
     for name in ("dim_mult", "temporal_downsample", "latents_mean", "latents_std"):
       object.__setattr__(self, name, tuple(getattr(self, name)))

@@ -17,7 +17,7 @@ import jax
 import numpy as np
 
 from hydra0_jax.data import layout, pipeline, windows
-from hydra0_jax.data.files import read_json
+from hydra0_jax.files import read_json
 
 # Arrays of a pipeline batch that the step consumes (the rest is host-side bookkeeping).
 DEVICE_FIELDS = ("video", "latents", "latent_tracks", "latent_visible", "actions", "mode", "dataset", "category",

@@ -312,7 +312,7 @@ def main(argv=None) -> int:
 
   from flax import nnx  # noqa: PLC0415
 
-  from hydra0_jax.data.files import write_json  # noqa: PLC0415
+  from hydra0_jax.files import write_json  # noqa: PLC0415
   from hydra0_jax.train import inference  # noqa: PLC0415 (inference imports this module)
 
   parser = argparse.ArgumentParser(prog="python -m hydra0_jax.train.evaluate", description=main.__doc__.split("\n")[0])

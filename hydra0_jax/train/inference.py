@@ -42,6 +42,7 @@ from hydra0_jax import checkpoint, parallel
 from hydra0_jax import rollout as rollout_lib
 from hydra0_jax.data import pipeline, windows
 from hydra0_jax.eval import metrics
+from hydra0_jax.files import is_int
 from hydra0_jax.flow import sampling
 from hydra0_jax.train import config as config_lib
 from hydra0_jax.train.evaluate import EMBODIMENT_ONLY
@@ -170,7 +171,7 @@ def load_run(workdir, *, step: int | None = None, use_ema: bool = True, devices:
   steps = checkpoint_steps(workdir)
   if step is None:
     step = steps[-1]
-  elif isinstance(step, bool) or not isinstance(step, int) or step not in steps:
+  elif not is_int(step) or step not in steps:
     raise ValueError(f"{workdir}: step: expected one of the committed steps {steps}, got {step!r}")
   metadata = read_metadata(workdir, step)
   c = run_config(metadata["config"], where=f"{workdir}: checkpoint step {step}")
@@ -245,7 +246,7 @@ def episode_batch(loaded: Loaded, spec: EpisodeSpec, *, num_tracks: int = DEFAUL
   own decoding, resolution fit and (native-action model) actions, flow mode "embodiment" with
   min(num_tracks, visible robot tracks) tracks."""
   c, job = loaded.config, loaded.job
-  if isinstance(num_tracks, bool) or not isinstance(num_tracks, int) or not 1 <= num_tracks <= int(c.data.max_tracks):
+  if not is_int(num_tracks) or not 1 <= num_tracks <= int(c.data.max_tracks):
     raise ValueError(f"num_tracks: expected an integer in [1, data.max_tracks = {c.data.max_tracks}], got "
                      f"{num_tracks!r}")
   line, record = find_window(spec)

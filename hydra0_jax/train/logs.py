@@ -17,7 +17,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from hydra0_jax.data.files import write_text
+from hydra0_jax.files import write_text
 
 
 def _scalar(value):

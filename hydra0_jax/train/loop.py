@@ -31,7 +31,7 @@ import numpy as np
 
 from hydra0_jax import checkpoint, parallel
 from hydra0_jax.data import pipeline
-from hydra0_jax.data.files import write_json
+from hydra0_jax.files import write_json
 from hydra0_jax.models import world
 from hydra0_jax.train import config as config_lib
 from hydra0_jax.train import data as data_lib

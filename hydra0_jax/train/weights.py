@@ -44,7 +44,7 @@ from safetensors import safe_open
 from safetensors.numpy import save_file
 
 from hydra0_jax.checkpoint import WEIGHTS_FORMAT, WEIGHTS_INDEX, is_weights_dir  # noqa: F401 (re-exported)
-from hydra0_jax.data.files import read_json, write_json, write_text
+from hydra0_jax.files import is_int, read_json, write_json, write_text
 from hydra0_jax.train import config as config_lib
 from hydra0_jax.train import step as step_lib
 
@@ -177,7 +177,7 @@ def export(workdir, out_dir, *, step: int | None = None, use_ema: bool = True, d
   if os.path.exists(out_dir) and not overwrite:
     raise ValueError(f"{out_dir}: out: expected a new folder (or overwrite=True / --overwrite), got an existing path")
   limit = max_shard_bytes
-  if isinstance(limit, bool) or not isinstance(limit, int) or not 1 <= limit <= MAX_FILE_BYTES:
+  if not is_int(limit) or not 1 <= limit <= MAX_FILE_BYTES:
     raise ValueError(f"max_shard_bytes: expected an integer in [1, {MAX_FILE_BYTES}] (16 MiB a file), got {limit!r}")
   store = jnp.dtype(dtype)
   if not jnp.issubdtype(store, jnp.floating):

@@ -17,7 +17,7 @@ import optax
 import pytest
 from flax import nnx
 
-from hydra0_jax.data.actions import relative_ee_action
+from hydra0_jax.data.actions import frame_actions, relative_ee_action
 from hydra0_jax.models import conditioning as cond
 from hydra0_jax.models import configs, dit, lora
 from model_helpers import randomise
@@ -200,12 +200,12 @@ def test_action_pooling_and_per_frame_actions_vs_numpy():
   quat = rng.standard_normal((frames, 2, 4))
   quat /= np.linalg.norm(quat, axis=-1, keepdims=True)
   grip = rng.uniform(0, 1, (frames, 2))
-  per_frame = cond.frame_actions(np.concatenate([pos, quat], -1), grip)
+  per_frame = frame_actions(np.concatenate([pos, quat], -1), grip)
   assert per_frame.shape == (frames, 20)
   np.testing.assert_array_equal(per_frame[0], 0.0)
   ref = relative_ee_action(np.concatenate([pos, quat], -1), grip)  # [T-1, 2, 10]
   np.testing.assert_allclose(per_frame[1:], ref.reshape(frames - 1, 20), rtol=1e-6, atol=1e-6)
-  single = cond.frame_actions(np.concatenate([pos, quat], -1)[:, 0], grip[:, 0])
+  single = frame_actions(np.concatenate([pos, quat], -1)[:, 0], grip[:, 0])
   np.testing.assert_allclose(single, per_frame[:, :10])
 
   batch = rng.standard_normal((2, frames, 20)).astype(np.float32)

@@ -6,8 +6,9 @@ import json
 
 import numpy as np
 
+from hydra0_jax import flow_demo as demo
 from hydra0_jax.data import video_io
-from hydra0_jax.flow import demo, video
+from hydra0_jax.flow import video
 
 
 def test_demo_writes_video_tracks_and_summary(tmp_path):

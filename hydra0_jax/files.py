@@ -1,10 +1,13 @@
-"""File helpers shared by the data package: one error format ("<file>: <field>: expected ..., got ..."),
-atomic JSON writes, validated JSON and .npz reads (never unpickling), and fsyncs that make renames durable.
+"""File helpers every layer shares (flow, models, data, train, eval; this module imports none of them):
+one error format ("<file>: <field>: expected ..., got ..."), atomic JSON writes, validated JSON and .npz
+reads (never unpickling), and fsyncs that make renames durable. Also the argument checks `is_int` and
+`is_real` (a bool is neither, though Python counts it as an int).
 """
 
 from __future__ import annotations
 
 import json
+import numbers
 import os
 import tempfile
 import threading
@@ -13,6 +16,16 @@ import zlib
 from typing import Sequence
 
 import numpy as np
+
+
+def is_int(value) -> bool:
+  """An integer argument: Python or numpy integers, not bools (`True` would pass for 1 otherwise)."""
+  return isinstance(value, numbers.Integral) and not isinstance(value, (bool, np.bool_))
+
+
+def is_real(value) -> bool:
+  """A real-number argument: Python or numpy integers and floats, not bools."""
+  return isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_))
 
 
 def fail(where: str, field: str, expected, got):

@@ -1,4 +1,4 @@
-"""`python -m hydra0_jax.flow.demo --out DIR`: a command becomes action flow, and action flow a motion condition.
+"""`python -m hydra0_jax.flow_demo --out DIR`: a command becomes action flow, and action flow a motion condition.
 
 The whole deployment lane of the paper's method figure on the built-in arm scene (§2.1-2.2):
 1. sample surface points of the arm (embodiment) and of the blocks (object) visible in frame 0;

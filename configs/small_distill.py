@@ -1,4 +1,4 @@
-"""GPU experiment: the few-step student (paper §2.3 "Few-step distillation"; issue 14) of configs/small_causal.py.
+"""GPU experiment: the few-step student (paper §2.3 "Few-step distillation") of configs/small_causal.py.
 
 Self-forcing DMD2 (distill/dmd.py): the student, the frozen real score and the online critic all start
 from the causal run's EMA parameters (`init_from = runs/small_causal`) and stay causal; the student

@@ -1,4 +1,4 @@
-"""GPU experiment: action flow (additive side input) on the built-in `small` corpus (issues 5 and 13).
+"""GPU experiment: action flow (additive side input) on the built-in `small` corpus.
 
 The same backbone, data and budget as configs/small_native.py, which swaps the condition for the
 native-action baseline (Cosmos-Predict 2.5's relative end-effector actions), so the two runs isolate
@@ -8,7 +8,7 @@ pretrained Wan weights on the device), fully: LoRA needs a pretrained backbone (
 16x compression, 32 dB round trip on the corpus; 8 x 14 tokens per latent frame after the (1, 2, 2)
 patch, 2352 tokens per window).
 
-The from-scratch recipe (docs/results.md, issue 13): the model diffuses the change of each latent frame
+The from-scratch recipe (docs/results.md): the model diffuses the change of each latent frame
 from the first one and its network predicts the clean change (model.target = "change", model.prediction =
 "sample"), so a fresh model predicts the first frame held still and training only has to learn motion;
 the decoded change is added to the observed first frame (rollout.decode); with model.prior = "warp" the

@@ -1,4 +1,4 @@
-"""GPU experiment: the native-action baseline on the built-in `small` corpus (issue 5 item 9).
+"""GPU experiment: the native-action baseline on the built-in `small` corpus.
 
 configs/small_flow.py with the condition swapped: per-frame relative 6D end-effector actions +
 gripper (10 per end effector, padded to 20), pooled to latent frames, embedded by an MLP and added to

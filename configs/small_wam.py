@@ -1,4 +1,4 @@
-"""GPU experiment: the world action model (paper §2.4 "Inverse mode: world action model"; issue 15) of
+"""GPU experiment: the world action model (paper §2.4 "Inverse mode: world action model") of
 configs/small_causal.py.
 
 Starts from the causal run (`init_from = runs/small_causal`: its EMA parameters) and post-trains it as the

@@ -1,5 +1,5 @@
 """Paper scale: Wan2.2-I2V-A14B, the high-noise expert with the motion I2V condition (paper §4.1,
-appendix "Wan2.2 Implementation"; DESIGN §1.4).
+appendix "Wan2.2 Implementation"; architecture.md §1.4).
 
 The motion condition replaces latent frames >= 1 of the I2V condition by M + (1 - g) * pristine and the
 mask by g; it goes to the high-noise expert only (t >= 900), whose timesteps are sampled in [900, 1000];

@@ -1,11 +1,11 @@
 """Paper scale: Wan2.2-TI2V-5B with the side-concat adapter and rank-64 LoRA (paper §4.1, appendix
-"Wan2.2 TI2V-5B Lightweight Variant"; DESIGN §1.4-1.5).
+"Wan2.2 TI2V-5B Lightweight Variant"; architecture.md §1.4-1.5).
 
 [noise 48 | M 48 | g 1] = 97 input channels (zero rows added to the pretrained patch embedding), LoRA
 rank 64 on q, k, v, o and both FFN projections, the patch embedding trained; bf16 compute, fp32 LoRA
 and optimizer, the frozen base stored in bf16. 81-frame windows at 480 x 832 through the Wan2.2 VAE
 (21 x 30 x 52 latents, 48 channels). Needs `model.pretrained` (a diffusers WanTransformer3DModel
-directory of Wan2.2-TI2V-5B) and the Wan2.2 VAE (issue 6) or precomputed latents to train; builds
+directory of Wan2.2-TI2V-5B) and the Wan2.2 VAE or precomputed latents to train; builds
 abstractly anywhere:  python -m hydra0_jax.train --config configs/wan22_ti2v_5b.py --abstract 8
 """
 

@@ -1,5 +1,5 @@
 """Checkpoints through Orbax: the train state (async, atomic, with the data-iterator state), one copy of
-the frozen backbone, and the resume order (DESIGN §4 "Checkpoints"; issue 5 item 3). Paper §2.2 freezes
+the frozen backbone, and the resume order (architecture.md §4 "Checkpoints"). Paper §2.2 freezes
 the backbone except the patch embedding, LoRA and adapters, so only that part, its optimizer state, the
 EMA, the step and the key change from save to save; the large frozen base is written once.
 

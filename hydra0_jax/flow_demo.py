@@ -117,7 +117,7 @@ def run(out: str, *, frames: int = 32, width: int = 416, height: int = 240, came
   timings["motion_condition_s"] = time.perf_counter() - t0
   M, g = np.asarray(M), np.asarray(g)
 
-  # Video frame t belongs to latent frame ceil(t / 4) (DESIGN §3).
+  # Video frame t belongs to latent frame ceil(t / 4) (architecture.md §3).
   latent_of_frame = (np.arange(rgb.shape[0]) + 3) // 4
   overlay = draw.label(draw.draw_tracks(rgb, flow.tracks, flow.visible, flow.category), "action flow")
   gate = draw.label(draw.heatmap(g[latent_of_frame], (width, height)), "presence gate g")

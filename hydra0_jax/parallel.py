@@ -1,6 +1,6 @@
 """Mesh, logical-axis rules, sharding helpers and the one `jax.distributed` initialisation.
 
-DESIGN §4 "Sharding is configuration, not model code": parameters carry logical axis names as
+architecture.md §4 "Sharding is configuration, not model code": parameters carry logical axis names as
 `out_sharding` metadata (models/layers.py, lora.py), activations are constrained by logical names
 (`constrain`, used in models/dit.py); one rules table per preset maps the names onto the mesh axes
 `("data", "fsdp", "tensor", "context")`. The training stage of the paper (§2.2, §4.1: LoRA tuning of

@@ -1,10 +1,10 @@
 """Forward prediction: first frame + action flow (+ text) -> predicted video, as jitted pure functions.
 
-Paper §2.2 (forward mode: "predict what a candidate command will do") and DESIGN §1.3-1.4. The
+Paper §2.2 (forward mode: "predict what a candidate command will do") and architecture.md §1.3-1.4. The
 bidirectional world model denoises the whole window at once:
 
   1. the first frame is encoded alone (a causal codec gives the same first latent as inside a video);
-  2. the pixel tracks of the window are normalised (DESIGN §3), pooled into latent frames and splatted
+  2. the pixel tracks of the window are normalised (architecture.md §3), pooled into latent frames and splatted
      from the first latent frame into C_motion = (M, g) (`models/world.py`, `flow/motion.py`), once;
   3. the latents start from noise with the first latent frame pinned as clean context (t = 0), except
      for the i2v condition whose 20 extra channels carry the image; a UniPC (default, Wan's solver) or

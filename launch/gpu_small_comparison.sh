@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The first measured result (issue 5 item 9) on one GPU machine, in one call:
+# The first measured result on one GPU machine, in one call:
 #   1. generate the built-in `small` corpus (python -m hydra0_jax.data.synth, all CPU cores);
 #   2. train configs/small_flow.py and configs/small_native.py *concurrently* on the one GPU (each gets
 #      half the memory and half the CPU threads), with the same step budget and wall-clock limit, so the

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Issue 13's comparison on one GPU machine: action flow against the native-action baseline, from nothing.
+# The world-model comparison on one GPU machine: action flow against the native-action baseline, from nothing.
 #   1. generate the built-in `small` corpus (python -m hydra0_jax.data.synth, all CPU cores; skipped when
 #      runs/data/small already holds EPISODES episodes, e.g. on the second call of a chained session);
 #   2. train every RUNS entry (CONFIG:SEED) *concurrently* on the one GPU, each with an equal share of its

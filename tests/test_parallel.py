@@ -2,7 +2,7 @@
 against the single-device step, placement by `init_sharded`, and distributed-mode detection.
 
 The reference of every sharded computation is the same function jitted without shardings on one device
-(DESIGN §4: the sharded result must equal the unsharded one).
+(architecture.md §4: the sharded result must equal the unsharded one).
 """
 
 from __future__ import annotations

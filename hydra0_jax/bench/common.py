@@ -1,4 +1,4 @@
-"""Shared timing and reporting for `python -m hydra0_jax.bench NAME` (DESIGN §4 "Benchmarks").
+"""Shared timing and reporting for `python -m hydra0_jax.bench NAME` (architecture.md §4 "Benchmarks").
 
 Each measurement prints one JSON line: name, config, card, median/min/max seconds, and derived rates.
 Timing warms up first (compilation excluded), blocks until ready, and reports the median.

@@ -1,6 +1,6 @@
 """`python -m hydra0_jax.bench dit [--configs a,b] [--quick] [--no-torch] [--iters N]`: one DiT evaluation.
 
-Issue 4 item 8 and DESIGN §5: bf16, batch 1, one denoising evaluation of `wan2.1-1.3b` (21 x 60 x 104
+The paper's speed protocol (architecture.md §5): bf16, batch 1, one denoising evaluation of `wan2.1-1.3b` (21 x 60 x 104
 latents -> 21 x 30 x 52 tokens, 480 x 832 through the 8x VAE) and `wan2.2-ti2v-5b` (21 x 30 x 52 latents
 -> 21 x 15 x 26 tokens, the 16x VAE), bidirectional and one 7-latent chunk against a 14-latent KV cache;
 median time after warm-ups, analytic FLOPs, MFU against the card's measured bf16 matmul rate, and the
@@ -140,7 +140,7 @@ def run(argv: list[str] | None = None) -> list[dict]:
     emit("dit.matmul_rate", {"size": 8192, "dtype": "bfloat16"}, None, flops_per_s=rate)
   records = []
   for name in names:
-    # Inference storage in bf16: the frozen base may be stored bf16 (DESIGN §4 "Numerics").
+    # Inference storage in bf16: the frozen base may be stored bf16 (architecture.md §4 "Numerics").
     cfg = configs_lib.CONFIGS[name]
     if cfg.experts:  # one evaluation runs one expert (A14B: high or low noise, the same shapes)
       cfg = dataclasses.replace(cfg, experts=(), boundary=None)

@@ -1,6 +1,6 @@
 """`python -m hydra0_jax.bench train_step --config configs/NAME.py [--config.k=v ...] [--batch B] [--iters N]`.
 
-One sharded training step of a config on every visible device (issue 7 item 1): the train state is built
+One sharded training step of a config on every visible device: the train state is built
 straight into its shardings for `mesh.*` / `mesh.preset` (parallel.py, as `python -m hydra0_jax.train`
 does), the step is the loop's own jitted `train_step` with donation, and the batch is synthetic latents of
 the config's shape (the codec's latent grid for `data.window` frames at `data.resolution`, or the size of

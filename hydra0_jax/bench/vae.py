@@ -1,7 +1,7 @@
 """`python -m hydra0_jax.bench vae [--config wan2.2-vae|wan2.1-vae|tiny] [--frames 81 --height 480
 --width 832] [--tiled] [--encode] [--iters N]`: Wan VAE decode (and encode) time and device memory.
 
-DESIGN §5 / paper §4 inference protocol: batch 1, 81 frames at 480 x 832, median of `iters` after 3
+architecture.md §5 / paper §4 inference protocol: batch 1, 81 frames at 480 x 832, median of `iters` after 3
 warm-ups, each call blocked until ready. Random-init parameters (fp32, the default storage) are enough
 for timing; compute dtype bf16 on accelerators (`--dtype`). One JSON line per measurement (bench/common):
 `vae.decode` (mode "whole", and "tiled" with `--tiled`: diffusers' spatial tiling, `--tile-size` /

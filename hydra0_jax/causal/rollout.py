@@ -1,5 +1,5 @@
 """Chunk-by-chunk (causal) rollout through the KV cache (paper §2.3, appendix "Autoregressive Conversion
-Details"; DESIGN §1.6; notes/causal_dmd.md).
+Details"; architecture.md §1.6).
 
 The causal world model generates the latent video in chunks of `chunk_frames` latent frames (7 in the
 paper: 21 latent frames = 3 chunks). One `jax.lax.scan` over the chunks carries the stacked KV cache:

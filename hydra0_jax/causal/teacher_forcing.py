@@ -1,5 +1,5 @@
 """Block-causal teacher forcing over paired [clean ; noisy] streams (paper §2.3, appendix "Autoregressive
-Conversion Details"; DESIGN §1.6; notes/causal_dmd.md §1.1).
+Conversion Details"; architecture.md §1.6).
 
 The causal model is trained on whole windows in one forward: the clean latents Z_0 and their noisy
 version Z_t (one noise level per chunk, `Objective.chunk_frames`) are concatenated along the frame axis,

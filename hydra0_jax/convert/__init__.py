@@ -1,4 +1,4 @@
-"""Weight import from PyTorch / safetensors checkpoints (DESIGN §2 `convert/`; issue 6 item 2).
+"""Weight import from PyTorch / safetensors checkpoints (architecture.md §2 `convert/`).
 
 `load_pretrained(path) -> (config, params)` reads a diffusers `WanTransformer3DModel` or pipeline
 directory, an official Wan2.1 / Wan2.2 `WanModel` directory (two-expert A14B included), a Wan VAE

@@ -1,6 +1,6 @@
 """`python -m hydra0_jax.convert --from DIR --to DIR --model NAME`: a pretrained Wan checkpoint (official
 Wan2.1 / Wan2.2 or diffusers layout, safetensors, sharded or not) -> an Orbax checkpoint that
-`--config.model.pretrained=DIR` (the trainer) and `convert.load_pretrained` read (issue 6 item 2).
+`--config.model.pretrained=DIR` (the trainer) and `convert.load_pretrained` read.
 
   python -m hydra0_jax.convert --from Wan2.2-TI2V-5B --to ckpt/ti2v-5b --model ti2v-5b
   python -m hydra0_jax.convert --from Wan2.2-I2V-A14B --to ckpt/i2v-a14b --model i2v-a14b   # -> high/, low/

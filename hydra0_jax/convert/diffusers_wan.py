@@ -1,7 +1,7 @@
 """Import diffusers-layout `WanTransformer3DModel` checkpoints into `hydra0_jax.models.dit` parameters,
 and the layout-independent engine the other layouts share.
 
-Issue 4 item 7; names from notes/motion_conditioning.md §4.1. A diffusers directory holds `config.json`
+Parameter names as diffusers writes them (its `WanTransformer3DModel`). A diffusers directory holds `config.json`
 and `diffusion_pytorch_model.safetensors` (or shards listed in
 `diffusion_pytorch_model.safetensors.index.json`); pipeline directories (`model_index.json`, the
 experts in `transformer/` and `transformer_2/`) are resolved by `convert/pretrained.py`.

@@ -2,7 +2,7 @@
 table over the engine of `convert/diffusers_wan.py`, its config.json, its expert folders, and which
 layout a set of tensor names is in.
 
-Names (notes/motion_conditioning.md §3.2 and §4.1), checked against Wan-Video/Wan2.2
+Names checked against Wan-Video/Wan2.2
 `wan/modules/model.py` (commit 4ef5a99: `patch_embedding` Conv3d, `text_embedding` = Sequential(Linear,
 GELU, Linear), `time_embedding` = Sequential(Linear, SiLU, Linear), `time_projection` = Sequential(SiLU,
 Linear), blocks `norm1` / `norm2` without affine and `norm3` the affine cross-attention norm, `self_attn`

@@ -1,4 +1,4 @@
-"""`load_pretrained(path)`: one entry point for every pretrained directory (issue 6 item 2), and the
+"""`load_pretrained(path)`: one entry point for every pretrained directory, and the
 source discovery `python -m hydra0_jax.convert` shares.
 
 A directory is recognised by what it holds, in this order:
@@ -14,8 +14,8 @@ The tensor layout (official or diffusers names) is read off the tensor names, an
 config.json's kind. `.pth` files (pickles: the official T5 / VAE weights) are never opened; they are
 listed as skipped.
 
-Architectures for `model=` (and the CLI's `--model`), notes/motion_conditioning.md §3.1 and
-models/configs.py: ti2v-5b (dim 3072, 30 layers, 48 -> 48), i2v-a14b (dim 5120, 40 layers, 36 -> 16,
+Architectures for `model=` (and the CLI's `--model`), with the shapes of the released configs as
+models/configs.py names them: ti2v-5b (dim 3072, 30 layers, 48 -> 48), i2v-a14b (dim 5120, 40 layers, 36 -> 16,
 two experts), t2v-a14b (as i2v-a14b with 16 -> 16), t2v-1.3b (Wan2.1: dim 1536, 30 layers, 16 -> 16),
 vae2.1 / vae2.2 (models/vae.py); "auto" takes whatever the source describes.
 """

@@ -1,4 +1,4 @@
-"""The relative 6D end-effector action of the native-action baseline (DESIGN §1.4; Cosmos-Predict 2.5's
+"""The relative 6D end-effector action of the native-action baseline (architecture.md §1.4; Cosmos-Predict 2.5's
 action conditioning): per transition, the translation and rotation of the end effector in its own frame
 at t (rotation as the continuous 6D representation) plus the next gripper command, and its inverse.
 Quaternions are (w, x, y, z).

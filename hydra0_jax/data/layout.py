@@ -1,4 +1,4 @@
-"""The on-disk dataset layout (paper §3 "Datasets", "Preprocessing and annotation"; DESIGN §1.10).
+"""The on-disk dataset layout (paper §3 "Datasets", "Preprocessing and annotation"; architecture.md §1.10).
 
 Every corpus, real or generated, is converted to one shared per-episode, per-camera layout:
 
@@ -13,7 +13,7 @@ docs/data_format.md documents every file and field. An episode is written into a
 folder next to its destination and renamed into place, so a crash never leaves half an episode;
 `read_episode` validates and reports the first bad field with its file, the expected and the actual
 value. `states.npz` carries the native-action baseline's control, `data/actions.relative_ee_action`
-(Cosmos 2.5's relative 6D end-effector action, DESIGN §1.4).
+(Cosmos 2.5's relative 6D end-effector action, architecture.md §1.4).
 """
 
 from __future__ import annotations

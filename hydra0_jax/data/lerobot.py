@@ -1,5 +1,5 @@
 """Reader for the public LeRobot dataset format, converted to our layout (paper §3 "Datasets",
-"Preprocessing and annotation"; DESIGN §1.10; docs/data_format.md).
+"Preprocessing and annotation"; architecture.md §1.10; docs/data_format.md).
 
 Reads LeRobot v2.x (one parquet and one MP4 per camera per episode, `meta/episodes.jsonl`,
 `meta/tasks.jsonl`) and v3.0 (many episodes per file: `meta/episodes/*.parquet` gives each episode's

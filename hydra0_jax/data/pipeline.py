@@ -1,7 +1,7 @@
 """The training data pipeline (grain): window index -> decoded windows -> sampled flow condition -> batches.
 
 Paper §3 "Datasets" (the window index, the multi-corpus mixture) and §2.1 "Training-time flow sampling" /
-appendix "Training-Time Track Sampling" (the per-sample mode and track subset, DESIGN §1.2). Per dataset
+appendix "Training-Time Track Sampling" (the per-sample mode and track subset, architecture.md §1.2). Per dataset
 (`DatasetSpec`: a root and a mixture weight), the kept windows of the index (`windows.read_index`) become a
 grain `MapDataset` that is sharded per host (a strided slice, before shuffling, so shards are disjoint and
 cover the index), shuffled (re-shuffled every epoch) and repeated; the datasets are interleaved by weight
@@ -15,7 +15,7 @@ with `MapDataset.mix`. Each element is then
    a sample does not depend on the host count, the thread schedule or where the run was resumed; the
    selected tracks are packed into a fixed maximum N (category -1 and invisible beyond them);
 
-and batches get the model-side arrays: normalised tracks (DESIGN §3), their latent-frame pooling
+and batches get the model-side arrays: normalised tracks (architecture.md §3), their latent-frame pooling
 (`motion.pool_to_latent`, the input of the splat) and latents, encoded through a `models.codec.Codec` or
 read from `<camera>/latents/<codec>.npy`. The iterator is grain's: `get_state()` / `set_state()` resume it
 exactly (the state is the next element index; everything downstream is a function of it).
@@ -198,7 +198,7 @@ def fit_resolution(video, tracks, visible, size: tuple[int, int], target: tuple[
   """Resize-to-cover (aspect kept, cv2 INTER_AREA when shrinking as the index's resampling, else
   INTER_CUBIC) and centre crop from size (w, h) to target (W, H). video [T, h, w, 3] uint8 or None;
   tracks [T, N, 2] pixels scale by (W'/w, H'/h) and shift by the crop offset (corner-origin pixels,
-  DESIGN §3); a track leaving the crop is invisible there. Returns (video, tracks, visible)."""
+  architecture.md §3); a track leaving the crop is invisible there. Returns (video, tracks, visible)."""
   (resized, (ox, oy)), (tw, th) = crop_transform(size, target), target
   tracks = (np.asarray(tracks, np.float32) * np.array([resized[0] / size[0], resized[1] / size[1]], np.float32)
             - np.array([ox, oy], np.float32))
@@ -330,7 +330,7 @@ def _padded_actions(states: layout.States, width: int) -> np.ndarray:
 
 @functools.partial(jax.jit, static_argnames=("width", "height", "stride"))
 def _condition(tracks, visible, width: int, height: int, stride: int):
-  """Normalised tracks and their latent-frame pooling for a batch [B, T, N, ...] (DESIGN §3)."""
+  """Normalised tracks and their latent-frame pooling for a batch [B, T, N, ...] (architecture.md §3)."""
   tracks_norm = to_normalized(tracks, width, height)
   latent_tracks, latent_visible = jax.vmap(lambda x, v: pool_to_latent(x, v, stride))(tracks_norm, visible)
   return tracks_norm, latent_tracks, latent_visible

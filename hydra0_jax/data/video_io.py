@@ -1,6 +1,6 @@
 """Video files through PyAV: H.264 MP4 (optionally lossless), written atomically, and read back as uint8.
 
-Videos are uint8 [T, H, W, 3] RGB on disk and in memory (DESIGN §3). A write goes to a temporary name
+Videos are uint8 [T, H, W, 3] RGB on disk and in memory (architecture.md §3). A write goes to a temporary name
 in the destination folder and is renamed into place, so a killed writer never leaves a truncated file.
 """
 

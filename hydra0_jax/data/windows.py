@@ -1,5 +1,5 @@
 """Resampling, non-overlapping windows and window filters (paper §3 "Preprocessing and annotation",
-"Filtering", Table 1; DESIGN §1.10).
+"Filtering", Table 1; architecture.md §1.10).
 
 Streams are resampled to the training rate and size (16 fps, 480p in the paper) and cut into
 non-overlapping windows of 81 frames per camera stream; a remainder shorter than a window is dropped.

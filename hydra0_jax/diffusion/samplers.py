@@ -38,7 +38,7 @@ Options shared by all three:
   instead of [B]. `frame_mask` ([T] or [B, T], True = denoise) samples one chunk while the other frames
   are clean context held fixed at their input values with t = `context_timestep` (0): the causal
   rollout's chunk sampler with a full-window forward, or TI2V-5B's pinned image latent at frame 0.
-Latents are channels-last [B, T, h, w, C] (DESIGN §3); the solver state is fp32 and the result is cast
+Latents are channels-last [B, T, h, w, C] (architecture.md §3); the solver state is fp32 and the result is cast
 back to the input's dtype.
 """
 

@@ -1,1 +1,1 @@
-"""Few-step distillation of the causal world model (self-forcing DMD2, paper §2.3; DESIGN §1.7)."""
+"""Few-step distillation of the causal world model (self-forcing DMD2, paper §2.3; architecture.md §1.7)."""

@@ -1,5 +1,5 @@
 """Few-step causal student by self-forcing DMD2 (paper §2.3 "Few-step distillation" and appendix "Few-Step
-Distillation Details"; DESIGN §1.7; docs/architecture.md "Few-step distillation").
+Distillation Details"; architecture.md §1.7; docs/architecture.md "Few-step distillation").
 
 Three networks, all causal (the teacher-forcing forward of `causal/teacher_forcing.py`, so no score is
 taken under an attention pattern the models were not trained with):

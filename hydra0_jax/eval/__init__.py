@@ -1,4 +1,4 @@
-"""Evaluation (paper §4 "Metrics"; DESIGN §1.9): full-reference metrics and track EPE (`metrics`), the
+"""Evaluation (paper §4 "Metrics"; architecture.md §1.9): full-reference metrics and track EPE (`metrics`), the
 perceptual distance LPIPS with AlexNet / VGG16 trunks (`lpips`), the distribution metrics FVD on I3D
 features (`fvd`) and FID on Inception-v3 pool features (`fid`), both through the Fréchet distance of
 `frechet`, the tracker-based object / gripper EPE of generated video and its tracker floor (`tracking`),

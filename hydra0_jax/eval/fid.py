@@ -1,5 +1,5 @@
 """Fréchet Inception Distance (Heusel et al. 2017, "GANs Trained by a Two Time-Scale Update Rule Converge to
-a Local Nash Equilibrium"; paper §4 "Metrics", DESIGN §1.9): the Fréchet distance (`frechet.py`, shared with
+a Local Nash Equilibrium"; paper §4 "Metrics", architecture.md §1.9): the Fréchet distance (`frechet.py`, shared with
 FVD) between the Inception-v3 (Szegedy et al. 2016, "Rethinking the Inception Architecture for Computer
 Vision") pool3 features of real and generated frames. The network is written here as pure-functional JAX,
 NHWC, in its FID variant: pytorch-fid's port of the TF graph `2015-12-05` that the original FID code uses.
@@ -18,7 +18,7 @@ conv unit (`Conv2d_1a_3x3`, ..., `Mixed_7c.branch_pool`); other tensors (`fc.*`,
 torchvision's ImageNet Inception-v3 weights load too (same names) but are not the FID network, and their
 numbers are not comparable with published FID.
 
-Protocol (pytorch-fid's): frames uint8 [0, 255] or float in [-1, 1] (DESIGN §3), mapped to [-1, 1]; resized
+Protocol (pytorch-fid's): frames uint8 [0, 255] or float in [-1, 1] (architecture.md §3), mapped to [-1, 1]; resized
 to 299 x 299 bilinear with half-pixel centres and no antialiasing (torch `F.interpolate(mode="bilinear",
 align_corners=False)`); features: the 2048-d global average after Mixed_7c. The FID variant differs from
 torchvision's Inception-v3 in its pools: the average pools of the A, C and first E blocks leave the zero

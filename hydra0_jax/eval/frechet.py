@@ -1,7 +1,7 @@
 """Fréchet distance between Gaussian fits of two feature sets: the distance behind FID (Heusel et al. 2017,
 "GANs Trained by a Two Time-Scale Update Rule Converge to a Local Nash Equilibrium") and FVD (Unterthiner
 et al. 2018, "Towards Accurate Generative Models of Video: A New Metric & Challenges"); paper §4 "Metrics",
-DESIGN §1.9. The feature extractors live in `fid.py` (Inception-v3 pool3) and `fvd.py` (I3D logits).
+architecture.md §1.9. The feature extractors live in `fid.py` (Inception-v3 pool3) and `fvd.py` (I3D logits).
 
     d^2 = ||mu1 - mu2||^2 + tr(S1 + S2 - 2 (S1 S2)^{1/2})
 

@@ -1,5 +1,5 @@
 """Fréchet Video Distance (Unterthiner et al. 2018, "Towards Accurate Generative Models of Video: A New
-Metric & Challenges"; paper §4 "Metrics", DESIGN §1.9) with the Kinetics-400 I3D (Inflated 3D ConvNet,
+Metric & Challenges"; paper §4 "Metrics", architecture.md §1.9) with the Kinetics-400 I3D (Inflated 3D ConvNet,
 Carreira & Zisserman 2017, "Quo Vadis, Action Recognition? A New Model and the Kinetics Dataset") written
 here as pure-functional JAX, NDHWC. The distance itself is `frechet.py`'s.
 
@@ -18,7 +18,7 @@ Protocol (the common one: the original TF code and StyleGAN-V's `fvd2048_16f`, S
   "bilinear", align_corners=False)` as the PyTorch FVD code of that line uses. (The original TF code used
   TF1 `resize_bilinear`, without half-pixel centres; StyleGAN-V names the resize as its only difference.)
 - Pixels: the checkpoint expects RGB in [-1, 1]: uint8 videos are mapped by x / 127.5 - 1, float videos
-  must already be in [-1, 1] (the model range of DESIGN §3).
+  must already be in [-1, 1] (the model range of architecture.md §3).
 - Features: the 400-d logits (before the softmax) of the Logits layer: average pool (2, 7, 7) over
   Mixed_5c, the 1x1x1 classifier, mean over time. The checkpoint holds the whole classifier, and these
   logits are what the original code and StyleGAN-V's detector (`return_features=True`) use, so they are the
@@ -315,7 +315,7 @@ def _features(params, clips, output):
 
 
 def check_pixels(x, name: str) -> np.ndarray:
-  """uint8 pixels pass; float pixels must lie in [-1, 1] (DESIGN §3's model range, 1e-3 slack)."""
+  """uint8 pixels pass; float pixels must lie in [-1, 1] (architecture.md §3's model range, 1e-3 slack)."""
   x = np.asarray(x)
   if x.dtype == np.uint8:
     return x
@@ -323,7 +323,7 @@ def check_pixels(x, name: str) -> np.ndarray:
     raise ValueError(f"{name}: expected uint8 or float pixels, got dtype {x.dtype}")
   lo, hi = (float(x.min()), float(x.max())) if x.size else (0.0, 0.0)
   if not (np.isfinite(lo) and np.isfinite(hi)) or lo < -1.0 - 1e-3 or hi > 1.0 + 1e-3:
-    raise ValueError(f"{name}: expected float pixels in [-1, 1] (DESIGN §3; uint8 for [0, 255]), got range "
+    raise ValueError(f"{name}: expected float pixels in [-1, 1] (architecture.md §3; uint8 for [0, 255]), got range "
                      f"[{lo:.4g}, {hi:.4g}]")
   return x
 

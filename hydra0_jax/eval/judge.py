@@ -52,7 +52,7 @@ class JudgeSpec:
 
   task, goal [2] xy (m), half_height (m: the target's resting centre height; the rope point's for a rope),
   key0 [3] the target's frame-0 centre (rope: the grasped point), query_uv [N, 2] frame-0 pixels on the
-  target (DESIGN §3), points [N, 3] their world positions (frame-0 depth), ee [T, 3] the executing
+  target (architecture.md §3), points [N, 3] their world positions (frame-0 depth), ee [T, 3] the executing
   effector's world positions, K [3, 3], T_CW [4, 4], size (W, H) of the camera image."""
 
   task: str

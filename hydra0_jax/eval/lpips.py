@@ -4,7 +4,7 @@ with the AlexNet and VGG16 trunks: the "perceptual discrepancy" of the Hydra-0 p
 to PSNR and SSIM (metrics.py) and FVD.
 
 The metric (LPIPS paper §3, eq. 1, version 0.1 of the authors' release):
-- Inputs are images `[..., H, W, 3]`, floats in [-1, 1] (DESIGN §3) or uint8 (mapped by x / 127.5 - 1).
+- Inputs are images `[..., H, W, 3]`, floats in [-1, 1] (architecture.md §3) or uint8 (mapped by x / 127.5 - 1).
   They are shifted and scaled per RGB channel, (x - SHIFT) / SCALE: ImageNet's channel means and twice its
   deviations in [-1, 1] units, what the ImageNet-trained trunks expect (version 0.0 lacked this step).
 - A frozen trunk gives five feature maps: the ReLU outputs of AlexNet's conv1..conv5, or of VGG16's

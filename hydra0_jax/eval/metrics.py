@@ -1,8 +1,8 @@
 """Full-reference video metrics and track end-point error (paper §4 "Metrics" and Table
-tab:checkpoint_eval; DESIGN §1.9): PSNR, SSIM, and the gripper / robot / object EPE.
+tab:checkpoint_eval; architecture.md §1.9): PSNR, SSIM, and the gripper / robot / object EPE.
 
 Conventions (fixed here because papers differ, notes data_eval.md §3.4 and §2.4):
-- Videos are `[..., T, H, W, C]`: float in [-1, 1] (DESIGN §3, `data_range=2`) or uint8
+- Videos are `[..., T, H, W, C]`: float in [-1, 1] (architecture.md §3, `data_range=2`) or uint8
   (`data_range=255`). Every metric is computed per frame (`VideoScore.per_frame[..., T]`) and then
   averaged over frames (`VideoScore.mean[...]`, the mean of the per-frame values).
 - PSNR = 10 log10(R^2 / MSE), MSE over H, W and C of one frame. Identical frames have MSE 0 and an
@@ -22,7 +22,7 @@ Conventions (fixed here because papers differ, notes data_eval.md §3.4 and §2.
   point-frames visible in the reference, frames >= `from_frame` (1 by default: frame 0 is where the
   tracker was started on the reference, so it is exact by construction), per category pool. Each pool
   also reports its EPE at 480p: the distance times 480 / min(W, H), i.e. what the error would be after
-  the aspect-preserving resize to the paper's 480-pixel short side (DESIGN §1.10, 480x832); for a
+  the aspect-preserving resize to the paper's 480-pixel short side (architecture.md §1.10, 480x832); for a
   non-uniform resize the short-side factor is an approximation.
 - EPE pools (`DEFAULT_CATEGORIES`): "gripper" is the paper's gripper EPE (§4 "Metrics", Table
   tab:checkpoint_eval "Grip. EPE"): the embodiment tracks on an end effector, i.e. flagged in the
@@ -294,7 +294,7 @@ def track_epe(pred, gt, visible, category, *, width: int, height: int,
 
   pred, gt: tracks `[..., T, N, 2]` in pixels of a `width x height` image; visible `[..., T, N]` bool,
   the reference's visibility (the predicted occlusion is ignored, as TAP-Vid's position accuracy does);
-  category `[..., N]` (DESIGN §3; padding -1 never counts); end_effector `[..., N]` bool or None: the
+  category `[..., N]` (architecture.md §3; padding -1 never counts); end_effector `[..., N]` bool or None: the
   tracks on an end effector (module docstring). categories: pool name -> ids (categories, or END_EFFECTOR
   for the flagged embodiment tracks); None: gripper (paper §4's gripper EPE), robot (every embodiment
   track) and object, or robot and object when end_effector is None.

@@ -42,7 +42,7 @@ class FlowEPE(NamedTuple):
 
 
 def track_video(video, queries_uv, **lk_options) -> tuple[np.ndarray, np.ndarray]:
-  """Tracks `queries_uv[N, 2]` (DESIGN §3 pixels at frame 0) through `video` uint8 [T, H, W, 3] with the
+  """Tracks `queries_uv[N, 2]` (architecture.md §3 pixels at frame 0) through `video` uint8 [T, H, W, 3] with the
   fallback tracker: (tracks[T, N, 2] float32, visible[T, N] bool). lk_options go to
   `flow.video.track_lucas_kanade` (win, levels, fb_threshold). A lost point keeps its last position."""
   flow = track_lucas_kanade(video, queries_uv, **lk_options)
@@ -51,7 +51,7 @@ def track_video(video, queries_uv, **lk_options) -> tuple[np.ndarray, np.ndarray
 
 class Tracker(Protocol):
   """`tracker(video uint8 [T, H, W, 3], queries_uv [N, 2], *, name) -> (tracks [T, N, 2] float32, visible
-  [T, N] bool)`: the queried points through the video, DESIGN §3 pixels; a lost point keeps a position."""
+  [T, N] bool)`: the queried points through the video, architecture.md §3 pixels; a lost point keeps a position."""
 
   def __call__(self, video, queries_uv, *, name: str = "") -> tuple[np.ndarray, np.ndarray]: ...
 

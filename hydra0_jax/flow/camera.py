@@ -1,6 +1,6 @@
 """Pinhole cameras: intrinsics, world -> pixel projection (paper Eq. kinematic_projection), MuJoCo import.
 
-Conventions (DESIGN §3): intrinsics `K` with f = (H/2) / tan(fovy/2) and principal point (W/2, H/2)
+Conventions (architecture.md §3): intrinsics `K` with f = (H/2) / tan(fovy/2) and principal point (W/2, H/2)
 unless calibrated; extrinsics `T_CW` map world to camera in the OpenCV frame (x right, y down, z
 forward). MuJoCo cameras look along -z with y up, so `R_WC(opencv) = cam_xmat @ diag(1, -1, -1)`.
 Pixels are continuous `(u, v)` with the origin at the image's top-left corner.

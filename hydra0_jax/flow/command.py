@@ -1,7 +1,7 @@
 """Deployment action flow from a candidate command (paper §2.1, "Constructing and Sampling Action Flow").
 
 At deployment the paper obtains the flow "by executing the candidate command through the robot
-controller and physics simulation" (Isaac Lab there, MJX here; DESIGN §1.1). A command is either
+controller and physics simulation" (Isaac Lab there, MJX here; architecture.md §1.1). A command is either
 absolute joint position targets for the position actuators (`mode="joint"`, width nu) or per-frame
 end-effector deltas executed by a damped-least-squares differential-IK controller (`mode="ee_delta"`,
 translation [3] (+ axis-angle rotation [3]) + gripper target [1]). The rollout is a `lax.scan` over

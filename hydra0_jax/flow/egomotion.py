@@ -1,6 +1,6 @@
 """Egomotion flow: image-plane tracks induced by a moving (wrist) camera over a static scene.
 
-DESIGN §1.1 "Egomotion"; paper §4 (wrist-camera proof of concept): "Given depth and relative camera
+architecture.md §1.1 "Egomotion"; paper §4 (wrist-camera proof of concept): "Given depth and relative camera
 pose, camera egomotion can be projected into image-space flow and combined with interaction motion".
 Each query pixel x_n of frame 0 is lifted with its frame-0 depth z_n, taken to the world with the
 frame-0 pose and projected into every frame with Eq. (kinematic_projection):
@@ -13,7 +13,7 @@ within `tol` somewhere in its `window` x `window` pixel neighbourhood (the kinem
 Query points with invalid depth or outside `static_mask` become padding (category -1), so N is fixed.
 
 `egomotion_tracks` is the jit-able core; `egomotion_flow` validates on the host and builds the
-`ActionFlow` (category 0, scene). Pixels follow DESIGN §3 (continuous (u, v), corner origin).
+`ActionFlow` (category 0, scene). Pixels follow architecture.md §3 (continuous (u, v), corner origin).
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """The motion condition C_motion = (M, g) (paper §2.2 and appendix "Motion-Feature Aggregation").
 
-Tracks are pooled into the causal VAE's latent-frame windows (DESIGN §3 "Latent time"), each track's
+Tracks are pooled into the causal VAE's latent-frame windows (architecture.md §3 "Latent time"), each track's
 source feature h_n is sampled bilinearly from the first latent frame at its frame-0 position, and it
 is splatted to every latent frame k with the raw Gaussian weight of Eq. raw_gaussian_weight,
 
@@ -9,7 +9,7 @@ is splatted to every latent frame k with the raw Gaussian weight of Eq. raw_gaus
 keeping the top_k (= 2) largest weights per destination cell. The propagated feature (Eq.
 implemented_motion_feature) is the un-normalised sum M_k(p) = sum_{kept n} w h_n, and the presence
 gate (Eq. presence_gate) is g_k(p) = clip(sum_{kept n} w, 0, 1). Positions are in the isotropic
-normalised coordinates of DESIGN §3, cell (i, j) of an h x w grid sitting at ((2j+1-w)/s, (2i+1-h)/s).
+normalised coordinates of architecture.md §3, cell (i, j) of an h x w grid sitting at ((2j+1-w)/s, (2i+1-h)/s).
 
 Two implementations of `propagate` agree to ~1e-6 |h|:
 - "dense", the reference: the full [K, h, w, N] weight tensor and `jax.lax.top_k`;
@@ -40,7 +40,7 @@ def _shape(x) -> tuple[int, ...]:
 
 
 def pool_to_latent(tracks, visible, temporal_stride: int = 4):
-  """Pools video-frame tracks into latent frames (DESIGN §3 "Latent time", appendix pooling rule).
+  """Pools video-frame tracks into latent frames (architecture.md §3 "Latent time", appendix pooling rule).
 
   tracks[T, N, 2] (pixels or normalised, it is a mean), visible[T, N] -> (tracks_lat[K, N, 2] float32,
   visible_lat[K, N] bool) with T = 1 + stride (K - 1): latent 0 <- frame 0, latent k >= 1 <- frames
@@ -93,7 +93,7 @@ def only_category(visible, category, keep: int = OBJECT):
 
 
 def _cell_centre(index, num_cells: int, short: int):
-  """Normalised coordinate of cell centres along one axis: (2 index + 1 - num_cells) / s (DESIGN §3).
+  """Normalised coordinate of cell centres along one axis: (2 index + 1 - num_cells) / s (architecture.md §3).
 
   Both implementations call this, so their weights are computed by the same float32 operations.
   """
@@ -261,7 +261,7 @@ def propagate(first_latent, tracks_norm, visible, *, beta: float = 220.0, top_k:
   """C_motion = (M[K, h, w, C], g[K, h, w]) from pooled tracks (Eqs. raw_gaussian_weight,
   implemented_motion_feature, presence_gate), for all K latent frames including k = 0.
 
-  first_latent[h, w, C] (float32 or bf16, computed in float32), tracks_norm[K, N, 2] in DESIGN §3
+  first_latent[h, w, C] (float32 or bf16, computed in float32), tracks_norm[K, N, 2] in architecture.md §3
   normalised coordinates, visible[K, N] (nonzero = visible). beta and top_k are static Python values.
   Single sample; batch with jax.vmap. impl="dense" is the reference, "scatter" the fast path.
   """
@@ -282,7 +282,7 @@ def motion_condition(first_latent, flow_tracks_px, flow_visible, *, width: int, 
                      temporal_stride: int = 4, beta: float = 220.0, top_k: int = 2, impl: str = "scatter"):
   """Pixel tracks[T, N, 2] of a width x height video -> C_motion = (M[K, h, w, C], g[K, h, w]).
 
-  Normalises (DESIGN §3), pools into latent frames (`pool_to_latent`) and splats (`propagate`).
+  Normalises (architecture.md §3), pools into latent frames (`pool_to_latent`) and splats (`propagate`).
   """
   if int(width) <= 0 or int(height) <= 0:
     raise ValueError(f"motion_condition: expected positive width and height, got width={width} height={height}")

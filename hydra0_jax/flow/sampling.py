@@ -1,6 +1,6 @@
 """Training-time track sampling: which tracks populate the motion tensor at each step.
 
-Paper §2.1 "Training-time flow sampling" and appendix "Training-Time Track Sampling" (DESIGN §1.2, §3).
+Paper §2.1 "Training-time flow sampling" and appendix "Training-Time Track Sampling" (architecture.md §1.2, §3).
 Each training sample draws one of four modes, none / embodiment / object / all, with probabilities
 (0.05, 0.40, 0.40, 0.15) in that order. A mode whose track pool is empty is removed and the positive
 probabilities of the remaining modes are renormalised; with nothing left the mode falls back to none.

@@ -3,7 +3,7 @@
 Paper §2.1 "Geometry-aware construction": "we sample points on the robot surface visible in o_0" and
 attach each to its link; Eq. (kinematic_projection) then moves `X_n`, a point in the frame of link
 `l(n)`, with the link transform `T_l(n)(q_t)`. `SurfacePoints` holds exactly that: `body_id[N]` = l(n)
-and `local[N, 3]` = X_n, plus the geom it came from and its track category (DESIGN §3).
+and `local[N, 3]` = X_n, plus the geom it came from and its track category (architecture.md §3).
 
 Two constructions, both host-side numpy (they run once per clip; the per-frame work is in kinematic.py):
   - `sample_surface`: area-weighted uniform samples on geom surfaces (sphere, capsule, ellipsoid,

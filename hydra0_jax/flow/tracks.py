@@ -2,7 +2,7 @@
 
 `F = {tau_n}`, `tau_n = {(x_{n,t}, m_{n,t})}`: `tracks[T, N, 2]` pixels `(u, v)`, `visible[T, N]`, and
 `category[N]` (0 scene, 1 embodiment, 2 object, -1 padding). Pixel and normalised coordinates follow
-DESIGN §3: `(u, v)` continuous with the origin at the image's top-left corner, pixel `(i, j)` centred at
+architecture.md §3: `(u, v)` continuous with the origin at the image's top-left corner, pixel `(i, j)` centred at
 `(j + 0.5, i + 0.5)`; normalised coordinates divide by half the short edge around the image centre.
 
 N is a fixed maximum so that everything jits; padded slots have category -1 and are never visible.
@@ -63,7 +63,7 @@ class ActionFlow:
     return self.category >= 0
 
   def normalized(self) -> jax.Array:
-    """Tracks in the isotropic normalised coordinates of DESIGN §3."""
+    """Tracks in the isotropic normalised coordinates of architecture.md §3."""
     return to_normalized(self.tracks, self.width, self.height)
 
   def select(self, keep) -> "ActionFlow":
@@ -76,7 +76,7 @@ class ActionFlow:
 
 
 def to_normalized(uv, width: int, height: int):
-  """Pixels (u, v) -> `((2u - W) / S, (2v - H) / S)` with S = min(W, H) (DESIGN §3, ATI's convention)."""
+  """Pixels (u, v) -> `((2u - W) / S, (2v - H) / S)` with S = min(W, H) (architecture.md §3, ATI's convention)."""
   short = float(min(width, height))
   size = jnp.asarray([width, height], jnp.float32)
   return (2.0 * uv - size) / short

@@ -3,10 +3,10 @@ Construction Details"): tracks + visibility from a point tracker, labelled by em
 
 The paper tracks with AllTracker and grounds the tracks with SAM masks. Tracker outputs are imported
 from `.npy` / `.npz` files (no pickle) in CoTracker's or AllTracker's layout; both trackers put pixel
-centres on integers, so coordinates are shifted by +0.5 into DESIGN §3's corner-origin convention.
+centres on integers, so coordinates are shifted by +0.5 into architecture.md §3's corner-origin convention.
 A weight-free pyramidal Lucas-Kanade tracker (OpenCV, forward-backward checked) is the fallback when no
 tracker weights are at hand. `resample_time` / `resize` bring tracks to the training rate and size
-(480p, 16 fps, DESIGN §1.10); `label_by_masks` assigns categories from the frame-0 point.
+(480p, 16 fps, architecture.md §1.10); `label_by_masks` assigns categories from the frame-0 point.
 File keys, thresholds and the choices made here are documented in docs/tracks_import.md.
 
 Import, export and tracking run on the host (numpy / OpenCV); `resample_time`, `resize` and the
@@ -56,7 +56,7 @@ def load_tracks(path, *, layout: str = "auto", width: int | None = None, height:
   width/height: the video size; required for CoTracker files that do not store it, checked otherwise.
   threshold: visibility threshold; None means 0.6 on vis * conf (0.9 on vis alone for CoTracker
   probabilities without confidence). visibility_path: a `.npy` of visibility for a `.npy` tracks file.
-  points: AllTracker only: `[N, 2]` frame-0 positions (DESIGN §3 pixels) to sample the dense flows at instead
+  points: AllTracker only: `[N, 2]` frame-0 positions (architecture.md §3 pixels) to sample the dense flows at instead
   of the `grid` (e.g. the query points of an evaluation, eval/tracking.py `ImportedTracks`).
   """
   source = os.fspath(path)

@@ -3,11 +3,11 @@
 Paper §2.1 "Geometry-aware construction" and appendix "Action Flow Construction Details": a projected
 point keeps `m_{n,t} = 1` only with positive camera depth, inside the image, and within 1.2 cm of the
 rendered depth buffer somewhere in its 3x3 pixel neighbourhood (the neighbourhood avoids false rejection
-at silhouettes). `depth_test` is that rule (DESIGN §3 signature), pure jnp.
+at silhouettes). `depth_test` is that rule (architecture.md §3 signature), pure jnp.
 
 For deployment without a renderer, `ray_visible` casts a ray from the camera centre to every point with
 MJX (`mjx.ray`) and calls the point visible iff nothing is hit closer than `|point - camera| - tol`.
-Three MJX caveats (notes/data_eval.md §4.3) are handled here:
+Three MJX caveats are handled here:
   1. `mjx.ray` indexes `mat_rgba[geom_matid]` and crashes on models without materials:
      `prepare_ray_model` appends a dummy material row (matid -1 still means "use geom_rgba").
   2. Zero-area mesh triangles (all three vertices at one point) make MJX's brute-force triangle test

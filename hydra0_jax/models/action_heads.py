@@ -1,4 +1,4 @@
-"""The world action model's readout heads (paper §2.4 "Inverse mode: world action model"; DESIGN §1.8).
+"""The world action model's readout heads (paper §2.4 "Inverse mode: world action model"; architecture.md §1.8).
 
 The action head and the state head read the final DiT token embeddings of clean latents (`dit.apply`'s
 `features[...]["final"]`, before the output head). Per latent frame each head
@@ -12,7 +12,7 @@ as the paper describes ("concatenate mean-pooled and single-query attention-pool
 layer normalization and a two-layer GELU MLP with hidden width 1024"). The state head is auxiliary: its
 prediction is fed back neither into the video model nor into the action head.
 
-Temporal alignment. Wan's causal VAE compresses time by 4 (DESIGN §3 "Latent time": latent 0 <- video
+Temporal alignment. Wan's causal VAE compresses time by 4 (architecture.md §3 "Latent time": latent 0 <- video
 frame 0, latent k >= 1 <- frames 4k-3 .. 4k). Each latent frame predicts `slots` = 4 per-video-frame
 targets: slot s of latent k is video frame 4k - 3 + s. Latent 0's slots 0..2 would be frames -3..-1; they
 do not exist and are dropped (`to_frames`), so a window of K latent frames yields exactly its

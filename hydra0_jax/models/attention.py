@@ -1,6 +1,6 @@
 """Attention of the video DiT: 3D RoPE, attention backends and the self-/cross-attention modules.
 
-Wan-style attention (paper appendix "Wan2.2 Implementation"; DESIGN §1.4, §1.6):
+Wan-style attention (paper appendix "Wan2.2 Implementation"; architecture.md §1.4, §1.6):
 - **3D RoPE**: head_dim d splits into t/h/w parts of d - 4(d//6), 2(d//6), 2(d//6) real dims (128 ->
   44/42/42); each part rotates adjacent pairs (2j, 2j+1) by pos * 10000^(-2j/D_part). Tokens are in
   (frame, row, col) order. Angles are computed in fp32 (Wan uses float64): cos/sin differ by about

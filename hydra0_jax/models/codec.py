@@ -1,7 +1,7 @@
 """Video codecs: the protocol every VAE follows, and a lossless space-time pixel-shuffle codec for tests.
 
 A codec maps a video [B, T, H, W, 3] in [-1, 1] to latents [B, K, h, w, C] in Wan's causal temporal
-layout (DESIGN §3 "Latent time"): T = 1 + 4 (K - 1); latent 0 <- frame 0 alone, latent k >= 1 <- frames
+layout (architecture.md §3 "Latent time"): T = 1 + 4 (K - 1); latent 0 <- frame 0 alone, latent k >= 1 <- frames
 4k-3 .. 4k; h = H / s, w = W / s for the spatial stride s. Channels-last throughout. The Wan2.1 / Wan2.2
 VAEs (strides 4x8x8 with 16 channels, 4x16x16 with 48) implement the same protocol in the VAE issue.
 

@@ -1,6 +1,6 @@
 """The four ways the motion condition (or the native action) enters the video DiT (paper §2.2, §4.1
 "Implementation Details", appendices "Wan2.2 Implementation" and "Wan2.2 TI2V-5B Lightweight Variant";
-DESIGN §1.4).
+architecture.md §1.4).
 
 C_motion = (M[B, T, h, w, C], g[B, T, h, w]) comes from `hydra0_jax.flow.motion.propagate` (vmapped over
 the batch). Every adapter is the identity on the pretrained model at init, so fine-tuning starts from it:
@@ -371,7 +371,7 @@ def widen_for_side_concat(config: configs.DiTConfig, params, spec: SideConcat = 
 
 def pool_actions(actions, temporal_stride: int = 4) -> jax.Array:
   """Per-frame actions `[..., T, A]` -> latent-frame actions `[..., K, A]` (float32), with the windows
-  of `flow.motion.pool_to_latent` (DESIGN §3 "Latent time"): latent 0 <- frame 0 (the zero action of
+  of `flow.motion.pool_to_latent` (architecture.md §3 "Latent time"): latent 0 <- frame 0 (the zero action of
   `data.actions.frame_actions`), latent k >= 1 <- mean of frames stride*k - (stride-1) .. stride*k."""
   if not is_int(temporal_stride) or temporal_stride < 1:
     raise ValueError(f"temporal_stride: expected an integer >= 1, got {temporal_stride!r}")

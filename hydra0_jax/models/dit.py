@@ -1,4 +1,4 @@
-"""The Wan-style video DiT (paper §2.2, §4.1 and appendix "Wan2.2 Implementation"; DESIGN §1.4, §4).
+"""The Wan-style video DiT (paper §2.2, §4.1 and appendix "Wan2.2 Implementation"; architecture.md §1.4, §4).
 
 One module serves every stage: bidirectional training, block-causal teacher forcing (a `mask` and
 shared `rope` for `[clean ; noisy]`), KV-cache rollout (`cache`, `cache_write`), DMD and the world-action

@@ -1,5 +1,5 @@
-"""The chunk KV cache of the causal rollout (DESIGN §1.6: 7-latent chunks, a 24-latent cap; appendix
-"Autoregressive Conversion Details"; notes/causal_dmd.md).
+"""The chunk KV cache of the causal rollout (architecture.md §1.6: 7-latent chunks, a 24-latent cap; appendix
+"Autoregressive Conversion Details").
 
 Per layer, a fixed buffer of `max_frames` frame slots: the sink (chunk 0) and a ring of
 `max_frames - chunk_frames` frames. Chunk c writes its frames into the slots of their absolute frame

@@ -1,12 +1,12 @@
 """Basic Flax NNX layers of the video DiT: Dense, RMSNorm, LayerNorm and the AdaLN `modulate` helper.
 
-These are the building blocks of the Wan-style DiT (paper appendix "Wan2.2 Implementation"; DESIGN
+These are the building blocks of the Wan-style DiT (paper appendix "Wan2.2 Implementation"; architecture.md
 §1.4 and §4 "Numerics" and "Sharding is configuration"):
 - parameters are stored in `param_dtype` (fp32 by default) and carry *logical* axis names as
   `out_sharding` metadata (Flax 0.12); `parallel.py` maps the names onto mesh axes later;
 - parameters are never sharded at construction (`eager_sharding=False` on every Variable), so every
   module builds without a mesh, also inside `nnx.eval_shape` and under an outer
-  `nnx.use_eager_sharding(True)`; placement is done afterwards from the abstract state (DESIGN §4);
+  `nnx.use_eager_sharding(True)`; placement is done afterwards from the abstract state (architecture.md §4);
 - `Dense` computes in the config's `dtype` (bf16 in production); the norms always compute in fp32 and
   return the input dtype, as Wan's `WanRMSNorm` / `WanLayerNorm` do.
 

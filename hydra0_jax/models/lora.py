@@ -2,7 +2,7 @@
 
 Paper §2.2 (training: frozen backbone except the patch embedding, LoRA rank 64 on q, k, v, o and both
 FFN projections), §2.4 (world action model: rank-32 self-attention LoRA) and appendix "Few-Step
-Distillation Details" (a LoRA student); DESIGN §1.5, §1.7, §1.8 and §4.
+Distillation Details" (a LoRA student); architecture.md §1.5, §1.7, §1.8 and §4.
 
 - `LoRA`: `delta(x) = (x @ A) @ B * alpha/rank`, A `[in, r]` ~ U(+-1/sqrt(in)) (PEFT's kaiming-uniform),
   B `[r, out]` zeros, so attaching it leaves the model unchanged. A and B are `nnx.LoRAParam`s; the

@@ -1,5 +1,5 @@
 """Attention masks of the video DiT as static descriptions (appendix "Autoregressive Conversion Details";
-notes/causal_dmd.md §1.1; DESIGN §1.6).
+architecture.md §1.6).
 
 Full; block-causal over chunks of latent frames; the teacher-forcing two-stream mask over
 `[clean ; noisy]` (clean tokens block-causal among themselves; noisy chunk i sees its own noisy chunk and

@@ -5,7 +5,7 @@ stride 4x8x8, for I2V-A14B; Wan2.2: 48 channels, stride 4x16x16 with a 2x2 input
 notes motion_conditioning.md §3.5 (official code) and §4.2 (diffusers' `AutoencoderKLWan`, which this
 matches: `is_residual`, `patch_size`, `decoder_base_dim`). Building blocks in models/vae_blocks.py.
 
-Public contract (channels-last, DESIGN §3 "Latent time"):
+Public contract (channels-last, architecture.md §3 "Latent time"):
 - `encode(config, params, video[B, T, H, W, 3] in [-1, 1]) -> latents[B, K, h, w, z]`: the raw posterior
   mean (diffusers' `latent_dist.mean`), T = 1 + 4 (K - 1); latent 0 <- frame 0, latent k <- 4k-3..4k.
 - `decode(config, params, latents) -> video[B, T, H, W, 3]`: raw latents in, clamped to [-1, 1].

@@ -2,7 +2,7 @@
 
 Paper §2.2 ("Action-Flow-Conditioned Video Prediction"): a pretrained video DiT predicts the velocity of
 the noisy video latents given the text, the first frame and the motion condition C_motion = (M, g),
-which the tracks build from first-frame latent features (appendix "Motion-Feature Aggregation"; DESIGN
+which the tracks build from first-frame latent features (appendix "Motion-Feature Aggregation"; architecture.md
 §1.3-1.5). `WorldModel` names the pieces (the DiT config, which of the adapters of
 `models/conditioning.py` carries the condition, the LoRA, the splat settings); the functions here are
 what training, sampling and the rollout share:
@@ -54,7 +54,7 @@ class WorldModel:
   lora_spec: None for full fine-tuning of the `trainable` set (or of everything, `trainable=(".*",)`).
   trainable: regexes of trained non-LoRA parameters (default: patch embedding and adapters, §2.2).
   action_dim: width of the native action (10 per end effector; padded to the widest embodiment).
-  beta, top_k, splat_impl: the splat (appendix "Motion-Feature Aggregation"; DESIGN §1.3).
+  beta, top_k, splat_impl: the splat (appendix "Motion-Feature Aggregation"; architecture.md §1.3).
   target: "latents" (Wan, the paper) diffuses Z; "change" diffuses Y with Y_0 = Z_0 and Y_k = Z_k - Z_0 for
     k >= 1 (the prior of the noise path is then centred on the first frame held still).
   prediction: "velocity" (Wan, the paper): the network outputs v; "sample": it outputs the clean Y_0-hat

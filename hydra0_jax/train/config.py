@@ -1,6 +1,6 @@
 """The training configuration: every key with its default, and the typed objects built from it.
 
-Experiment files in `configs/` (DESIGN §2, §4 "Configs") start from `base_config()`, override what they
+Experiment files in `configs/` (architecture.md §2, §4 "Configs") start from `base_config()`, override what they
 change and return `config.lock()`-ed dicts, so `--config.model.dimm=...` (a misspelt key) is an error.
 Sections: workdir/seed/resume (checkpoint.py's resume order), mesh (parallel.py), data (the corpus,
 windows and the grain pipeline), model (backbone, condition adapter, LoRA, codec, text), objective,
@@ -63,7 +63,7 @@ def base_config() -> ml_collections.ConfigDict:
   c.data.cameras = ()  # () every camera
   c.data.batch_size = 8  # global batch
   c.data.max_tracks = 1024
-  c.data.probs = sampling.DEFAULT_PROBS  # flow modes none / embodiment / object / all (DESIGN §1.2)
+  c.data.probs = sampling.DEFAULT_PROBS  # flow modes none / embodiment / object / all (architecture.md §1.2)
   c.data.num_threads = 2
   c.data.prefetch = 4
   c.data.batch_prefetch = 2  # collated batches kept ready by a background thread (0: none)

@@ -1,7 +1,7 @@
 """Held-out evaluation during and after training: sample videos, PSNR / SSIM, gripper and object EPE.
 
 Paper §4 (metrics; the qualitative figures' layout: action-flow overlay, generated, ground truth) and
-DESIGN §1.9. Two fixed sets of windows, the first `eval.num_windows` of each in index order, always
+architecture.md §1.9. Two fixed sets of windows, the first `eval.num_windows` of each in index order, always
 the same ones: "val" (windows of the `data.eval_splits` of the training embodiments) and "heldout"
 (windows of the embodiments the manifest marks as held out: zero-shot; never in the training split of
 the built-in corpus). `data.eval_keep_only` restricts both to windows that pass the filters. Each

@@ -8,7 +8,7 @@ will do") and the rollout notebook start here. A run's workdir (checkpoint.py's 
   2. `loop.build_job` (codec, world model, text encoder, optimizer) on a mesh of this host's devices (the
      stored mesh when it fits them, else every local device on the data axis: the parameters of the
      "dp" preset are replicated, other presets keep their sharded axes where they fit);
-  3. the abstract train state with shardings (`loop._abstract`, DESIGN §4: no memory), restored straight
+  3. the abstract train state with shardings (`loop._abstract`, architecture.md §4: no memory), restored straight
      into them; the frozen base from `<workdir>/frozen` when the run has one, checked against the
      fingerprint the checkpoint recorded;
   4. `step.eval_params`: the EMA weights when the run kept them (and `use_ema`), else the live ones.

@@ -1,4 +1,4 @@
-"""`run(config)`: the training job in phases (issue 5; paper §2.2 training, DESIGN §4).
+"""`run(config)`: the training job in phases (paper §2.2 training, architecture.md §4).
 
   1. mesh       distributed init (parallel.py), the device mesh and the logical-axis rules
   2. data       the corpus (generated if missing), window index, the grain mixture iterator

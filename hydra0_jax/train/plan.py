@@ -2,7 +2,7 @@
 
 Builds the whole train state abstractly (`jax.eval_shape`: no memory, no devices), derives its shardings
 on an `AbstractMesh` of N devices with the config's mesh shape and preset (parallel.py), and reports the
-bytes per device of the trainable parameters, the frozen base, the optimizer state and the EMA (DESIGN
+bytes per device of the trainable parameters, the frozen base, the optimizer state and the EMA (architecture.md
 §4 "Sharding is configuration"). This is how the paper-scale configs (configs/wan22_*.py) are checked
 on a laptop before a pod is booked. Activations are not included: they depend on remat and batch.
 """

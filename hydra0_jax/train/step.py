@@ -1,4 +1,4 @@
-"""The train state and the jitted train step (paper §2.2 training; DESIGN §1.5 and §4).
+"""The train state and the jitted train step (paper §2.2 training; architecture.md §1.5 and §4).
 
 The parameters are split once into the *trainable* part (LoRA factors, patch embedding, adapters; or
 everything for full fine-tuning) and the *frozen* backbone. The train state holds only what changes:
@@ -6,7 +6,7 @@ everything for full fine-tuning) and the *frozen* backbone. The train state hold
     state = {"step": int32[], "params": trainable nnx.State, "opt_state": optax state over it,
              "ema": nnx.State of the trainable part or None, "rng": typed key}
 
-and the frozen part is a separate, never-donated argument (one copy, checkpointed once, DESIGN §4).
+and the frozen part is a separate, never-donated argument (one copy, checkpointed once, architecture.md §4).
 Gradients are taken w.r.t. the trainable part only, so the frozen backbone costs no gradient memory and
 no optimizer state (models/lora.py). The step is a pure function: `train_step(state, frozen, batch) ->
 (state, metrics)`; the loop jits it with shardings and donates `state`.
@@ -102,7 +102,7 @@ def batch_latents(codec, batch: Mapping[str, jax.Array]) -> jax.Array:
 def make_init(model: world.WorldModel, tx: optax.GradientTransformation, *, ema: bool, frozen_dtype=None):
   """`init(key, backbone=None) -> (train state, frozen)`: fresh (or pretrained-backbone) parameters split
   by the model's filter, the frozen base optionally stored in `frozen_dtype` (a bf16 base under fp32 LoRA,
-  DESIGN §4 "Numerics"). Traceable: `jax.eval_shape` it for the abstract state, jit it with out_shardings."""
+  architecture.md §4 "Numerics"). Traceable: `jax.eval_shape` it for the abstract state, jit it with out_shardings."""
 
   def init(key, backbone=None):
     trainable, frozen = split_params(model, world.init_params(model, key, backbone))
@@ -159,7 +159,7 @@ def make_train_step(model: world.WorldModel, objective: objective_lib.Objective,
 
 
 def ema_update(decay: float, step, ema, params):
-  """The EMA after one update at step t with the warmed-up decay min(decay, (1 + t) / (10 + t)) (DESIGN §1.5).
+  """The EMA after one update at step t with the warmed-up decay min(decay, (1 + t) / (10 + t)) (architecture.md §1.5).
 
   A fixed decay from a copy of the random init leaves decay^t of it in the evaluated weights (5% at step
   3000 for 0.999); the warm-up lets the EMA follow the live weights early and reach the configured decay

@@ -1,5 +1,5 @@
 """The world action model stage (paper §2.4 "Inverse mode: world action model", Eq. world_action_objective;
-DESIGN §1.8): `--config.stage=wam`, configs/small_wam.py.
+architecture.md §1.8): `--config.stage=wam`, configs/small_wam.py.
 
 Starting from the causal model (`init_from`), the world model is conditioned on *object* flow only (no
 gripper / embodiment flow: `object_only`), and two readout heads (models/action_heads.py) read the final DiT

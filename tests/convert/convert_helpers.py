@@ -1,7 +1,7 @@
 """Helpers of the importer tests (imported by name: pytest puts this folder on sys.path): tiny random
 diffusers `WanTransformer3DModel`s, and official-Wan-layout directories written from their state dicts
 with a diffusers -> official key map of this file's own (the inverse of diffusers'
-`TRANSFORMER_KEYS_RENAME_DICT`, notes/motion_conditioning.md §4.1), independent of the importer's rule
+`TRANSFORMER_KEYS_RENAME_DICT`), independent of the importer's rule
 table. `test_official.py` checks this map against diffusers' own official -> diffusers converter."""
 
 from __future__ import annotations

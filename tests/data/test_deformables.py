@@ -147,7 +147,7 @@ def _pinhole(model, data, camera, points):
 
 
 def _visible_reference(uv, z, depth):
-  """DESIGN §1.1's rule in numpy: depth > 0, inside, within 1.2 cm of the buffer in the 3x3 window."""
+  """architecture.md §1.1's rule in numpy: depth > 0, inside, within 1.2 cm of the buffer in the 3x3 window."""
   height, width = depth.shape
   inside = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < width) & (uv[:, 1] >= 0) & (uv[:, 1] < height)
   col, row = np.floor(uv[:, 0]).astype(int), np.floor(uv[:, 1]).astype(int)

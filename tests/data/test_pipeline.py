@@ -101,7 +101,7 @@ def pixel_shuffle_reference(video, s, g=4):
 
 
 def pool_reference(tracks, visible, stride=4):
-  """DESIGN §3 latent time in float64: latent 0 <- frame 0, k <- frames 4k-3 .. 4k; mean of visible ones."""
+  """architecture.md §3 latent time in float64: latent 0 <- frame 0, k <- frames 4k-3 .. 4k; mean of visible ones."""
   t = tracks.shape[0]
   groups = [[0]] + [list(range(stride * k - stride + 1, stride * k + 1)) for k in range(1, 1 + (t - 1) // stride)]
   pooled = np.zeros((len(groups),) + tracks.shape[1:], np.float64)

@@ -1,4 +1,4 @@
-"""Egomotion flow (DESIGN §1.1): against a numpy float64 pinhole implementation written here on random
+"""Egomotion flow (architecture.md §1.1): against a numpy float64 pinhole implementation written here on random
 poses, against MuJoCo's renderer for the arm's wrist camera, identity motion, and bad input."""
 
 from __future__ import annotations

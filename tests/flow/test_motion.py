@@ -1,4 +1,4 @@
-"""Tests for hydra0_jax.flow.motion (appendix "Motion-Feature Aggregation", DESIGN §1.3 / §3).
+"""Tests for hydra0_jax.flow.motion (appendix "Motion-Feature Aggregation", architecture.md §1.3 / §3).
 
 References are written here from the equations in numpy float64 (explicit loops over cells, stable
 argsort top-k, bilinear sampling with zero padding), independent of the jnp code; the scatter path is
@@ -18,7 +18,7 @@ from hydra0_jax.bench.common import compiled_temp_bytes
 from hydra0_jax.flow import motion
 
 
-# --- numpy float64 references, from the appendix and DESIGN §3 -------------------------------------
+# --- numpy float64 references, from the appendix and architecture.md §3 -------------------------------------
 
 def ref_pool(tracks, visible, stride):
   t, n = visible.shape
@@ -287,7 +287,7 @@ def test_motion_condition_matches_reference_composition():
   tracks_px = rng.uniform([-5, -5], [width + 5, height + 5], size=(t, n, 2)).astype(np.float32)
   visible = rng.random((t, n)) < 0.7
   short = min(width, height)
-  tracks_norm = (2.0 * tracks_px.astype(np.float64) - np.array([width, height])) / short  # DESIGN §3
+  tracks_norm = (2.0 * tracks_px.astype(np.float64) - np.array([width, height])) / short  # architecture.md §3
   pooled, pooled_visible = ref_pool(tracks_norm, visible, 4)
   want_m, want_g = ref_propagate(latent, pooled, pooled_visible, 220.0, 2)
   for impl in motion.IMPLS:

@@ -1,4 +1,4 @@
-"""ActionFlow pytree: validation messages, normalisation against the DESIGN §3 formulas, padding, jit."""
+"""ActionFlow pytree: validation messages, normalisation against the architecture.md §3 formulas, padding, jit."""
 
 from __future__ import annotations
 

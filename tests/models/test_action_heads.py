@@ -71,7 +71,7 @@ def test_slots_map_to_video_frames_and_statistics_round_trip():
   per_slot = np.arange(2 * k * slots * 2, dtype=np.float32).reshape(2, k, slots, 2)
   frames = np.asarray(action_heads.to_frames(jnp.asarray(per_slot)))
   assert frames.shape == (2, 1 + slots * (k - 1), 2)
-  for f in range(frames.shape[1]):  # DESIGN §3: latent 0 <- frame 0, latent k <- frames 4k-3 .. 4k
+  for f in range(frames.shape[1]):  # architecture.md §3: latent 0 <- frame 0, latent k <- frames 4k-3 .. 4k
     latent = 0 if f == 0 else (f + slots - 1) // slots
     slot = f - (slots * latent - (slots - 1))
     np.testing.assert_array_equal(frames[:, f], per_slot[:, latent, slot])

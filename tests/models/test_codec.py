@@ -1,4 +1,4 @@
-"""Tests for hydra0_jax.models.codec (issue 4 item 5; DESIGN §3 "Latent time").
+"""Tests for hydra0_jax.models.codec (architecture.md §3 "Latent time").
 
 The reference layout is built here with explicit numpy loops from the documented channel order: latent 0
 holds frame 0 (four copies), latent k >= 1 holds frames 4k-3 .. 4k, channel ((f s + p) s + q) 3 + c.

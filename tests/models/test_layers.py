@@ -1,5 +1,5 @@
 """models/layers.py against numpy float64: Dense (+ the LoRA hook), RMSNorm, LayerNorm, modulate;
-logical-axis metadata and construction without a mesh (DESIGN §4)."""
+logical-axis metadata and construction without a mesh (architecture.md §4)."""
 
 from __future__ import annotations
 

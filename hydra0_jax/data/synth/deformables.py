@@ -1,7 +1,7 @@
 """Deformable objects of the built-in corpus: a rope and a cloth, their tasks, predicates and exact tracks.
 
 Paper §3 keeps "mainly deformable-object interaction data (cloth, cable, rope, bag, and paper)"; the corpus
-(DESIGN §1.10) ships two deformables, both stable at its 2.5 ms `implicitfast` step with grippers on them:
+(architecture.md §1.10) ships two deformables, both stable at its 2.5 ms `implicitfast` step with grippers on them:
 
   - **rope**: a chain of capsule bodies joined by damped ball joints. MuJoCo 4.0 removed
     `<composite type="cable">`; its successor, the 1D flexcomp rod, needs the `discrete` integrator (the

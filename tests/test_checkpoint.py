@@ -25,6 +25,7 @@ from jax.sharding import NamedSharding, PartitionSpec as P, SingleDeviceSharding
 
 from hydra0_jax import checkpoint
 from hydra0_jax import files
+from hydra0_jax import resume
 from hydra0_jax.models import configs, dit, lora
 
 _DATA = grain.MapDataset.range(40).shuffle(seed=3).to_iter_dataset()
@@ -287,36 +288,36 @@ def test_resume_plan_order(tmp_path):
   os.makedirs(os.path.join(checkpoint.checkpoint_dir(work), "3.orbax-checkpoint-tmp"))  # uncommitted
 
   other_ck = checkpoint.checkpoint_dir(other)
-  plan = checkpoint.resume_plan(work)
+  plan = resume.resume_plan(work)
   assert plan == ("scratch", None, None) and plan.format is None and plan.frozen is None
-  plan = checkpoint.resume_plan(work, pretrained=diffusers)
+  plan = resume.resume_plan(work, pretrained=diffusers)
   assert plan == ("pretrained", str(diffusers), None) and plan.format == "diffusers"
   for given in (checkpoint.frozen_dir(other), other):  # a frozen/ dir, or the workdir holding it
-    plan = checkpoint.resume_plan(work, pretrained=given)
+    plan = resume.resume_plan(work, pretrained=given)
     assert plan == ("pretrained", checkpoint.frozen_dir(other), None) and plan.format == "frozen"
   for given, step in ((other_ck, 8), (other, 8), (os.path.join(other_ck, "4"), 4)):
-    plan = checkpoint.resume_plan(work, resume=given, pretrained=diffusers)  # (b) before (c)
+    plan = resume.resume_plan(work, resume=given, pretrained=diffusers)  # (b) before (c)
     assert plan == ("resume", other_ck, step) and plan.format == "orbax"
     assert plan.frozen == checkpoint.frozen_dir(other)
     # (b') a new stage from that run's parameters: after resume, before pretrained
-    plan = checkpoint.resume_plan(work, init_from=given, pretrained=diffusers)
+    plan = resume.resume_plan(work, init_from=given, pretrained=diffusers)
     assert plan == ("init", other_ck, step) and plan.format == "orbax" and plan.frozen == checkpoint.frozen_dir(other)
-    assert checkpoint.resume_plan(work, resume=given, init_from=given).source == "resume"
+    assert resume.resume_plan(work, resume=given, init_from=given).source == "resume"
   with pytest.raises(ValueError, match=r"init_from.*a checkpoint directory with a committed step"):
-    checkpoint.resume_plan(work, init_from=diffusers)
+    resume.resume_plan(work, init_from=diffusers)
   with checkpoint.Checkpointer(checkpoint.checkpoint_dir(work), async_save=False) as ckpt:
     ckpt.save(2, small)
-  plan = checkpoint.resume_plan(work, resume=other_ck, pretrained=diffusers)  # (a) before all
+  plan = resume.resume_plan(work, resume=other_ck, pretrained=diffusers)  # (a) before all
   assert plan == ("workdir", checkpoint.checkpoint_dir(work), 2) and plan.frozen is None
 
   steps = r"step: expected one of the committed steps \[4, 8\], got 5"
   with pytest.raises(ValueError, match=f"{re.escape(other_ck)}: {steps}"):
-    checkpoint.resume_plan(tmp_path / "new", resume=os.path.join(other_ck, "5"))
+    resume.resume_plan(tmp_path / "new", resume=os.path.join(other_ck, "5"))
   with pytest.raises(ValueError, match=f"resume: {re.escape(str(diffusers))}: expected a checkpoint dir"):
-    checkpoint.resume_plan(tmp_path / "new", resume=diffusers)
+    resume.resume_plan(tmp_path / "new", resume=diffusers)
   nope = re.escape(str(tmp_path / "nope"))
   with pytest.raises(ValueError, match=f"pretrained: {nope}: expected .*no such path"):
-    checkpoint.resume_plan(tmp_path / "new", pretrained=tmp_path / "nope")
+    resume.resume_plan(tmp_path / "new", pretrained=tmp_path / "nope")
 
 
 _KILLED_SAVE = r"""

@@ -14,7 +14,7 @@ expert at a time, at one of them: `--config.model.pretrained=<dir>/high`).
 Why this and not the trainer's frozen/ directly: frozen/ holds the *frozen part* of a world model (the
 backbone minus the trained patch embedding, plus LoRA/adapter choices of one run), so it depends on the
 training config; the converted backbone is the whole DiT, and the trainer's pretrained path
-(`checkpoint.resume_plan` -> `convert.load_pretrained`) splits it by the run's filter.
+(`resume.resume_plan` -> `convert.load_pretrained`) splits it by the run's filter.
 
 Memory (what the importer promises: never two model copies in host memory): the writer stores the
 numpy buffers of `diffusers_wan.fill_buffers` through Orbax's `NumpyHandler` with

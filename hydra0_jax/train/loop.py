@@ -30,6 +30,7 @@ import jax
 import numpy as np
 
 from hydra0_jax import checkpoint, parallel
+from hydra0_jax import resume as resume_lib
 from hydra0_jax.data import pipeline
 from hydra0_jax.files import write_json
 from hydra0_jax.models import world
@@ -166,10 +167,10 @@ def _load_backbone(job: Job, path: str):
 
 
 def restore_or_init(job: Job, workdir: str):
-  """Phase 6: (state, frozen, data_state, source) by the resume order of checkpoint.resume_plan."""
+  """Phase 6: (state, frozen, data_state, source) by the resume order of resume.resume_plan."""
   c = job.config
   abstract_state, abstract_frozen = _abstract(job)
-  plan = checkpoint.resume_plan(workdir, resume=c.resume or None, pretrained=c.model.pretrained or None,
+  plan = resume_lib.resume_plan(workdir, resume=c.resume or None, pretrained=c.model.pretrained or None,
                                 init_from=c.init_from or None)
   key = jax.random.key(int(c.seed))
   if (_distilling(job) or _wam(job)) and plan.source not in ("workdir", "resume", "init"):

@@ -216,7 +216,7 @@ def training_episodes(c) -> list[tuple[str, str]]:
 
 
 def start_from(job, plan, key) -> tuple[dict, nnx.State]:
-  """(step-0 train state, frozen) of the WAM stage from `init_from` (checkpoint.resume_plan's "init" plan:
+  """(step-0 train state, frozen) of the WAM stage from `init_from` (resume.resume_plan's "init" plan:
   another run's checkpoint directory or a shipped weights folder), straight into the job's shardings
   (`loop._abstract` sets them). The source is loaded with train/inference.py's `load_run` on this host."""
   from hydra0_jax import checkpoint  # noqa: PLC0415

@@ -21,7 +21,7 @@ from flax import nnx
 
 import tiny_run
 
-from hydra0_jax import checkpoint
+from hydra0_jax import checkpoint, resume
 from hydra0_jax import rollout as rollout_lib
 from hydra0_jax.train import config as config_lib
 from hydra0_jax.train import inference, loop, weights
@@ -194,9 +194,9 @@ def test_init_from_the_folder_starts_at_the_shipped_parameters(shipped, tmp_path
                                        r"unexpected \['adapter"):
     loop.restore_or_init(_new_run(shipped, tmp_path / "none", condition="none"), str(tmp_path / "none"))
   with pytest.raises(ValueError, match=r"resume: .*start from it with init_from"):
-    checkpoint.resume_plan(tmp_path / "other", resume=shipped["weights"])
+    resume.resume_plan(tmp_path / "other", resume=shipped["weights"])
   with pytest.raises(ValueError, match=r"pretrained: .*start from it with init_from"):
-    checkpoint.resume_plan(tmp_path / "other", pretrained=shipped["weights"])
+    resume.resume_plan(tmp_path / "other", pretrained=shipped["weights"])
 
 
 def test_damaged_folders_are_errors_naming_the_file_and_tensor(shipped, tmp_path):

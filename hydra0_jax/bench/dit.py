@@ -1,7 +1,7 @@
 """`python -m hydra0_jax.bench dit [--configs a,b] [--quick] [--no-torch] [--iters N]`: one DiT evaluation.
 
-The paper's speed protocol (architecture.md §5): bf16, batch 1, one denoising evaluation of `wan2.1-1.3b` (21 x 60 x 104
-latents -> 21 x 30 x 52 tokens, 480 x 832 through the 8x VAE) and `wan2.2-ti2v-5b` (21 x 30 x 52 latents
+The paper's speed protocol (architecture.md §5): bf16, batch 1, one denoising evaluation of `wan2.1-1.3b`
+(21 x 60 x 104 latents -> 21 x 30 x 52 tokens, 480 x 832 through the 8x VAE) and `wan2.2-ti2v-5b` (21 x 30 x 52 latents
 -> 21 x 15 x 26 tokens, the 16x VAE), bidirectional and one 7-latent chunk against a 14-latent KV cache;
 median time after warm-ups, analytic FLOPs, MFU against the card's measured bf16 matmul rate, and the
 same bidirectional shapes through diffusers' `WanTransformer3DModel` (PyTorch, SDPA) in the same run.

@@ -30,7 +30,8 @@ import av
 import numpy as np
 
 from hydra0_jax.data import actions, video_io
-from hydra0_jax.files import NPY_LOCK, fail, fsync_dir, fsync_tree, is_int, is_real, load_npz, read_json, require_keys, write_json
+from hydra0_jax.files import (NPY_LOCK, fail, fsync_dir, fsync_tree, is_int, is_real, load_npz, read_json,
+                              require_keys, write_json)
 from hydra0_jax.flow import video as flow_video
 from hydra0_jax.flow.camera import check_camera
 from hydra0_jax.flow.tracks import EMBODIMENT, ActionFlow, validate_flow

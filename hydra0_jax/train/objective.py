@@ -7,8 +7,8 @@ latents, or their change from the first latent frame for from-scratch recipes), 
 network that predicts the clean sample (`WorldModel.prediction`); the loss is the same v-loss either way
 (or, with `loss_space = "sample"`, its sigma^2-weighted form). The motion condition of each sample was drawn
 by the data pipeline with the four modes none / embodiment / object / all (architecture.md §1.2), and the
-splat is computed here from the *clean* first latent frame (appendix "Motion-Feature Aggregation"), so it is identical at
-training and sampling time. The native-action baseline replaces it with pooled relative end-effector
+splat is computed here from the *clean* first latent frame (appendix "Motion-Feature Aggregation"), so it is
+identical at training and sampling time. The native-action baseline replaces it with pooled relative end-effector
 actions (`models/world.py`).
 
 Noise levels: `sample_sigmas` (diffusion/schedule.py) per sample, or per chunk of latent frames for the

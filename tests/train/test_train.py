@@ -188,7 +188,8 @@ def test_change_target_with_sample_prediction_is_the_v_loss_of_the_change():
   v = (noisy - sample) / np.maximum(sigma, 0.05)[..., None, None, None]
   expected = np.mean((v - (eps - y))[:, 1:] ** 2)
   np.testing.assert_allclose(float(loss), expected, rtol=2e-4)
-  x_expected = np.mean(((v - (eps - y)) * np.maximum(sigma, 0.05)[..., None, None, None])[:, 1:] ** 2, axis=(1, 2, 3, 4))
+  x_err = (v - (eps - y)) * np.maximum(sigma, 0.05)[..., None, None, None]
+  x_expected = np.mean(x_err[:, 1:] ** 2, axis=(1, 2, 3, 4))
   np.testing.assert_allclose(np.asarray(x_loss), x_expected, rtol=2e-4)
 
 

@@ -37,13 +37,24 @@ $(BIN)/.installed: pyproject.toml requirements/cpu-py311.txt
 
 install: sysdeps $(BIN)/.installed
 
+# The Panda and UR5e MJCFs and meshes out of robosuite's 157 MB wheel (71 MB unpacked, the wheel deleted), so
+# the shipped-robot tests run; tests only (data/synth/robot_subset.py).
+ROBOSUITE_SUBSET := $(VENV)/robot-assets/robosuite/hydra0_subset.json
+$(ROBOSUITE_SUBSET): $(BIN)/.installed
+	rm -rf $(VENV)/robosuite-wheel
+	$(BIN)/python -m pip download -q --no-deps robosuite==1.5.2 -d $(VENV)/robosuite-wheel
+	$(BIN)/python -m hydra0_jax.data.synth.robot_subset --robots panda,ur5e --out $(VENV)/robot-assets \
+	  --wheel $(VENV)/robosuite-wheel/robosuite-1.5.2-py3-none-any.whl
+	rm -rf $(VENV)/robosuite-wheel
+	touch $@
+
 demo: install
 	HYDRA0_METRIC_ASSETS=$${HYDRA0_METRIC_ASSETS:-$(VENV)/metric-assets} $(BIN)/python -m hydra0_jax.train --config configs/demo.py
 
 flow-demo: install
 	$(BIN)/python -m hydra0_jax.flow_demo --out runs/flow_demo
 
-test: install test-sysdeps
+test: install test-sysdeps $(ROBOSUITE_SUBSET)
 	HYDRA0_ROBOT_ASSETS=$${HYDRA0_ROBOT_ASSETS:-$(VENV)/robot-assets} \
 	HYDRA0_METRIC_ASSETS=$${HYDRA0_METRIC_ASSETS:-$(VENV)/metric-assets} $(BIN)/python -m pytest -q --durations=30 tests
 

@@ -1,11 +1,14 @@
 """Real-robot and user-MJCF embodiments of the corpus generator (data/synth/real_robots.py,
 mjcf_embodiment.py, robot_assets.py): the MJCF adaptation on a small robot file written here (always
-run), asset lookup from wheels and folders, the missing-package error, and each shipped robot when its
-package is available (gym-aloha is 0.4 MB: `pip install --no-deps gym-aloha==0.1.5` runs the ALOHA tests)."""
+run), asset lookup from wheels and folders, the missing-package error, the robot-subset extractor, and each
+shipped robot when its package is available. `make test` provides gym-aloha's wheel (0.4 MB) and the Panda /
+UR5e subset of robosuite's (data/synth/robot_subset.py); the UMI gripper (robosuite-models, 59 MB, the
+`robots` extra) is left out of CI and its two tests skip there."""
 
 from __future__ import annotations
 
 import os
+import pathlib
 import struct
 import zipfile
 
@@ -17,7 +20,7 @@ from hydra0_jax.data import layout
 from hydra0_jax.data.synth import __main__ as synth_cli
 from hydra0_jax.data.synth import embodiments as emb_lib
 from hydra0_jax.data.synth import generate as gen
-from hydra0_jax.data.synth import mjcf_embodiment, real_robots, robot_assets
+from hydra0_jax.data.synth import mjcf_embodiment, real_robots, robot_assets, robot_subset
 from hydra0_jax.data.synth import tasks as task_lib
 from hydra0_jax.flow import surface
 
@@ -297,6 +300,40 @@ def test_assets_from_wheels_and_folders(tmp_path):
   assert robot_assets._from_entry("other", str(wheel)) is None
   with pytest.raises(FileNotFoundError, match="robot.xmx: expected a file of package pkg"):
     robot_assets._from_entry("pkg", str(wheel)).read("assets/robot.xmx")
+
+
+def test_robot_subset_unpacks_what_the_robot_reads(tmp_path, monkeypatch):
+  # A fake robosuite wheel: the test arm's MJCF, its mesh and a large file no robot reads. The subset holds the
+  # first two only, builds the same model, and a second call with the same robots keeps it.
+  wheel = tmp_path / "robosuite-1.5.2-py3-none-any.whl"
+  with zipfile.ZipFile(wheel, "w") as archive:
+    archive.writestr("robosuite/models/assets/robots/testbot/robot.xml", TESTBOT)
+    archive.writestr("robosuite/models/assets/robots/testbot/meshes/wedge.stl", _wedge_stl())
+    archive.writestr("robosuite/models/assets/unused/huge.obj", b"v 0 0 0\n" * 10000)
+  load = lambda: robot_assets.load_spec(robot_assets.locate("robosuite"),  # noqa: E731
+                                        "models/assets/robots/testbot/robot.xml")
+  monkeypatch.setitem(real_robots.ROBOTS, "testarm", ("robosuite", None, load))
+  monkeypatch.delenv(robot_assets.ENV, raising=False)
+  out = tmp_path / "assets"
+  target = robot_subset.extract(str(wheel), ["testarm"], str(out))
+  files = sorted(str(p.relative_to(target)) for p in pathlib.Path(target).rglob("*") if p.is_file())
+  assert files == ["hydra0_subset.json", "models/assets/robots/testbot/meshes/wedge.stl",
+                   "models/assets/robots/testbot/robot.xml"]
+  assert os.listdir(out) == ["robosuite"]  # no staging folder left
+  monkeypatch.setenv(robot_assets.ENV, str(out))
+  robot_assets._locate.cache_clear()
+  from_subset = load().compile()
+  monkeypatch.setenv(robot_assets.ENV, str(wheel))
+  robot_assets._locate.cache_clear()
+  from_wheel = load().compile()
+  assert (from_subset.nbody, from_subset.nmesh, from_subset.nmeshvert) == (from_wheel.nbody, from_wheel.nmesh,
+                                                                           from_wheel.nmeshvert)
+  robot_assets._locate.cache_clear()
+  stamp = os.path.getmtime(os.path.join(target, "hydra0_subset.json"))
+  assert robot_subset.extract(str(wheel), ["testarm"], str(out)) == target
+  assert os.path.getmtime(os.path.join(target, "hydra0_subset.json")) == stamp
+  assert robot_subset.main(["--wheel", str(tmp_path / "nope.whl"), "--robots", "testarm", "--out", str(out)]) == 2
+  assert robot_subset.main(["--wheel", str(wheel), "--robots", "octopus", "--out", str(out)]) == 2
 
 
 def test_missing_package_says_what_to_install(tmp_path, monkeypatch):

@@ -46,6 +46,10 @@ PACKAGES = {
 }
 
 
+# (module, path) -> bytes of every file a Source reads while `robot_subset.py` builds a robot (else None).
+_RECORDING: dict[tuple[str, str], bytes] | None = None
+
+
 class MissingRobotAssets(RuntimeError):
   """A real-robot embodiment was selected but the package shipping its MJCF is nowhere to be found."""
 
@@ -63,11 +67,15 @@ class Source:
     """path: relative to the package folder, '/'-separated."""
     try:
       if self.archive is not None:
-        return self.archive.read(f"{self.module}/{path}")
-      with open(os.path.join(self.where, *path.split("/")), "rb") as f:
-        return f.read()
+        data = self.archive.read(f"{self.module}/{path}")
+      else:
+        with open(os.path.join(self.where, *path.split("/")), "rb") as f:
+          data = f.read()
     except (KeyError, FileNotFoundError) as err:
       raise FileNotFoundError(f"{self.where}: {path}: expected a file of package {self.module}, got none") from err
+    if _RECORDING is not None:
+      _RECORDING[(self.module, path)] = data
+    return data
 
   def exists(self, path: str) -> bool:
     try:

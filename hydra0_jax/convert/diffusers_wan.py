@@ -114,10 +114,10 @@ DIFFUSERS_RULES: tuple[Rule, ...] = (
 class SafetensorsDir:
   """The tensors of one model directory: `names()`, `shape(name)`, `load(name) -> np.ndarray`."""
 
-  def __init__(self, path: str):
+  def __init__(self, path: str, index_file: str = INDEX_FILE):
     from safetensors import safe_open  # noqa: PLC0415 (only the importer needs it)
     self._safe_open = safe_open
-    index = os.path.join(path, INDEX_FILE)
+    index = os.path.join(path, index_file)
     if os.path.exists(index):
       with open(index) as f:
         weight_map = json.load(f)["weight_map"]
@@ -126,14 +126,14 @@ class SafetensorsDir:
       files = sorted(f for f in os.listdir(path) if f.endswith(".safetensors"))
       weight_map = None
     if not files:
-      raise FileNotFoundError(f"{path}: no *.safetensors files (and no {INDEX_FILE})")
+      raise FileNotFoundError(f"{path}: no *.safetensors files (and no {index_file})")
     self._headers: dict[str, tuple[int, dict]] = {}  # raw-read headers (bf16 tensors), per file
     self._where: dict[str, str] = {}
     self._meta: dict[str, tuple[tuple[int, ...], str]] = {}
     for name in files:
       file = os.path.join(path, name)
       if not os.path.exists(file):
-        raise FileNotFoundError(f"{file}: listed in {INDEX_FILE} but missing")
+        raise FileNotFoundError(f"{file}: listed in {index_file} but missing")
       with safe_open(file, framework="numpy") as handle:
         for key in handle.keys():
           tensor_slice = handle.get_slice(key)

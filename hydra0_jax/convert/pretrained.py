@@ -9,6 +9,8 @@ A directory is recognised by what it holds, in this order:
   experts    `high_noise_model/` and `low_noise_model/` (official Wan2.2-A14B), boundary by model_type;
   vae        `config.json` with `_class_name: "AutoencoderKLWan"`, a `.safetensors` file, or safetensors
              with a VAE's tensor names and no config.json (official layout; convert/wan_vae.py);
+  umt5       `config.json` of a transformers `UMT5EncoderModel` (a pipeline's `text_encoder/` when asked
+             for with `model="umt5"`), or safetensors of Wan's official T5 encoder (convert/umt5.py);
   dit        `config.json` of a diffusers `WanTransformer3DModel` or an official `WanModel`.
 The tensor layout (official or diffusers names) is read off the tensor names, and must agree with the
 config.json's kind. `.pth` files (pickles: the official T5 / VAE weights) are never opened; they are
@@ -27,7 +29,7 @@ import json
 import os
 import warnings
 
-from hydra0_jax.convert import diffusers_wan, official_wan
+from hydra0_jax.convert import diffusers_wan, official_wan, umt5
 from hydra0_jax.models import configs as dit_configs
 from hydra0_jax.models.dit import abstract_params
 
@@ -256,6 +258,16 @@ def load_vae(path: str, *, strict: bool = True, model: str | None = None, param_
   return config, params
 
 
+def umt5_path(path: str) -> str:
+  """The umT5 checkpoint a path names: a pipeline's `text_encoder/`, or the path itself."""
+  text_dir = os.path.join(path, "text_encoder")
+  if os.path.isdir(path) and os.path.isfile(os.path.join(path, "model_index.json")):
+    if not os.path.isdir(text_dir):
+      raise FileNotFoundError(f"{path}: expected the umT5 text encoder in {text_dir}, got no such directory")
+    return text_dir
+  return path
+
+
 def load_pretrained(path, *, strict: bool = True, model: str | None = None, expert: str | None = None,
                     **overrides):
   """`(config, params)` from any pretrained directory of the module docstring.
@@ -264,7 +276,9 @@ def load_pretrained(path, *, strict: bool = True, model: str | None = None, expe
   `config.experts == ("high", "low")` and `config.boundary` for two (`expert="high"` / `"low"` loads
   one, with a single-expert config). overrides: `DiTConfig` fields not stored in checkpoints or chosen
   per run (dtype, param_dtype, text_len, remat, attention, scan_layers; boundary); parameters come in
-  param_dtype (default float32). VAE: `(VAEConfig, params)` (convert/wan_vae.py).
+  param_dtype (default float32). VAE: `(VAEConfig, params)` (convert/wan_vae.py). umT5 text encoder
+  (`model="umt5"`, or found by its config / tensor names): `(UMT5Config, params dict)` with overrides
+  dtype / param_dtype (convert/umt5.py).
   strict: unused source tensors are an error (else a warning). model: check the architecture
   (`MODELS`; an error names the field, the expected and the actual value).
   """
@@ -275,6 +289,8 @@ def load_pretrained(path, *, strict: bool = True, model: str | None = None, expe
     raise FileNotFoundError(f"{path}: expected a checkpoint directory, got no such path")
   if export.is_converted(path):
     return export.load_converted(path, model=model, expert=expert, **overrides)
+  if model == "umt5" or umt5.is_umt5(path):
+    return umt5.load_umt5(umt5_path(path), strict=strict, **overrides)
   if model in VAE_MODELS or is_vae(path):
     return load_vae(path, strict=strict, model=model, **overrides)
   source = open_dit(path, **overrides)

@@ -1,0 +1,147 @@
+"""Captions -> Wan's text context through umT5: the tokenizer and the online encoder (paper §4.1).
+
+What diffusers' `WanPipeline._get_t5_prompt_embeds` does, step for step: clean the prompt (`prompt_clean`:
+ftfy when installed, HTML unescaped twice, whitespace collapsed), tokenize with the umT5 tokenizer
+(`tokenizer.json`, the `tokenizers` package; `</s>` appended by its post-processor), pad and truncate to
+`max_length` (512), encode (models/umt5.py), keep each caption's `sum(mask)` rows and zero the rest.
+`UMT5TextEncoder.encode(captions) -> float32 [B, max_length, D]` has the contract of models/text.py's
+encoders, so the trainer can encode captions online (`model.text_encoder = "umt5"`); the `.npz` of
+`convert/text_embeddings.py` stores the same rows for `"stored"`.
+"""
+
+from __future__ import annotations
+
+import functools
+import html
+import os
+import re
+from collections.abc import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from hydra0_jax.models import umt5
+
+PAD_TOKEN = "<pad>"
+
+
+def prompt_clean(text: str) -> str:
+  """diffusers' Wan `prompt_clean`: ftfy's fix (when installed), HTML entities unescaped twice, runs of
+  whitespace to one space, stripped."""
+  try:
+    import ftfy  # noqa: PLC0415 (optional, as in diffusers)
+    text = ftfy.fix_text(text)
+  except ImportError:
+    pass
+  text = html.unescape(html.unescape(text)).strip()
+  return re.sub(r"\s+", " ", text).strip()
+
+
+class UMT5Tokenizer:
+  """`tokenizer(captions) -> (input_ids int32 [B, max_length], attention_mask int32 [B, max_length])` from a
+  `tokenizer.json` (diffusers' Wan pipelines: `tokenizer/tokenizer.json`, google/umt5-xxl's): special tokens
+  added, truncated to max_length, padded with `<pad>` (or the file's own padding token)."""
+
+  def __init__(self, path: str, max_length: int = 512):
+    path = os.fspath(path)
+    if os.path.isdir(path):
+      path = os.path.join(path, "tokenizer.json")
+    if not os.path.isfile(path):
+      raise FileNotFoundError(f"{path}: expected a tokenizer.json (the tokenizers package's format; diffusers' "
+                              f"Wan pipelines ship it in tokenizer/), got no such file")
+    if isinstance(max_length, bool) or not isinstance(max_length, (int, np.integer)) or max_length < 1:
+      raise ValueError(f"max_length: expected a positive integer, got {max_length!r}")
+    from tokenizers import Tokenizer  # noqa: PLC0415 (only text encoding needs it)
+
+    self.path, self.max_length = path, int(max_length)
+    self._tokenizer = Tokenizer.from_file(path)
+    padding = self._tokenizer.padding or {}
+    pad_token = padding.get("pad_token") or PAD_TOKEN
+    pad_id = self._tokenizer.token_to_id(pad_token)
+    if pad_id is None:
+      raise ValueError(f"{path}: pad token: expected {pad_token!r} in the vocabulary, got none")
+    self.pad_id = int(pad_id)
+    self._tokenizer.enable_truncation(self.max_length)
+    self._tokenizer.enable_padding(length=self.max_length, pad_id=self.pad_id, pad_token=pad_token)
+
+  def __call__(self, captions: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
+    if isinstance(captions, str):
+      raise ValueError(f"captions: expected a sequence of strings, got the string {captions!r}")
+    encodings = self._tokenizer.encode_batch([str(c) for c in captions], add_special_tokens=True)
+    ids = np.asarray([e.ids for e in encodings], np.int32).reshape(len(captions), self.max_length)
+    mask = np.asarray([e.attention_mask for e in encodings], np.int32).reshape(len(captions), self.max_length)
+    return ids, mask
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _encode_padded(config: umt5.UMT5Config, params: dict, ids: jax.Array, mask: jax.Array) -> jax.Array:
+  return umt5.zero_padded(umt5.umt5_encode(config, params, ids, mask), mask)
+
+
+def encode_tokens(config: umt5.UMT5Config, params: dict, ids: np.ndarray, mask: np.ndarray,
+                  batch_size: int) -> np.ndarray:
+  """float32 [B, L, D] zero-padded context of tokenized captions, `batch_size` rows per jitted call (the
+  last batch padded with copies of its first row, so one compilation serves every call)."""
+  out = []
+  for start in range(0, len(ids), batch_size):
+    chunk_ids, chunk_mask = ids[start:start + batch_size], mask[start:start + batch_size]
+    n = len(chunk_ids)
+    if n < batch_size:
+      chunk_ids = np.concatenate([chunk_ids, np.repeat(chunk_ids[:1], batch_size - n, 0)])
+      chunk_mask = np.concatenate([chunk_mask, np.repeat(chunk_mask[:1], batch_size - n, 0)])
+    out.append(np.asarray(_encode_padded(config, params, jnp.asarray(chunk_ids), jnp.asarray(chunk_mask)))[:n])
+  if not out:
+    return np.zeros((0, ids.shape[1], config.d_model), np.float32)
+  return np.concatenate(out).astype(np.float32, copy=False)
+
+
+class UMT5TextEncoder:
+  """The online umT5 text encoder: `encode(captions) -> float32 [B, length, d_model]` (module docstring).
+
+  encoder: any umT5 checkpoint `convert.load_pretrained` reads (a UMT5EncoderModel directory, a diffusers
+  Wan pipeline with text_encoder/, official-layout safetensors); tokenizer: a tokenizer.json (or a folder
+  holding one; default: the pipeline's tokenizer/ or `encoder`/tokenizer.json when present). dtype: the
+  matmul dtype (bfloat16 on accelerators), param_dtype: storage. Parameters stay on the default device.
+  """
+
+  def __init__(self, encoder: str, tokenizer: str | None = None, *, length: int = 512, batch_size: int = 8,
+               dtype: str = "float32", param_dtype: str = "float32"):
+    from hydra0_jax.convert import load_pretrained  # noqa: PLC0415 (models do not need convert at import)
+
+    if isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
+      raise ValueError(f"batch_size: expected a positive integer, got {batch_size!r}")
+    self.config, self.params = load_pretrained(encoder, model="umt5", dtype=dtype, param_dtype=param_dtype)
+    self.tokenizer = UMT5Tokenizer(tokenizer or default_tokenizer(encoder), max_length=length)
+    self.batch_size = int(batch_size)
+
+  @property
+  def dim(self) -> int:
+    return self.config.d_model
+
+  @property
+  def length(self) -> int:
+    return self.tokenizer.max_length
+
+  def tokenize(self, captions: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
+    if isinstance(captions, str):
+      raise ValueError(f"captions: expected a sequence of strings, got the string {captions!r}")
+    return self.tokenizer([prompt_clean(str(c)) for c in captions])
+
+  def encode(self, captions: Sequence[str]) -> np.ndarray:
+    ids, mask = self.tokenize(captions)
+    return encode_tokens(self.config, self.params, ids, mask, self.batch_size)
+
+
+def default_tokenizer(encoder: str) -> str:
+  """The tokenizer.json beside an encoder: `PIPELINE/tokenizer/`, `ENCODER/../tokenizer/` (a pipeline's
+  text_encoder/) or `ENCODER/tokenizer.json`; an error naming the places looked at when none is there."""
+  encoder = os.fspath(encoder)
+  base = encoder if os.path.isdir(encoder) else os.path.dirname(encoder)
+  places = [os.path.join(base, "tokenizer", "tokenizer.json"), os.path.join(base, "tokenizer.json"),
+            os.path.join(os.path.dirname(os.path.abspath(base)), "tokenizer", "tokenizer.json")]
+  for place in places:
+    if os.path.isfile(place):
+      return place
+  raise FileNotFoundError(f"tokenizer: expected a tokenizer.json at one of {places} (or pass the tokenizer "
+                          f"path), got none")

@@ -1,19 +1,23 @@
-"""Text context for the DiT's cross-attention: a weight-free hashed-word encoder and stored embeddings.
+"""Text context for the DiT's cross-attention: a weight-free hashed-word encoder, stored embeddings, and
+the umT5 encoder itself.
 
 The paper conditions every backbone on a caption through its pretrained text encoder (umT5-XXL for Wan,
-4096-wide, 512 tokens, zero-padded; paper §4.1). That encoder is not bundled: it is an 11 GB PyTorch
-model. What the training system needs from a text encoder is only `encode(captions) -> context[B, L, D]`,
-so two implementations share that contract:
+4096-wide, 512 tokens, zero-padded; paper §4.1). Its weights are not bundled (11 GB); models/umt5.py
+runs it in JAX from a checkpoint the user supplies. What the training system needs from a text encoder
+is only `encode(captions) -> context[B, L, D]`, so three implementations share that contract:
 
 - `HashedTextEncoder`: deterministic and parameter-free. Each lower-cased word maps to a fixed Gaussian
   vector seeded by a stable hash of the word (CRC-32, not Python's salted `hash`), plus a sinusoidal
   position code so word order is not lost; the DiT's own text-embedding MLP learns what to make of it.
   Captions of the built-in corpus come from templates ("the bimanual arms drag the blue rope to the
   left"), so this is enough to tell embodiments, objects and directions apart in small experiments.
-- `StoredTextEmbeddings`: embeddings precomputed with the real encoder elsewhere (e.g. umT5 through
-  diffusers), looked up by caption from an `.npz` of `captions[M]` (str) and `embeddings[M, L, D]`.
+- `StoredTextEmbeddings`: embeddings precomputed with the real encoder, looked up by caption from an
+  `.npz` of `captions[M]` (str) and `embeddings[M, L, D]` (`python -m hydra0_jax.convert.text_embeddings`
+  writes it from a corpus's captions).
+- `UMT5TextEncoder` (models/umt5_text.py): umT5 online, from a UMT5EncoderModel checkpoint and a
+  tokenizer.json; `umt5_encode(config, params, input_ids, attention_mask)` is the bare encoder.
 
-Both return float32 numpy arrays on the host: the context enters the jitted step as data.
+All return float32 numpy arrays on the host: the context enters the jitted step as data.
 """
 
 from __future__ import annotations
@@ -28,7 +32,11 @@ from collections.abc import Sequence
 import numpy as np
 
 from hydra0_jax.files import is_int
+from hydra0_jax.models.umt5 import umt5_encode, zero_padded
+from hydra0_jax.models.umt5_text import UMT5TextEncoder, UMT5Tokenizer, prompt_clean
 
+__all__ = ["HashedTextEncoder", "StoredTextEmbeddings", "UMT5TextEncoder", "UMT5Tokenizer", "prompt_clean",
+           "umt5_encode", "words", "zero_padded"]
 _WORD = re.compile(r"[a-z0-9]+")
 
 

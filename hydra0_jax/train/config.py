@@ -100,8 +100,15 @@ def base_config() -> ml_collections.ConfigDict:
   c.model.codec_path = ""  # wan2.x-vae: a diffusers AutoencoderKLWan dir, an official .safetensors or a converted dir
   c.model.codec_stride = 4
   c.model.codec_channels = 16  # dct: kept coefficients per latent cell
-  c.model.text_encoder = "hashed"  # hashed | stored
-  c.model.text_embeddings = ""  # .npz for "stored"
+  c.model.text_encoder = "hashed"  # hashed | stored | umt5
+  c.model.text_embeddings = ""  # .npz for "stored" (python -m hydra0_jax.convert.text_embeddings writes it)
+  # "umt5": the encoder run online (models/umt5_text.py): any umT5 checkpoint convert.load_pretrained reads (a
+  # UMT5EncoderModel dir, a diffusers Wan pipeline, official-layout safetensors) and its tokenizer.json ("":
+  # the checkpoint's tokenizer/ folder); dtype "" = model.dtype (compute and storage; Wan keeps it in bf16).
+  c.model.text_encoder_path = ""
+  c.model.text_tokenizer = ""
+  c.model.text_encoder_dtype = ""
+  c.model.text_batch_size = 8
 
   c.objective = ml_collections.ConfigDict()
   c.objective.timestep_method = "shifted"
@@ -261,7 +268,17 @@ def make_text_encoder(c: ml_collections.ConfigDict, model: world.WorldModel):
       raise ValueError(f"model.text_embeddings: expected width text_dim = {model.backbone.text_dim}, got "
                        f"{encoder.dim} in {m.text_embeddings}")
     return encoder
-  raise ValueError(f"model.text_encoder: expected 'hashed' or 'stored', got {m.text_encoder!r}")
+  if m.text_encoder == "umt5":
+    if not m.text_encoder_path:
+      raise ValueError("model.text_encoder_path: expected a umT5 checkpoint for text_encoder 'umt5', got ''")
+    dtype = m.text_encoder_dtype or m.dtype
+    encoder = text.UMT5TextEncoder(m.text_encoder_path, m.text_tokenizer or None, length=model.backbone.text_len,
+                                   batch_size=int(m.text_batch_size), dtype=dtype, param_dtype=dtype)
+    if encoder.dim != model.backbone.text_dim:
+      raise ValueError(f"model.text_encoder_path: expected width text_dim = {model.backbone.text_dim}, got "
+                       f"d_model {encoder.dim} in {m.text_encoder_path}")
+    return encoder
+  raise ValueError(f"model.text_encoder: expected 'hashed', 'stored' or 'umt5', got {m.text_encoder!r}")
 
 
 def from_file(path: str) -> ml_collections.ConfigDict:

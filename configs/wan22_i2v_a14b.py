@@ -29,7 +29,8 @@ def get_config():
   c.model.condition = "i2v"
   c.model.codec = "wan2.1-vae"
   c.model.lora_rank = 64
-  c.model.text_encoder = "stored"
+  c.model.text_encoder = "stored"  # umT5-XXL embeddings: python -m hydra0_jax.convert.text_embeddings
+  c.model.text_embeddings = "data/corpus/umt5.npz"
   c.objective.t_min, c.objective.t_max = 900.0, 1000.0
   c.optim.learning_rate = 1e-4
   c.optim.warmup_steps = 500

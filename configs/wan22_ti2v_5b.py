@@ -30,7 +30,8 @@ def get_config():
   c.model.condition = "side_concat"
   c.model.codec = "wan2.2-vae"
   c.model.lora_rank = 64
-  c.model.text_encoder = "stored"  # umT5-XXL embeddings precomputed (models/text.py)
+  c.model.text_encoder = "stored"  # umT5-XXL embeddings: python -m hydra0_jax.convert.text_embeddings
+  c.model.text_embeddings = "data/corpus/umt5.npz"
   c.optim.learning_rate = 1e-4
   c.optim.warmup_steps = 500
   c.train.steps = 40000

@@ -88,19 +88,21 @@ def abstract_params(config: UMT5Config) -> dict:
 
 
 def init_params(config: UMT5Config, key: jax.Array) -> dict:
-  """Random parameters at T5's init scales (for tests and shapes; real use loads a checkpoint)."""
-  shapes = jax.tree.leaves(param_shapes(config), is_leaf=lambda s: isinstance(s, tuple))
-  treedef = jax.tree.structure(param_shapes(config), is_leaf=lambda s: isinstance(s, tuple))
-  keys = jax.random.split(key, len(shapes))
+  """Random parameters (norm scales 1, weights N(0, 1/fan_in)): for tests and benchmarks; real use loads a
+  checkpoint (convert/umt5.py)."""
+  shapes = param_shapes(config)
+  names = ["embedding", "final_norm", *(f"layers.{n}" for n in shapes["layers"])]
+  keys = dict(zip(names, jax.random.split(key, len(names))))
   dtype = jnp.dtype(config.param_dtype)
 
-  def one(shape, k):
-    if len(shape) == 1 or (len(shape) == 2 and shape[0] == config.num_layers):  # norm scales
+  def one(name, shape):
+    if name.endswith("norm"):
       return jnp.ones(shape, dtype)
-    fan_in = shape[-2] if len(shape) == 3 else shape[-1]
-    return (jax.random.normal(k, shape) / math.sqrt(fan_in)).astype(dtype)
+    fan_in = shape[-1] if name in ("embedding", "layers.rel_bias") else shape[-2]
+    return (jax.random.normal(keys[name], shape) / math.sqrt(fan_in)).astype(dtype)
 
-  return jax.tree.unflatten(treedef, [one(s, k) for s, k in zip(shapes, keys)])
+  return dict(embedding=one("embedding", shapes["embedding"]), final_norm=one("final_norm", shapes["final_norm"]),
+              layers={n: one(f"layers.{n}", s) for n, s in shapes["layers"].items()})
 
 
 def relative_buckets(query_length: int, key_length: int, num_buckets: int, max_distance: int) -> np.ndarray:

@@ -198,3 +198,14 @@ def test_errors_name_the_tensor(saved, tmp_path):
   pickle.write_bytes(b"not opened")
   with pytest.raises(ValueError, match="a pickle is never loaded"):
     load_pretrained(str(pickle), model="umt5")
+
+
+def test_init_params_has_the_loaded_structure(saved):
+  _, path = saved
+  config, loaded = load_pretrained(path, param_dtype="bfloat16")
+  params = umt5.init_params(config, jax.random.key(0))
+  assert jax.tree.map(lambda x: (x.shape, x.dtype), params) == jax.tree.map(lambda x: (x.shape, x.dtype), loaded)
+  assert jax.tree.map(lambda x: (x.shape, x.dtype), params) == \
+      jax.tree.map(lambda x: (x.shape, x.dtype), umt5.abstract_params(config))
+  ids, mask = inputs()
+  assert np.isfinite(np.asarray(ENCODE(config, params, jnp.asarray(ids), jnp.asarray(mask)))).all()

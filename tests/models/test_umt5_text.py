@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import types
 
 import jax.numpy as jnp
@@ -98,6 +99,23 @@ def test_online_encoder_matches_the_wan_pipeline(files):
   bare = umt5.zero_padded(text.umt5_encode(encoder.config, encoder.params, jnp.asarray(ids), jnp.asarray(mask)),
                           jnp.asarray(mask))
   np.testing.assert_allclose(got, np.asarray(bare), rtol=0, atol=1e-6)
+
+
+def test_pipeline_directory_gives_encoder_and_tokenizer(files, tmp_path):
+  _, encoder_dir, tokenizer_file = files
+  pipe = tmp_path / "Wan2.2-TI2V-5B-Diffusers"
+  (pipe / "tokenizer").mkdir(parents=True)
+  shutil.copytree(encoder_dir, pipe / "text_encoder")
+  shutil.copy(tokenizer_file, pipe / "tokenizer" / "tokenizer.json")
+  (pipe / "model_index.json").write_text(json.dumps({"_class_name": "WanPipeline"}))
+  want = text.UMT5TextEncoder(encoder_dir, tokenizer_file, length=LENGTH).encode(CAPTIONS)
+  for encoder in (pipe, pipe / "text_encoder"):  # the tokenizer found beside it
+    np.testing.assert_array_equal(text.UMT5TextEncoder(str(encoder), length=LENGTH).encode(CAPTIONS), want)
+  with pytest.raises(FileNotFoundError, match=r"tokenizer: expected a tokenizer\.json at one of"):
+    text.UMT5TextEncoder(encoder_dir, length=LENGTH)
+  shutil.rmtree(pipe / "text_encoder")
+  with pytest.raises(FileNotFoundError, match="expected the umT5 text encoder in .*text_encoder"):
+    text.UMT5TextEncoder(str(pipe), length=LENGTH)
 
 
 def _config(encoder_dir, tokenizer_file, **model):

@@ -28,7 +28,8 @@ from collections.abc import Callable, Sequence
 import numpy as np
 
 from hydra0_jax.data import layout
-from hydra0_jax.files import fail, is_int, load_npz
+from hydra0_jax.files import fail, load_npz
+from hydra0_jax.convert.umt5 import load_text_encoder
 from hydra0_jax.models import umt5_text
 
 STORE_DTYPES = ("float32", "float16")
@@ -155,8 +156,8 @@ def parse_args(argv=None) -> argparse.Namespace:
 def main(argv=None) -> int:
   args = parse_args(argv)
   captions = corpus_captions(args.data) + (file_captions(args.captions) if args.captions else [])
-  encoder = umt5_text.UMT5TextEncoder(args.encoder, args.tokenizer, length=args.length, batch_size=args.batch_size,
-                                      dtype=args.dtype, param_dtype=args.dtype)
+  encoder = load_text_encoder(args.encoder, args.tokenizer, length=args.length, batch_size=args.batch_size,
+                              dtype=args.dtype, param_dtype=args.dtype)
 
   def progress(n, total):
     print(f"encoded {n}/{total} captions", file=sys.stderr, flush=True)

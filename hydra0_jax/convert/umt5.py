@@ -29,6 +29,7 @@ from flax import nnx
 
 from hydra0_jax.convert.diffusers_wan import Rule, SafetensorsDir, fill_buffers, identity, linear, state_from_buffers
 from hydra0_jax.models.umt5 import UMT5Config, abstract_params
+from hydra0_jax.models.umt5_text import UMT5TextEncoder, UMT5Tokenizer
 
 HF_INDEX = "model.safetensors.index.json"
 OFFICIAL_MAX_DISTANCE = 128  # wan/modules/t5.py T5RelativeEmbedding(max_dist=128)
@@ -197,3 +198,30 @@ def load_umt5(path, *, strict: bool = True, **overrides) -> tuple[UMT5Config, di
       raise ValueError(message + " (pass strict=False to ignore them)")
     warnings.warn(message, stacklevel=2)
   return config, nnx.to_pure_dict(state_from_buffers(abstract, buffers))
+
+
+def load_text_encoder(encoder: str, tokenizer: str | None = None, *, length: int = 512, batch_size: int = 8,
+                      dtype: str = "float32", param_dtype: str = "float32") -> UMT5TextEncoder:
+  """The online text encoder (models/umt5_text.py) from any umT5 checkpoint `convert.load_pretrained` reads (a
+  UMT5EncoderModel directory, a diffusers Wan pipeline with text_encoder/, official-layout safetensors) and a
+  tokenizer.json (or a folder holding one; default: `default_tokenizer(encoder)`). dtype: the matmul dtype
+  (bfloat16 on accelerators), param_dtype: storage. The parameters stay on the default device."""
+  from hydra0_jax.convert.pretrained import load_pretrained  # noqa: PLC0415 (pretrained imports this module)
+
+  config, params = load_pretrained(encoder, model="umt5", dtype=dtype, param_dtype=param_dtype)
+  return UMT5TextEncoder(config, params, UMT5Tokenizer(tokenizer or default_tokenizer(encoder), max_length=length),
+                         batch_size=batch_size)
+
+
+def default_tokenizer(encoder: str) -> str:
+  """The tokenizer.json beside an encoder: `PIPELINE/tokenizer/`, `ENCODER/tokenizer.json` or
+  `ENCODER/../tokenizer/` (a pipeline's text_encoder/); an error naming the places looked at when none is."""
+  encoder = os.fspath(encoder)
+  base = encoder if os.path.isdir(encoder) else os.path.dirname(encoder)
+  places = [os.path.join(base, "tokenizer", "tokenizer.json"), os.path.join(base, "tokenizer.json"),
+            os.path.join(os.path.dirname(os.path.abspath(base)), "tokenizer", "tokenizer.json")]
+  for place in places:
+    if os.path.isfile(place):
+      return place
+  raise FileNotFoundError(f"tokenizer: expected a tokenizer.json at one of {places} (or pass the tokenizer "
+                          f"path), got none")

@@ -15,7 +15,8 @@ is only `encode(captions) -> context[B, L, D]`, so three implementations share t
   `.npz` of `captions[M]` (str) and `embeddings[M, L, D]` (`python -m hydra0_jax.convert.text_embeddings`
   writes it from a corpus's captions).
 - `UMT5TextEncoder` (models/umt5_text.py): umT5 online, from a UMT5EncoderModel checkpoint and a
-  tokenizer.json; `umt5_encode(config, params, input_ids, attention_mask)` is the bare encoder.
+  tokenizer.json (convert/umt5.py `load_text_encoder` builds it); `umt5_encode(config, params, input_ids,
+  attention_mask)` is the bare encoder.
 
 All return float32 numpy arrays on the host: the context enters the jitted step as data.
 """

@@ -26,6 +26,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from hydra0_jax.files import is_int
+
 ACTIVATIONS = {
     "gelu_new": lambda x: jax.nn.gelu(x, approximate=True),
     "gelu_pytorch_tanh": lambda x: jax.nn.gelu(x, approximate=True),
@@ -54,7 +56,7 @@ class UMT5Config:
   def __post_init__(self):
     for name in ("vocab_size", "d_model", "d_kv", "num_heads", "d_ff", "num_layers", "num_buckets", "max_distance"):
       value = getattr(self, name)
-      if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+      if not is_int(value) or value < 1:
         raise ValueError(f"UMT5Config.{name}: expected a positive integer, got {value!r}")
     if self.num_buckets < 4:  # bidirectional: half per direction, half of those exact
       raise ValueError(f"UMT5Config.num_buckets: expected at least 4, got {self.num_buckets}")
@@ -85,24 +87,6 @@ def abstract_params(config: UMT5Config) -> dict:
   dtype = jnp.dtype(config.param_dtype)
   return jax.tree.map(lambda s: jax.ShapeDtypeStruct(s, dtype), param_shapes(config),
                       is_leaf=lambda s: isinstance(s, tuple))
-
-
-def init_params(config: UMT5Config, key: jax.Array) -> dict:
-  """Random parameters (norm scales 1, weights N(0, 1/fan_in)): for tests and benchmarks; real use loads a
-  checkpoint (convert/umt5.py)."""
-  shapes = param_shapes(config)
-  names = ["embedding", "final_norm", *(f"layers.{n}" for n in shapes["layers"])]
-  keys = dict(zip(names, jax.random.split(key, len(names))))
-  dtype = jnp.dtype(config.param_dtype)
-
-  def one(name, shape):
-    if name.endswith("norm"):
-      return jnp.ones(shape, dtype)
-    fan_in = shape[-1] if name in ("embedding", "layers.rel_bias") else shape[-2]
-    return (jax.random.normal(keys[name], shape) / math.sqrt(fan_in)).astype(dtype)
-
-  return dict(embedding=one("embedding", shapes["embedding"]), final_norm=one("final_norm", shapes["final_norm"]),
-              layers={n: one(f"layers.{n}", s) for n, s in shapes["layers"].items()})
 
 
 def relative_buckets(query_length: int, key_length: int, num_buckets: int, max_distance: int) -> np.ndarray:

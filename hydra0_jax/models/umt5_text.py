@@ -5,8 +5,9 @@ ftfy when installed, HTML unescaped twice, whitespace collapsed), tokenize with 
 (`tokenizer.json`, the `tokenizers` package; `</s>` appended by its post-processor), pad and truncate to
 `max_length` (512), encode (models/umt5.py), keep each caption's `sum(mask)` rows and zero the rest.
 `UMT5TextEncoder.encode(captions) -> float32 [B, max_length, D]` has the contract of models/text.py's
-encoders, so the trainer can encode captions online (`model.text_encoder = "umt5"`); the `.npz` of
-`convert/text_embeddings.py` stores the same rows for `"stored"`.
+encoders, so the trainer can encode captions online (`model.text_encoder = "umt5"`; built from a checkpoint
+by convert/umt5.py `load_text_encoder`); the `.npz` of `convert/text_embeddings.py` stores the same rows for
+`"stored"`.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from hydra0_jax.files import is_int
 from hydra0_jax.models import umt5
 
 PAD_TOKEN = "<pad>"
@@ -50,7 +52,7 @@ class UMT5Tokenizer:
     if not os.path.isfile(path):
       raise FileNotFoundError(f"{path}: expected a tokenizer.json (the tokenizers package's format; diffusers' "
                               f"Wan pipelines ship it in tokenizer/), got no such file")
-    if isinstance(max_length, bool) or not isinstance(max_length, (int, np.integer)) or max_length < 1:
+    if not is_int(max_length) or max_length < 1:
       raise ValueError(f"max_length: expected a positive integer, got {max_length!r}")
     from tokenizers import Tokenizer  # noqa: PLC0415 (only text encoding needs it)
 
@@ -99,21 +101,15 @@ def encode_tokens(config: umt5.UMT5Config, params: dict, ids: np.ndarray, mask: 
 class UMT5TextEncoder:
   """The online umT5 text encoder: `encode(captions) -> float32 [B, length, d_model]` (module docstring).
 
-  encoder: any umT5 checkpoint `convert.load_pretrained` reads (a UMT5EncoderModel directory, a diffusers
-  Wan pipeline with text_encoder/, official-layout safetensors); tokenizer: a tokenizer.json (or a folder
-  holding one; default: the pipeline's tokenizer/ or `encoder`/tokenizer.json when present). dtype: the
-  matmul dtype (bfloat16 on accelerators), param_dtype: storage. Parameters stay on the default device.
+  config, params: the encoder (models/umt5.py; `convert.umt5.load_text_encoder` builds the whole object from
+  a checkpoint and its tokenizer.json); tokenizer: a `UMT5Tokenizer` (its max_length is `length`);
+  batch_size: captions per jitted call.
   """
 
-  def __init__(self, encoder: str, tokenizer: str | None = None, *, length: int = 512, batch_size: int = 8,
-               dtype: str = "float32", param_dtype: str = "float32"):
-    from hydra0_jax.convert import load_pretrained  # noqa: PLC0415 (models do not need convert at import)
-
-    if isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
+  def __init__(self, config: umt5.UMT5Config, params: dict, tokenizer: UMT5Tokenizer, *, batch_size: int = 8):
+    if not is_int(batch_size) or batch_size < 1:
       raise ValueError(f"batch_size: expected a positive integer, got {batch_size!r}")
-    self.config, self.params = load_pretrained(encoder, model="umt5", dtype=dtype, param_dtype=param_dtype)
-    self.tokenizer = UMT5Tokenizer(tokenizer or default_tokenizer(encoder), max_length=length)
-    self.batch_size = int(batch_size)
+    self.config, self.params, self.tokenizer, self.batch_size = config, params, tokenizer, int(batch_size)
 
   @property
   def dim(self) -> int:
@@ -131,17 +127,3 @@ class UMT5TextEncoder:
   def encode(self, captions: Sequence[str]) -> np.ndarray:
     ids, mask = self.tokenize(captions)
     return encode_tokens(self.config, self.params, ids, mask, self.batch_size)
-
-
-def default_tokenizer(encoder: str) -> str:
-  """The tokenizer.json beside an encoder: `PIPELINE/tokenizer/`, `ENCODER/../tokenizer/` (a pipeline's
-  text_encoder/) or `ENCODER/tokenizer.json`; an error naming the places looked at when none is there."""
-  encoder = os.fspath(encoder)
-  base = encoder if os.path.isdir(encoder) else os.path.dirname(encoder)
-  places = [os.path.join(base, "tokenizer", "tokenizer.json"), os.path.join(base, "tokenizer.json"),
-            os.path.join(os.path.dirname(os.path.abspath(base)), "tokenizer", "tokenizer.json")]
-  for place in places:
-    if os.path.isfile(place):
-      return place
-  raise FileNotFoundError(f"tokenizer: expected a tokenizer.json at one of {places} (or pass the tokenizer "
-                          f"path), got none")

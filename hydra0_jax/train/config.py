@@ -271,9 +271,11 @@ def make_text_encoder(c: ml_collections.ConfigDict, model: world.WorldModel):
   if m.text_encoder == "umt5":
     if not m.text_encoder_path:
       raise ValueError("model.text_encoder_path: expected a umT5 checkpoint for text_encoder 'umt5', got ''")
+    from hydra0_jax.convert.umt5 import load_text_encoder  # noqa: PLC0415 (only the umT5 encoder needs it)
+
     dtype = m.text_encoder_dtype or m.dtype
-    encoder = text.UMT5TextEncoder(m.text_encoder_path, m.text_tokenizer or None, length=model.backbone.text_len,
-                                   batch_size=int(m.text_batch_size), dtype=dtype, param_dtype=dtype)
+    encoder = load_text_encoder(m.text_encoder_path, m.text_tokenizer or None, length=model.backbone.text_len,
+                                batch_size=int(m.text_batch_size), dtype=dtype, param_dtype=dtype)
     if encoder.dim != model.backbone.text_dim:
       raise ValueError(f"model.text_encoder_path: expected width text_dim = {model.backbone.text_dim}, got "
                        f"d_model {encoder.dim} in {m.text_encoder_path}")

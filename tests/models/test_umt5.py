@@ -85,6 +85,8 @@ def test_float32_parity_with_transformers(saved):
   assert config == umt5.UMT5Config(vocab_size=64, d_model=32, d_kv=8, num_heads=4, d_ff=48, num_layers=2,
                                    num_buckets=8, max_distance=16, activation="gelu_new")
   assert jax.tree.map(lambda x: x.shape, params) == umt5.param_shapes(config)
+  assert jax.tree.map(lambda x: (x.shape, x.dtype), params) == \
+      jax.tree.map(lambda x: (x.shape, x.dtype), umt5.abstract_params(config))
   ids, mask = inputs()
   want = reference(model, ids, mask)
   got = ENCODE(config, params, jnp.asarray(ids), jnp.asarray(mask))
@@ -199,13 +201,3 @@ def test_errors_name_the_tensor(saved, tmp_path):
   with pytest.raises(ValueError, match="a pickle is never loaded"):
     load_pretrained(str(pickle), model="umt5")
 
-
-def test_init_params_has_the_loaded_structure(saved):
-  _, path = saved
-  config, loaded = load_pretrained(path, param_dtype="bfloat16")
-  params = umt5.init_params(config, jax.random.key(0))
-  assert jax.tree.map(lambda x: (x.shape, x.dtype), params) == jax.tree.map(lambda x: (x.shape, x.dtype), loaded)
-  assert jax.tree.map(lambda x: (x.shape, x.dtype), params) == \
-      jax.tree.map(lambda x: (x.shape, x.dtype), umt5.abstract_params(config))
-  ids, mask = inputs()
-  assert np.isfinite(np.asarray(ENCODE(config, params, jnp.asarray(ids), jnp.asarray(mask)))).all()

@@ -26,6 +26,7 @@ pipeline_wan = pytest.importorskip("diffusers.pipelines.wan.pipeline_wan")
 from test_umt5 import relative_error, tiny_model  # noqa: E402
 
 from hydra0_jax.convert import text_embeddings  # noqa: E402
+from hydra0_jax.convert.umt5 import load_text_encoder  # noqa: E402
 from hydra0_jax.data import layout  # noqa: E402
 from hydra0_jax.models import text, umt5  # noqa: E402
 from hydra0_jax.train import config as config_lib  # noqa: E402
@@ -89,7 +90,7 @@ def test_prompt_clean_matches_diffusers():
 
 def test_online_encoder_matches_the_wan_pipeline(files):
   model, encoder_dir, tokenizer_file = files
-  encoder = text.UMT5TextEncoder(encoder_dir, tokenizer_file, length=LENGTH, batch_size=2)
+  encoder = load_text_encoder(encoder_dir, tokenizer_file, length=LENGTH, batch_size=2)
   got = encoder.encode(CAPTIONS)  # 3 batches, the last one padded
   assert got.dtype == np.float32 and got.shape == (len(CAPTIONS), LENGTH, 32)
   want = pipeline_embeddings(model, tokenizer_file, CAPTIONS)
@@ -108,14 +109,14 @@ def test_pipeline_directory_gives_encoder_and_tokenizer(files, tmp_path):
   shutil.copytree(encoder_dir, pipe / "text_encoder")
   shutil.copy(tokenizer_file, pipe / "tokenizer" / "tokenizer.json")
   (pipe / "model_index.json").write_text(json.dumps({"_class_name": "WanPipeline"}))
-  want = text.UMT5TextEncoder(encoder_dir, tokenizer_file, length=LENGTH).encode(CAPTIONS)
+  want = load_text_encoder(encoder_dir, tokenizer_file, length=LENGTH).encode(CAPTIONS)
   for encoder in (pipe, pipe / "text_encoder"):  # the tokenizer found beside it
-    np.testing.assert_array_equal(text.UMT5TextEncoder(str(encoder), length=LENGTH).encode(CAPTIONS), want)
+    np.testing.assert_array_equal(load_text_encoder(str(encoder), length=LENGTH).encode(CAPTIONS), want)
   with pytest.raises(FileNotFoundError, match=r"tokenizer: expected a tokenizer\.json at one of"):
-    text.UMT5TextEncoder(encoder_dir, length=LENGTH)
+    load_text_encoder(encoder_dir, length=LENGTH)
   shutil.rmtree(pipe / "text_encoder")
   with pytest.raises(FileNotFoundError, match="expected the umT5 text encoder in .*text_encoder"):
-    text.UMT5TextEncoder(str(pipe), length=LENGTH)
+    load_text_encoder(str(pipe), length=LENGTH)
 
 
 def _config(encoder_dir, tokenizer_file, **model):
@@ -131,7 +132,7 @@ def test_make_text_encoder_builds_umt5(files):
   backbone = types.SimpleNamespace(backbone=types.SimpleNamespace(text_dim=32, text_len=LENGTH))
   encoder = config_lib.make_text_encoder(_config(encoder_dir, tokenizer_file, text_batch_size=4), backbone)
   assert isinstance(encoder, text.UMT5TextEncoder) and (encoder.dim, encoder.length) == (32, LENGTH)
-  reference = text.UMT5TextEncoder(encoder_dir, tokenizer_file, length=LENGTH, batch_size=1)
+  reference = load_text_encoder(encoder_dir, tokenizer_file, length=LENGTH, batch_size=1)
   np.testing.assert_allclose(encoder.encode(CAPTIONS), reference.encode(CAPTIONS), rtol=0, atol=1e-6)
   wide = types.SimpleNamespace(backbone=types.SimpleNamespace(text_dim=64, text_len=LENGTH))
   with pytest.raises(ValueError, match="expected width text_dim = 64, got d_model 32"):
@@ -179,7 +180,7 @@ def test_precompute_cli_is_resumable_and_stored_embeddings_match(files, tmp_path
 
 def test_precompute_resumes_from_a_partial_file(files, tmp_path):
   _, encoder_dir, tokenizer_file = files
-  encoder = text.UMT5TextEncoder(encoder_dir, tokenizer_file, length=LENGTH, batch_size=2)
+  encoder = load_text_encoder(encoder_dir, tokenizer_file, length=LENGTH, batch_size=2)
   out = str(tmp_path / "e.npz")
   calls = []
 

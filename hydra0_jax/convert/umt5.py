@@ -166,13 +166,20 @@ def load_umt5(path, *, strict: bool = True, **overrides) -> tuple[UMT5Config, di
   for key in ("dtype", "param_dtype"):
     if key in overrides:
       overrides[key] = jnp.dtype(overrides[key]).name
+  config_path = os.path.join(path, "config.json")
+  if os.path.isdir(path) and os.path.isfile(config_path):
+    with open(config_path) as f:
+      cfg = json.load(f)
+    pickles = sorted(f for f in os.listdir(path) if "t5" in f.lower() and f.endswith((".pth", ".pt", ".bin")))
+    if not is_hf_config(cfg) and pickles:  # an official Wan download: its T5 is only a pickle
+      raise FileNotFoundError(f"{path}: expected the umT5 encoder in safetensors, got only {pickles} (a pickle: "
+                              f"never loaded; export its state dict with safetensors.torch.save_file and pass "
+                              f"that file, or use the -Diffusers repository's text_encoder/)")
   with tempfile.TemporaryDirectory() as scratch:
     source = _open(path, scratch)
     names = set(source.names())
-    config_path = os.path.join(path, "config.json")
     if os.path.isdir(path) and os.path.isfile(config_path):
-      with open(config_path) as f:
-        config = config_from_hf(json.load(f), config_path, **overrides)
+      config = config_from_hf(cfg, config_path, **overrides)
       embedding = next((n for n in HF_EMBEDDINGS if n in names), None)
       if embedding is None:
         raise ValueError(f"{path}: missing source tensor: expected one of {list(HF_EMBEDDINGS)} (the token "
@@ -214,12 +221,14 @@ def load_text_encoder(encoder: str, tokenizer: str | None = None, *, length: int
 
 
 def default_tokenizer(encoder: str) -> str:
-  """The tokenizer.json beside an encoder: `PIPELINE/tokenizer/`, `ENCODER/tokenizer.json` or
-  `ENCODER/../tokenizer/` (a pipeline's text_encoder/); an error naming the places looked at when none is."""
+  """The tokenizer.json beside an encoder: `PIPELINE/tokenizer/`, `ENCODER/tokenizer.json`,
+  `ENCODER/../tokenizer/` (a pipeline's text_encoder/) or `DIR/google/umt5-xxl/` (an official Wan download, or
+  the folder of its T5 exported to safetensors); an error naming the places looked at when none is."""
   encoder = os.fspath(encoder)
   base = encoder if os.path.isdir(encoder) else os.path.dirname(encoder)
   places = [os.path.join(base, "tokenizer", "tokenizer.json"), os.path.join(base, "tokenizer.json"),
-            os.path.join(os.path.dirname(os.path.abspath(base)), "tokenizer", "tokenizer.json")]
+            os.path.join(os.path.dirname(os.path.abspath(base)), "tokenizer", "tokenizer.json"),
+            os.path.join(base, "google", "umt5-xxl", "tokenizer.json")]  # the last: official Wan downloads
   for place in places:
     if os.path.isfile(place):
       return place

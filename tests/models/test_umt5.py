@@ -200,4 +200,9 @@ def test_errors_name_the_tensor(saved, tmp_path):
   pickle.write_bytes(b"not opened")
   with pytest.raises(ValueError, match="a pickle is never loaded"):
     load_pretrained(str(pickle), model="umt5")
-
+  official = tmp_path / "Wan2.2-TI2V-5B"  # WanModel config.json, the T5 only as a pickle
+  official.mkdir()
+  (official / "config.json").write_text(json.dumps({"_class_name": "WanModel", "model_type": "ti2v"}))
+  (official / "models_t5_umt5-xxl-enc-bf16.pth").write_bytes(b"not opened")
+  with pytest.raises(FileNotFoundError, match=r"got only \['models_t5_umt5-xxl-enc-bf16\.pth'\] \(a pickle"):
+    load_pretrained(str(official), model="umt5")

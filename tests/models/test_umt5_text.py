@@ -26,7 +26,7 @@ pipeline_wan = pytest.importorskip("diffusers.pipelines.wan.pipeline_wan")
 from test_umt5 import relative_error, tiny_model  # noqa: E402
 
 from hydra0_jax.convert import text_embeddings  # noqa: E402
-from hydra0_jax.convert.umt5 import load_text_encoder  # noqa: E402
+from hydra0_jax.convert.umt5 import default_tokenizer, load_text_encoder  # noqa: E402
 from hydra0_jax.data import layout  # noqa: E402
 from hydra0_jax.models import text, umt5  # noqa: E402
 from hydra0_jax.train import config as config_lib  # noqa: E402
@@ -114,6 +114,11 @@ def test_pipeline_directory_gives_encoder_and_tokenizer(files, tmp_path):
     np.testing.assert_array_equal(load_text_encoder(str(encoder), length=LENGTH).encode(CAPTIONS), want)
   with pytest.raises(FileNotFoundError, match=r"tokenizer: expected a tokenizer\.json at one of"):
     load_text_encoder(encoder_dir, length=LENGTH)
+  official = tmp_path / "Wan2.2-TI2V-5B"  # the official download's tokenizer folder, beside its exported T5
+  (official / "google" / "umt5-xxl").mkdir(parents=True)
+  shutil.copy(tokenizer_file, official / "google" / "umt5-xxl" / "tokenizer.json")
+  assert default_tokenizer(str(official / "models_t5_umt5-xxl-enc.safetensors")) == \
+      str(official / "google" / "umt5-xxl" / "tokenizer.json")
   shutil.rmtree(pipe / "text_encoder")
   with pytest.raises(FileNotFoundError, match="expected the umT5 text encoder in .*text_encoder"):
     load_text_encoder(str(pipe), length=LENGTH)

@@ -2,8 +2,9 @@
 appendix "Wan2.2 Implementation"; architecture.md §1.4).
 
 The motion condition replaces latent frames >= 1 of the I2V condition by M + (1 - g) * pristine and the
-mask by g; it goes to the high-noise expert only (t >= 900), whose timesteps are sampled in [900, 1000];
-the low-noise expert keeps its pristine condition and is not trained. Rank-64 LoRA + patch embedding,
+mask by g; it goes to the high-noise expert only (`model.expert = "high"`: t >= 900), whose timesteps are
+sampled in [900, 1000] (the expert's range); the low-noise expert keeps its pristine condition and is not
+trained (models/world.py: the two-expert world model samples with both, rollout.py). Rank-64 LoRA + patch embedding,
 bf16 base. The paper trains this backbone 40,000 steps on 32 H100s. Builds abstractly anywhere:
   python -m hydra0_jax.train --config configs/wan22_i2v_a14b.py --abstract 32
 """
@@ -22,6 +23,7 @@ def get_config():
   c.data.resolution = (832, 480)
   c.data.batch_size = 32
   c.model.backbone = "wan2.2-i2v-a14b"
+  c.model.expert = "high"  # t in [900, 1000] for the objective (train/config.py expert_t_range)
   c.model.dtype = "bfloat16"
   c.model.param_dtype = "float32"
   c.model.frozen_dtype = "bfloat16"
@@ -31,7 +33,6 @@ def get_config():
   c.model.lora_rank = 64
   c.model.text_encoder = "stored"  # umT5-XXL embeddings: python -m hydra0_jax.convert.text_embeddings
   c.model.text_embeddings = "data/corpus/umt5.npz"
-  c.objective.t_min, c.objective.t_max = 900.0, 1000.0
   c.optim.learning_rate = 1e-4
   c.optim.warmup_steps = 500
   c.train.steps = 40000

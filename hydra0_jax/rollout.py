@@ -7,8 +7,12 @@ bidirectional world model denoises the whole window at once:
   2. the pixel tracks of the window are normalised (architecture.md §3), pooled into latent frames and splatted
      from the first latent frame into C_motion = (M, g) (`models/world.py`, `flow/motion.py`), once;
   3. the latents start from noise with the first latent frame pinned as clean context (t = 0), except
-     for the i2v condition whose 20 extra channels carry the image; a UniPC (default, Wan's solver) or
-     Euler sampler integrates the flow ODE, optionally with classifier-free guidance on the text;
+     for the i2v condition whose 20 extra channels carry the image (its pristine latent is the codec's
+     encoding of [image, zero frames], `codec.pristine`); a UniPC (default, Wan's solver) or Euler sampler
+     integrates the flow ODE, optionally with classifier-free guidance on the text. A two-expert world
+     model (Wan2.2 I2V-A14B, `WorldModel.two_expert`) routes the steps with t >= boundary to the high-noise
+     expert with the motion condition and the rest to the low-noise expert with the pristine condition
+     (paper appendix "Wan2.2 Implementation"; `velocity_fn`, a `samplers.TwoExpert`);
   4. the codec decodes the latents to frames in [-1, 1] (`decode`: a model that diffuses the change from
      the first frame through a linear codec adds the decoded change to the observed first frame).
 
@@ -32,6 +36,7 @@ from hydra0_jax.diffusion import samplers, schedule
 from hydra0_jax.files import is_int
 from hydra0_jax.flow.motion import pool_to_latent
 from hydra0_jax.flow.tracks import to_normalized
+from hydra0_jax.models import codec as codec_lib
 from hydra0_jax.models import world
 
 
@@ -91,16 +96,7 @@ def _sample_window(model: world.WorldModel, settings: SampleSettings, params, fi
   if settings.sampler == "renoise":  # its fresh noise per step comes from a key of its own
     key, renoise_key = jax.random.split(key)
   noise = jax.random.normal(key, (b, num_frames) + first.shape[1:], jnp.float32)
-  dtype = model.dit_config.compute_dtype
-  ctx = jnp.asarray(context).astype(dtype)
-
-  def cond_fn(x, t):
-    return world.velocity(model, params, x, t, ctx, cond)
-
-  velocity_fn = cond_fn
-  if settings.guidance not in (0.0, 1.0):
-    uncond = lambda x, t: world.velocity(model, params, x, t, jnp.zeros_like(ctx), cond)  # noqa: E731
-    velocity_fn = samplers.guided(cond_fn, uncond, settings.guidance)
+  fn = velocity_fn(model, settings, params, jnp.asarray(context).astype(model.dit_config.compute_dtype), cond)
   grid = schedule.inference_schedule(settings.num_steps, settings.shift, grid=settings.grid)
   sampler = samplers.unipc if settings.sampler == "unipc" else samplers.euler
   if settings.sampler == "renoise":
@@ -108,15 +104,37 @@ def _sample_window(model: world.WorldModel, settings: SampleSettings, params, fi
   if model.pins_first_frame:
     x_T = noise.at[:, 0].set(first)
     frame_mask = jnp.arange(num_frames) >= 1
-    return sampler(velocity_fn, x_T, grid, per_frame=True, frame_mask=frame_mask)
-  return sampler(velocity_fn, noise, grid)
+    return sampler(fn, x_T, grid, per_frame=True, frame_mask=frame_mask)
+  return sampler(fn, noise, grid)
+
+
+def velocity_fn(model: world.WorldModel, settings: SampleSettings, params, context, cond):
+  """The sampler's `(x, t) -> v` (guided when `settings.guidance` is not 0 or 1), or for the two-expert model a
+  `samplers.TwoExpert` of one such function per expert: `params[name]` under `model.expert_model(name)`, so the
+  high-noise expert sees the motion condition and the low-noise one the pristine condition."""
+
+  def one(m, p):
+    cond_fn = lambda x, t: world.velocity(m, p, x, t, context, cond)  # noqa: E731
+    if settings.guidance in (0.0, 1.0):
+      return cond_fn
+    uncond = lambda x, t: world.velocity(m, p, x, t, jnp.zeros_like(context), cond)  # noqa: E731
+    return samplers.guided(cond_fn, uncond, settings.guidance)
+
+  if not model.two_expert:
+    return one(model, params)
+  if set(params) != set(model.backbone.experts):
+    raise ValueError(f"params: expected one tree per expert {model.backbone.experts}, got {sorted(params)}")
+  high, low = model.backbone.experts
+  return samplers.TwoExpert(one(model.expert_model(high), params[high]), one(model.expert_model(low), params[low]),
+                            float(model.backbone.boundary))
 
 
 def latent_condition(model: world.WorldModel, first_latent, tracks_px, visible, *, width: int, height: int,
-                     actions=None, num_frames: int):
+                     actions=None, num_frames: int, pristine=None):
   """The `cond` of `world.velocity` from pixel tracks `[B, T, N, 2]` of a width x height video (or
-  per-frame native `actions[B, T, A]`)."""
-  batch = {}
+  per-frame native `actions[B, T, A]`); i2v: the codec's `pristine` latent `[B, K, h, w, C]` (None: the first
+  latent then zeros, exact for the linear codecs only)."""
+  batch = {} if pristine is None else {"pristine": pristine}
   if model.uses_motion:
     tracks_norm = to_normalized(jnp.asarray(tracks_px, jnp.float32), int(width), int(height))
     pooled = jax.vmap(lambda x, v: pool_to_latent(x, v, model.temporal_stride))(tracks_norm, visible)
@@ -150,8 +168,9 @@ def rollout(model: world.WorldModel, codec, settings: SampleSettings, params, fi
   num_frames = 1 + (t - 1) // codec.temporal_stride
   first_latent = codec.encode(frame[:, None])[:, 0]
   height, width = frame.shape[1:3]
+  pristine = codec_lib.pristine(codec, frame, num_frames) if model.condition == "i2v" else None
   cond = latent_condition(model, first_latent, tracks_px, visible, width=width, height=height, actions=actions,
-                          num_frames=num_frames)
+                          num_frames=num_frames, pristine=pristine)
   latents = sample_latents(model, settings, params, first_latent, cond, context, key, num_frames=num_frames)
   return jnp.clip(decode(model, codec, latents, frame, first_latent), -1.0, 1.0)
 

@@ -42,8 +42,10 @@ def _check(model: world.WorldModel, settings, num_frames: int):
   if num_frames % settings.chunk_frames:
     raise ValueError(f"num_frames: expected a multiple of chunk_frames = {settings.chunk_frames} latent frames, "
                      f"got {num_frames}")
-  if model.dit_config.experts:
-    raise ValueError("model.backbone: the causal rollout runs one expert (a two-expert config was given)")
+  if model.backbone.experts:
+    raise ValueError(f"model.backbone: the causal rollout runs one single-expert network (the paper's causal "
+                     f"model is of the TI2V-5B family, §2.3), got the two-expert backbone {model.backbone.experts} "
+                     f"(expert {model.expert!r}); sample a two-expert model bidirectionally (chunk_frames None)")
 
 
 def sample_latents(model: world.WorldModel, settings, params, first_latent, cond, context, key, *,

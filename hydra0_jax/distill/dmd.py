@@ -203,8 +203,9 @@ def make_distill_step(model: world.WorldModel, objective: objective_lib.Objectiv
   def distill_step(state: dict, frozen: nnx.State, batch: Mapping[str, jax.Array]):
     rng, k_gen, k_critic = jax.random.split(state["rng"], 3)
     latents = step_lib.batch_latents(codec, batch)
+    pristine = step_lib.batch_pristine(model, codec, batch, latents.shape[1])
     batch = {**{k: v for k, v in batch.items() if k != "video"}, "latents": latents}
-    cond = world.conditions(model, latents, batch)
+    cond = world.conditions(model, latents, {**batch, "pristine": pristine})
     context = jnp.asarray(batch["context"])
     real = step_lib.merge_params(state["real"], frozen)
     student_updates = state["step"] // ratio  # updates made before this iteration's

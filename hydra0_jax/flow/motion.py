@@ -292,3 +292,19 @@ def motion_condition(first_latent, flow_tracks_px, flow_visible, *, width: int, 
   tracks_norm = to_normalized(flow_tracks_px.astype(jnp.float32), int(width), int(height))
   pooled_tracks, pooled_visible = pool_to_latent(tracks_norm, flow_visible, temporal_stride)
   return propagate(first_latent, pooled_tracks, pooled_visible, beta=beta, top_k=top_k, impl=impl)
+
+
+def warp_prior(motion_condition, first_latent) -> jax.Array:
+  """The change `[B, K, h, w, C]` the action flow implies (models/world.py `WorldModel.prior = "warp"`), relative to the
+  first frame's own splat: W_k = (M_k - g_k Z_0) - (M_0 - g_0 Z_0), so W_0 = 0.
+
+  M_k - g_k Z_0 replaces Z_0 by the features carried to where the tracks are at frame k. Its frame-0
+  value is not zero: the splat of features sampled at the tracks' own positions is a blurred, top-k copy
+  of Z_0 on every cell it covers, so with dense tracks (flow mode "all": the scene's tracks cover most of
+  the image) the uncorrected prior blurs a static scene (-2.5 dB PSNR against the first frame held still
+  on the built-in `small` corpus, docs/results.md). Subtracting the frame-0 value makes a track that does
+  not move imply exactly no change, and leaves the carried features' motion."""
+  m, g = motion_condition
+  first = jnp.asarray(first_latent, jnp.float32)[:, None]
+  replaced = jnp.asarray(m, jnp.float32) - g[..., None] * first  # M_k + (1 - g_k) Z_0 - Z_0
+  return replaced - replaced[:, :1]

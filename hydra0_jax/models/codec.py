@@ -18,6 +18,11 @@ Repeating frame 0 (rather than zero-padding it) keeps every latent frame a "4-fr
 statistics, and mirrors how Wan's I2V mask repeats frame 0 four times (notes motion_conditioning.md §3.3).
 Decoding returns frame 0 exactly where its 4 copies agree (always after `encode`) and their mean where
 they do not (a latent that came out of a model: the least-squares frame).
+
+`pristine(codec, first_frame, num_frames)` is the I2V condition latent of Wan2.2 I2V-A14B (paper appendix
+"Wan2.2 Implementation"): the codec's encoding of the video [first image, zero frames...]. A codec may
+offer its own `pristine` method: the linear codecs here do (latent 0 of the image, then exact zeros: a
+zero block encodes to zero); a Wan VAE encodes the whole video, whose later latents are far from zero.
 """
 
 from __future__ import annotations
@@ -54,6 +59,37 @@ def num_latent_frames(num_frames: int, temporal_stride: int = 4) -> int:
     raise ValueError(f"num_frames: expected T = 1 + {temporal_stride} (K - 1) for some K >= 1 "
                      f"(1, {1 + temporal_stride}, {1 + 2 * temporal_stride}, ...), got {num_frames!r}")
   return 1 + (int(num_frames) - 1) // temporal_stride
+
+
+def pristine_video(first_frame, num_frames: int, temporal_stride: int = 4) -> jax.Array:
+  """[image, zero frames]: `[B, 1 + stride (K - 1), H, W, 3]` for the first frame `[B, H, W, 3]` in [-1, 1] and
+  K = num_frames latent frames (diffusers' `WanImageToVideoPipeline.prepare_latents`: video_condition)."""
+  frame = jnp.asarray(first_frame, jnp.float32)
+  if frame.ndim != 4 or frame.shape[-1] != 3:
+    raise ValueError(f"first_frame: expected [B, H, W, 3] in [-1, 1], got shape {frame.shape}")
+  t = num_video_frames(num_frames, temporal_stride)
+  return jnp.concatenate([frame[:, None], jnp.zeros((frame.shape[0], t - 1) + frame.shape[1:], frame.dtype)], axis=1)
+
+
+def pristine(codec, first_frame, num_frames: int) -> jax.Array:
+  """The I2V pristine latent `[B, K, h, w, C]` (float32) of the first frame `[B, H, W, 3]` in [-1, 1] over K =
+  num_frames latent frames: `codec.pristine` where the codec has one (module docstring), else
+  `codec.encode(pristine_video(...))` (a Wan VAE: normalised by its latents_mean / std as `encode` is)."""
+  own = getattr(codec, "pristine", None)
+  if own is not None:
+    return jnp.asarray(own(first_frame, num_frames), jnp.float32)
+  return jnp.asarray(codec.encode(pristine_video(first_frame, num_frames, codec.temporal_stride)), jnp.float32)
+
+
+def _linear_pristine(codec, first_frame, num_frames: int) -> jax.Array:
+  """Latent 0 of the image, zeros after it: `encode(pristine_video)` of a block-wise linear codec, without
+  encoding the zeros."""
+  frame = jnp.asarray(first_frame, jnp.float32)
+  if frame.ndim != 4 or frame.shape[-1] != 3:
+    raise ValueError(f"first_frame: expected [B, H, W, 3] in [-1, 1], got shape {frame.shape}")
+  num_video_frames(num_frames, codec.temporal_stride)  # validates K
+  first = codec.encode(frame[:, None])
+  return jnp.concatenate([first, jnp.zeros((first.shape[0], num_frames - 1) + first.shape[2:], first.dtype)], axis=1)
 
 
 def num_video_frames(num_latents: int, temporal_stride: int = 4) -> int:
@@ -102,6 +138,10 @@ class PixelShuffleCodec:
     groups = jnp.concatenate([jnp.repeat(video[:, :1], g, axis=1), video[:, 1:]], axis=1)
     groups = groups.reshape(b, k, g, h, s, w, s, 3)
     return groups.transpose(0, 1, 3, 5, 2, 4, 6, 7).reshape(b, k, h, w, c)
+
+  def pristine(self, first_frame, num_frames: int):
+    """The I2V pristine latent `[B, K, h, w, C]` (module docstring `pristine`): exact, zeros after latent 0."""
+    return _linear_pristine(self, first_frame, num_frames)
 
   def decode(self, latents):
     """latents [B, K, h, w, C] -> video [B, 1 + 4 (K - 1), h s, w s, 3], same dtype."""
@@ -182,6 +222,10 @@ class DCTCodec:
     blocks = self._shuffle.encode(jnp.asarray(video, jnp.float32))
     b, scale = self.basis()
     return jnp.einsum("...p,pc->...c", blocks, b, precision=jax.lax.Precision.HIGHEST) * scale
+
+  def pristine(self, first_frame, num_frames: int):
+    """The I2V pristine latent `[B, K, h, w, C]` (module docstring `pristine`): exact, zeros after latent 0."""
+    return _linear_pristine(self, first_frame, num_frames)
 
   def decode(self, latents):
     """latents [B, K, h, w, channels] -> video [B, 1 + 4 (K - 1), h s, w s, 3] (float32)."""

@@ -22,7 +22,16 @@ final token embeddings of clean latents that they read.
 First frame. For the "none", "side_input", "side_concat" and "native_action" conditions the first latent
 frame is the observed image, kept clean in the input with timestep 0 (Wan2.2 TI2V-5B's and Cosmos'
 image conditioning): the loss skips it and the sampler pins it (`pins_first_frame`). The "i2v" condition
-(Wan2.2 I2V-A14B) instead feeds the image through its 20 extra channels and denoises every frame.
+(Wan2.2 I2V-A14B) instead feeds the image through its 20 extra channels and denoises every frame; its
+pristine latent is the codec's encoding of [image, zero frames] (`codec.pristine`), which the callers that hold
+the codec put in the batch ("pristine"); `conditions` falls back to the first latent then zeros, exact only
+for the linear codecs.
+
+Two experts (Wan2.2 I2V-A14B: `backbone.experts == ("high", "low")`, t >= `backbone.boundary` -> high; paper
+appendix "Wan2.2 Implementation"). `WorldModel.expert` names the one a model is: "high" gets the motion
+condition, "low" the pristine one (restored at the switch); that model trains on its timestep range
+(`expert_t_range`) with one parameter tree. `expert=None` is the sampling model of both: its parameters are
+`{"high": tree, "low": tree}` and `rollout.py` routes each denoising step to one of them (`expert_model`).
 """
 
 from __future__ import annotations
@@ -63,12 +72,14 @@ class WorldModel:
     model trained from scratch only has to learn the motion (docs/architecture.md "Recipe for small models
     from scratch"). Pretrained Wan backbones keep the defaults.
   prior: "none", or "warp" (with "change" and "sample", for the motion conditions): the network's predicted
-    change is added to the change the action flow itself implies (`warp_prior`: the first frame's features
+    change is added to the change the action flow itself implies (`flow.motion.warp_prior`: the first frame's features
     carried along the tracks, relative to their splat at frame 0: appendix "Motion-Feature Aggregation"),
     so a fresh model already moves what the flow moves and training learns the rest (disocclusion,
     objects, appearance).
   heads: the world action model's action and state heads (paper §2.4, models/action_heads.py), or None;
     their parameters are trainable besides `trainable` and LoRA.
+  expert: for a two-expert backbone (module docstring), the expert this model is ("high" or "low"), or None for
+    the sampling model of both; None for a single-expert backbone.
   """
   backbone: configs.DiTConfig
   condition: str = "side_input"
@@ -85,6 +96,7 @@ class WorldModel:
   min_sigma: float = 0.05
   prior: str = "none"
   heads: action_heads.HeadsSpec | None = None
+  expert: str | None = None
 
   def __post_init__(self):
     if self.condition not in CONDITIONS:
@@ -112,9 +124,13 @@ class WorldModel:
     if self.backbone.out_channels != self.latent_channels:
       raise ValueError(f"WorldModel.backbone.out_channels: expected latent_channels={self.latent_channels}, "
                        f"got {self.backbone.out_channels}")
-    if self.backbone.experts:
-      raise ValueError("WorldModel.backbone: two-expert configs train one expert at a time; pass that "
-                       "expert's single-expert config")
+    experts = self.backbone.experts
+    if experts and (self.condition != "i2v" or self.heads is not None):
+      raise ValueError(f"WorldModel.backbone: a two-expert backbone (Wan2.2 I2V-A14B) takes condition 'i2v' and no "
+                       f"heads, got {self.condition!r} and heads {self.heads}")
+    if self.expert is not None and self.expert not in experts:
+      raise ValueError(f"WorldModel.expert: expected None or one of the backbone's experts {experts}, got "
+                       f"{self.expert!r}")
     if self.heads is not None and (self.heads.slots != self.temporal_stride or self.backbone.patch[0] != 1):
       raise ValueError(f"WorldModel.heads: expected slots = temporal_stride = {self.temporal_stride} and a "
                        f"temporal patch of 1 (one readout per latent frame), got slots {self.heads.slots}, patch "
@@ -128,11 +144,44 @@ class WorldModel:
             "native_action": conditioning.NativeAction(self.action_dim)}.get(self.condition)
 
   @property
-  def dit_config(self) -> configs.DiTConfig:
-    """The config `dit.apply` runs: the backbone's, widened by C + 1 input channels for side concat."""
-    if self.condition != "side_concat":
+  def single_backbone(self) -> configs.DiTConfig:
+    """One expert's architecture: the backbone without its expert routing (the same for both experts)."""
+    if not self.backbone.experts:
       return self.backbone
+    return dataclasses.replace(self.backbone, experts=(), boundary=None)
+
+  @property
+  def dit_config(self) -> configs.DiTConfig:
+    """The config `dit.apply` runs (one expert's), widened by C + 1 input channels for side concat."""
+    if self.condition != "side_concat":
+      return self.single_backbone
     return dataclasses.replace(self.backbone, in_channels=self.backbone.in_channels + self.latent_channels + 1)
+
+  @property
+  def two_expert(self) -> bool:
+    """The sampling model of both experts (parameters `{"high": ..., "low": ...}`, `rollout.py` routes)."""
+    return bool(self.backbone.experts) and self.expert is None
+
+  @property
+  def restores_pristine(self) -> bool:
+    """The low-noise expert: Wan's pristine I2V condition instead of the motion one (paper appendix
+    "Wan2.2 Implementation": the pristine condition is restored at the expert switch)."""
+    return bool(self.backbone.experts) and self.expert == self.backbone.experts[1]
+
+  def expert_model(self, name: str) -> WorldModel:
+    """The model of one expert of a two-expert backbone (`expert = name`)."""
+    if name not in self.backbone.experts:
+      raise ValueError(f"expert: expected one of the backbone's experts {self.backbone.experts}, got {name!r}")
+    return dataclasses.replace(self, expert=name)
+
+  @property
+  def expert_t_range(self) -> tuple[float, float] | None:
+    """The timesteps this expert denoises: [boundary, 1000] for "high", [0, boundary] for "low"; None for a
+    single-expert model (and the sampling model of both)."""
+    if self.expert is None:
+      return None
+    boundary = float(self.backbone.boundary)
+    return (boundary, 1000.0) if self.expert == self.backbone.experts[0] else (0.0, boundary)
 
   @property
   def pins_first_frame(self) -> bool:
@@ -140,16 +189,24 @@ class WorldModel:
 
   @property
   def uses_motion(self) -> bool:
-    return self.condition in ("side_input", "side_concat", "i2v")
+    return self.condition in ("side_input", "side_concat", "i2v") and not self.restores_pristine
 
 
 def init_params(model: WorldModel, key: jax.Array, backbone: nnx.State | None = None) -> nnx.State:
   """Backbone (fresh from `key`, or the given pretrained state) + LoRA + adapter, in one state.
 
   Traceable, so `jax.jit(..., out_shardings=...)` creates the parameters straight into their shardings.
+  The sampling model of two experts (`two_expert`): `{"high": ..., "low": ...}`, each expert's own (with its
+  LoRA; `backbone` then holds one pretrained tree per expert).
   """
+  if model.two_expert:
+    if backbone is not None and set(backbone) != set(model.backbone.experts):
+      raise ValueError(f"backbone: expected one tree per expert {model.backbone.experts}, got {sorted(backbone)}")
+    return nnx.State({name: init_params(model.expert_model(name), jax.random.fold_in(key, i),
+                                        None if backbone is None else backbone[name])
+                      for i, name in enumerate(model.backbone.experts)})
   k_backbone, k_lora, k_adapter = jax.random.split(key, 3)
-  params = dit.init_params(model.backbone, k_backbone) if backbone is None else backbone
+  params = dit.init_params(model.single_backbone, k_backbone) if backbone is None else backbone
   if model.condition == "side_concat":
     _, params = conditioning.widen_for_side_concat(model.backbone, params, model.adapter)
   if model.lora_spec is not None:
@@ -194,8 +251,8 @@ def frame_timesteps(model: WorldModel, t) -> jax.Array:
 
 
 def pristine_condition(first_latent, num_frames: int) -> jax.Array:
-  """The I2V pristine latent `[B, K, h, w, C]`: the first frame's latent, zeros after it. Exact for the
-  pixel-shuffle codec (a zero video encodes to zeros); with a VAE pass the encoding of [image, zeros]."""
+  """The I2V pristine latent `[B, K, h, w, C]` of a linear codec: the first frame's latent, zeros after it (a
+  zero block encodes to zero). A Wan VAE's differs: `codec.pristine` encodes [image, zero frames]."""
   first = jnp.asarray(first_latent, jnp.float32)[:, None]
   return jnp.concatenate([first, jnp.zeros((first.shape[0], num_frames - 1) + first.shape[2:], first.dtype)],
                          axis=1)
@@ -234,10 +291,15 @@ def velocity(model: WorldModel, params: nnx.State, noisy, timesteps, context, co
 
   cond: "motion" (M, g) for the motion conditions ((0, 0) means no tracks: mode "none"), "pristine"
   `[B, K, h, w, C]` for i2v, "latent_actions" `[B, K, action_dim]` for the native-action baseline. For
-  i2v, "i2v_condition" `[B, K, h, w, 4 + C]` (`conditioning.i2v_motion_condition`), when given, replaces
-  motion + pristine: a chunk of a window (the causal rollout) slices the window's condition, whose
-  frame 0 differs from the other frames.
+  i2v, "i2v_condition" `[B, K, h, w, 4 + C]` (`window_condition`), when given, replaces motion + pristine: a
+  chunk of a window (the causal rollout) slices the window's condition, whose frame 0 differs from the
+  other frames. One expert's model and parameters: the two-expert sampling model is routed per step by
+  `rollout.py` (`expert_model`, `params[name]`).
   """
+  if model.two_expert:
+    raise ValueError(f"model.expert: the velocity of one expert: expected model.expert_model(name) with "
+                     f"params[name] for name in {model.backbone.experts} (t >= {model.backbone.boundary}: "
+                     f"{model.backbone.experts[0]!r}), got the sampling model of both (expert None)")
   params, _ = action_heads.split_heads(params)  # the world action model's heads read features, not the DiT's input
   out = _network(model, params, jnp.asarray(noisy).astype(model.dit_config.compute_dtype), timesteps, context,
                  cond, **dit_kwargs)
@@ -276,7 +338,7 @@ def _network(model: WorldModel, params: nnx.State, noisy, timesteps, context, co
   if c == "i2v":
     condition = cond.get("i2v_condition")
     if condition is None:  # frame 0 of `noisy` is the window's first frame
-      condition = conditioning.i2v_motion_condition(_need(cond, "pristine", c), *_need(cond, "motion", c))
+      condition = _i2v_condition(model, cond)
     return dit.apply(model.dit_config, params, conditioning.i2v_input(noisy, condition), timesteps, context,
                      **dit_kwargs)
   return conditioning.apply(model.dit_config, model.adapter, params, noisy, timesteps, context,
@@ -288,8 +350,16 @@ def window_condition(model: WorldModel, cond: Mapping[str, jax.Array]) -> Mappin
   ("i2v_condition"; its frame 0 differs from the rest); the other conditions are per frame already."""
   if model.condition != "i2v" or "i2v_condition" in cond:
     return cond
-  return {"i2v_condition": conditioning.i2v_motion_condition(_need(cond, "pristine", "i2v"),
-                                                             *_need(cond, "motion", "i2v"))}
+  return {"i2v_condition": _i2v_condition(model, cond)}
+
+
+def _i2v_condition(model: WorldModel, cond: Mapping[str, jax.Array]) -> jax.Array:
+  """`[mask 4 | latent C]` over the window: the motion condition, or the pristine one for the low-noise expert
+  (`restores_pristine`)."""
+  pristine = _need(cond, "pristine", "i2v")
+  if model.restores_pristine:
+    return conditioning.i2v_pristine_condition(pristine)
+  return conditioning.i2v_motion_condition(pristine, *_need(cond, "motion", "i2v"))
 
 
 def _need(cond: Mapping[str, jax.Array], name: str, condition: str):
@@ -298,32 +368,22 @@ def _need(cond: Mapping[str, jax.Array], name: str, condition: str):
   return cond[name]
 
 
-def warp_prior(motion_condition, first_latent) -> jax.Array:
-  """The change `[B, K, h, w, C]` the action flow implies (`WorldModel.prior = "warp"`), relative to the
-  first frame's own splat: W_k = (M_k - g_k Z_0) - (M_0 - g_0 Z_0), so W_0 = 0.
-
-  M_k - g_k Z_0 replaces Z_0 by the features carried to where the tracks are at frame k. Its frame-0
-  value is not zero: the splat of features sampled at the tracks' own positions is a blurred, top-k copy
-  of Z_0 on every cell it covers, so with dense tracks (flow mode "all": the scene's tracks cover most of
-  the image) the uncorrected prior blurs a static scene (-2.5 dB PSNR against the first frame held still
-  on the built-in `small` corpus, docs/results.md). Subtracting the frame-0 value makes a track that does
-  not move imply exactly no change, and leaves the carried features' motion."""
-  m, g = motion_condition
-  first = jnp.asarray(first_latent, jnp.float32)[:, None]
-  replaced = jnp.asarray(m, jnp.float32) - g[..., None] * first  # M_k + (1 - g_k) Z_0 - Z_0
-  return replaced - replaced[:, :1]
-
-
 def conditions(model: WorldModel, x0, batch: Mapping[str, jax.Array]) -> dict[str, jax.Array]:
   """The `cond` of `velocity` from clean latents `x0[B, K, h, w, C]` and a batch's `latent_tracks`,
-  `latent_visible` (motion conditions) or `actions[B, T, A]` (native action, pooled to latent frames)."""
+  `latent_visible` (motion conditions) or `actions[B, T, A]` (native action, pooled to latent frames). i2v:
+  the batch's "pristine" `[B, K, h, w, C]` (`codec.pristine`), else `pristine_condition` of x0 (linear codecs)."""
   cond = {}
   if model.uses_motion:
     cond["motion"] = motion(model, x0[:, 0], batch["latent_tracks"], batch["latent_visible"])
   if model.prior == "warp":
-    cond["prior"] = warp_prior(cond["motion"], x0[:, 0])
+    cond["prior"] = motion_lib.warp_prior(cond["motion"], x0[:, 0])
   if model.condition == "i2v":
-    cond["pristine"] = pristine_condition(x0[:, 0], x0.shape[1])
+    pristine = batch.get("pristine")
+    if pristine is None:
+      pristine = pristine_condition(x0[:, 0], x0.shape[1])
+    elif jnp.shape(pristine) != jnp.shape(x0):
+      raise ValueError(f"batch.pristine: expected the latents' shape {jnp.shape(x0)}, got {jnp.shape(pristine)}")
+    cond["pristine"] = jnp.asarray(pristine, jnp.float32)
   if model.condition == "native_action":
     actions = jnp.asarray(batch["actions"], jnp.float32)
     if actions.shape[-1] != model.action_dim:

@@ -74,6 +74,10 @@ def base_config() -> ml_collections.ConfigDict:
 
   c.model = ml_collections.ConfigDict()
   c.model.backbone = "custom"  # a models.configs.CONFIGS name, or "custom" (the sizes below)
+  # A two-expert backbone (wan2.2-i2v-a14b): the expert trained, "high" (motion condition, t in [boundary, 1000])
+  # or "low" (pristine condition, t in [0, boundary]); its timestep range is the objective's unless t_min / t_max
+  # narrow it. "" for single-expert backbones.
+  c.model.expert = ""
   c.model.dim, c.model.ffn_dim, c.model.num_heads, c.model.num_layers = 128, 512, 4, 4
   c.model.text_dim, c.model.text_len = 64, 32
   c.model.dtype = "float32"
@@ -115,7 +119,7 @@ def base_config() -> ml_collections.ConfigDict:
   c.objective.shift = 5.0
   c.objective.chunk_frames = 0  # 0: one noise level per sample
   c.objective.text_dropout = 0.0
-  c.objective.t_min, c.objective.t_max = 0.0, 1000.0  # timestep range (A14B high-noise expert: 900, 1000)
+  c.objective.t_min, c.objective.t_max = 0.0, 1000.0  # timestep range (default: model.expert's, if any)
   # The causal model (§2.3): [clean ; noisy] teacher forcing, one noise level per chunk_frames (7), attention
   # capped to max_frames latent frames (24); its evaluation and generation then sample chunk by chunk.
   c.objective.teacher_forcing = False
@@ -188,8 +192,7 @@ def dit_config(c: ml_collections.ConfigDict, latent_channels: int) -> dit_config
                                  text_len=m.text_len, **extra)
   if m.backbone not in dit_configs.CONFIGS:
     raise ValueError(f"model.backbone: expected 'custom' or one of {sorted(dit_configs.CONFIGS)}, got {m.backbone!r}")
-  named = dit_configs.CONFIGS[m.backbone]
-  return dataclasses.replace(named, experts=(), boundary=None, **extra)
+  return dataclasses.replace(dit_configs.CONFIGS[m.backbone], **extra)  # experts kept: model.expert picks one
 
 
 # Latent channels and strides of the codecs a config may name (the Wan VAEs: Wan2.1 4x8x8 / 16 channels,
@@ -252,10 +255,16 @@ def make_world_model(c: ml_collections.ConfigDict) -> world.WorldModel:
   if stage(c) == "wam":
     heads = action_heads.HeadsSpec(action_dim=int(c.wam.action_dim), state_dim=int(c.wam.state_dim),
                                    hidden=int(c.wam.hidden), slots=4)
-  return world.WorldModel(dit_config(c, channels), condition=m.condition, latent_channels=channels,
+  backbone = dit_config(c, channels)
+  if bool(backbone.experts) != bool(m.expert):
+    want = f"one of {backbone.experts} (the trainer tunes one expert)" if backbone.experts else \
+        "'' (a single-expert backbone)"
+    raise ValueError(f"model.expert: expected {want} for model.backbone {m.backbone!r}, got {m.expert!r}")
+  return world.WorldModel(backbone, condition=m.condition, latent_channels=channels,
                           lora_spec=spec, trainable=tuple(m.trainable), action_dim=int(m.action_dim),
                           beta=float(m.beta), top_k=int(m.top_k), splat_impl=m.splat_impl,
-                          target=str(m.target), prediction=str(m.prediction), prior=str(m.prior), heads=heads)
+                          target=str(m.target), prediction=str(m.prediction), prior=str(m.prior), heads=heads,
+                          expert=str(m.expert) or None)
 
 
 def make_text_encoder(c: ml_collections.ConfigDict, model: world.WorldModel):
@@ -291,9 +300,23 @@ def from_file(path: str) -> ml_collections.ConfigDict:
   return module.get_config()
 
 
+def expert_t_range(c: ml_collections.ConfigDict) -> tuple[float, float] | None:
+  """The timesteps of `model.expert` ([boundary, 1000] high, [0, boundary] low; `WorldModel.expert_t_range`)."""
+  named = dit_configs.CONFIGS.get(c.model.backbone)
+  if not c.model.expert or named is None or c.model.expert not in named.experts:
+    return None  # no expert (make_world_model names a wrong one)
+  return (float(named.boundary), 1000.0) if c.model.expert == named.experts[0] else (0.0, float(named.boundary))
+
+
 def make_objective(c: ml_collections.ConfigDict) -> Objective:
   o = c.objective
   t_range = None if (float(o.t_min), float(o.t_max)) == (0.0, 1000.0) else (float(o.t_min), float(o.t_max))
+  expert = expert_t_range(c)
+  if expert is not None and t_range is None:
+    t_range = expert
+  elif expert is not None and not expert[0] <= t_range[0] <= t_range[1] <= expert[1]:
+    raise ValueError(f"objective.t_min, t_max: expected a range inside model.expert {c.model.expert!r}'s timesteps "
+                     f"{list(expert)}, got {[float(o.t_min), float(o.t_max)]}")
   return Objective(timestep_method=o.timestep_method, shift=float(o.shift), chunk_frames=int(o.chunk_frames) or None,
                    text_dropout=float(o.text_dropout), t_range=t_range, teacher_forcing=bool(o.teacher_forcing),
                    max_frames=int(o.max_frames) or None, loss_space=str(o.loss_space))

@@ -27,6 +27,7 @@ import jax.numpy as jnp
 import optax
 from flax import nnx
 
+from hydra0_jax.models import codec as codec_lib
 from hydra0_jax.models import world
 from hydra0_jax.train import objective as objective_lib
 
@@ -99,6 +100,24 @@ def batch_latents(codec, batch: Mapping[str, jax.Array]) -> jax.Array:
   return codec.encode(jnp.asarray(batch["video"], jnp.float32) / 127.5 - 1.0)
 
 
+def batch_pristine(model: world.WorldModel, codec, batch: Mapping[str, jax.Array], num_frames: int):
+  """The I2V pristine latent `[B, K, h, w, C]` of the batch (`codec.pristine` of its first video frame: the
+  encoding of [image, zero frames], paper appendix "Wan2.2 Implementation"), its own "pristine", or None (no
+  i2v condition, or latents without video: `world.conditions` then takes the first latent and zeros, exact
+  for the linear codecs only, so a non-linear codec without the video is an error)."""
+  if model.condition != "i2v":
+    return None
+  if "pristine" in batch:
+    return jnp.asarray(batch["pristine"], jnp.float32)
+  if codec is not None and "video" in batch:
+    frame = jnp.asarray(batch["video"][:, 0], jnp.float32) / 127.5 - 1.0
+    return codec_lib.pristine(codec, frame, num_frames)
+  if codec is not None and not getattr(codec, "linear", False):
+    raise ValueError(f"batch: the i2v condition under the non-linear codec {type(codec).__name__} needs 'video' "
+                     f"(its first frame is encoded with zero frames) or 'pristine', got keys {sorted(batch)}")
+  return None
+
+
 def make_init(model: world.WorldModel, tx: optax.GradientTransformation, *, ema: bool, frozen_dtype=None):
   """`init(key, backbone=None) -> (train state, frozen)`: fresh (or pretrained-backbone) parameters split
   by the model's filter, the frozen base optionally stored in `frozen_dtype` (a bf16 base under fp32 LoRA,
@@ -129,7 +148,11 @@ def make_train_step(model: world.WorldModel, objective: objective_lib.Objective,
 
   def train_step(state: dict, frozen: nnx.State, batch: Mapping[str, jax.Array]):
     rng, key = jax.random.split(state["rng"])
-    batch = {**{k: v for k, v in batch.items() if k != "video"}, "latents": batch_latents(codec, batch)}
+    latents = batch_latents(codec, batch)
+    pristine = batch_pristine(model, codec, batch, latents.shape[1])
+    batch = {**{k: v for k, v in batch.items() if k != "video"}, "latents": latents}
+    if pristine is not None:
+      batch["pristine"] = pristine
 
     def loss_fn(trainable):
       if loss_terms is not None:

@@ -4,8 +4,8 @@ appendix "Wan2.2 Implementation"; architecture.md §1.4).
 The motion condition replaces latent frames >= 1 of the I2V condition by M + (1 - g) * pristine and the
 mask by g; it goes to the high-noise expert only (`model.expert = "high"`: t >= 900), whose timesteps are
 sampled in [900, 1000] (the expert's range); the low-noise expert keeps its pristine condition and is not
-trained (models/world.py: the two-expert world model samples with both, rollout.py). Rank-64 LoRA + patch embedding,
-bf16 base. The paper trains this backbone 40,000 steps on 32 H100s. Builds abstractly anywhere:
+trained (models/world.py: the two-expert world model samples with both, rollout.py). Rank-64 LoRA + patch
+embedding, bf16 base. The paper trains this backbone 40,000 steps on 32 H100s. Builds abstractly anywhere:
   python -m hydra0_jax.train --config configs/wan22_i2v_a14b.py --abstract 32
 """
 

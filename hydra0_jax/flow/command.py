@@ -1,23 +1,23 @@
 """Deployment action flow from a candidate command (paper §2.1, "Constructing and Sampling Action Flow").
 
 At deployment the paper obtains the flow "by executing the candidate command through the robot
-controller and physics simulation" (Isaac Lab there, MJX here; architecture.md §1.1). A command is either
+controller and physics simulation" (Isaac Lab there, MJX here; docs/architecture.md §1.1). A command is either
 absolute joint position targets for the position actuators (`mode="joint"`, width nu) or per-frame
-end-effector deltas executed by a damped-least-squares differential-IK controller (`mode="ee_delta"`,
-translation [3] (+ axis-angle rotation [3]) + gripper target [1]). The rollout is a `lax.scan` over
-video frames; command t is held in `ctrl` for the `substeps` physics steps of frames t -> t+1, so the
-state (and the flow) at frame t depends only on commands[:t]. The resulting states go through the
-geometry-aware route of Eq. (kinematic_projection): link transforms move surface points, the camera
-projects them, and visibility is depth > 0, inside the image and an unoccluded camera ray.
+end-effector deltas (`mode="ee_delta"`, translation [3] (+ axis-angle rotation [3]) + gripper target [1]),
+executed by a damped-least-squares differential-IK controller on an arm, or, on a floating effector welded
+to a mocap body (a handheld gripper), by moving the mocap pose (flow/command_spec.py resolves which). The
+rollout is a `lax.scan` over video frames; command t acts for the `substeps` physics steps of frames
+t -> t+1, so the state (and the flow) at frame t depends only on commands[:t]. The resulting states go
+through the geometry-aware route of Eq. (kinematic_projection): link transforms move surface points, the
+camera projects them, and visibility is depth > 0, inside the image and an unoccluded camera ray.
 
 `make_command_to_flow` compiles ONE `jax.jit` over a `vmap` over candidates: commands[B, T, width] ->
-tracks[B, T+1, N, 2], visible[B, T+1, N], qpos[B, T+1, nq]. `rollout_cpu` is the MuJoCo C API twin of
-`rollout` (same control law) for tests and CPU use.
+tracks[B, T+1, N, 2], visible[B, T+1, N], qpos[B, T+1, nq]. `rollout_cpu` (flow/command_cpu.py) is the
+MuJoCo C API twin of `rollout` (same control laws) for tests and CPU use.
 """
 
 from __future__ import annotations
 
-import dataclasses
 from typing import Callable, Sequence
 
 import jax
@@ -29,135 +29,10 @@ from mujoco import mjx
 from hydra0_jax.flow import camera as camera_lib
 from hydra0_jax.flow import kinematic
 from hydra0_jax.flow import visibility as visibility_lib
+from hydra0_jax.flow.command_cpu import rollout_cpu  # noqa: F401 (re-exported: the C API twin of `rollout`)
+from hydra0_jax.flow.command_spec import MODES, CommandSpec, check_commands, mjx_unsupported  # noqa: F401 (re-exported)
 from hydra0_jax.flow.surface import SurfacePoints
 from hydra0_jax.flow.tracks import ActionFlow
-
-MODES = ("joint", "ee_delta")
-_SLIDE_OR_HINGE = (int(mujoco.mjtJoint.mjJNT_SLIDE), int(mujoco.mjtJoint.mjJNT_HINGE))
-_JOINT_TRANSMISSIONS = (int(mujoco.mjtTrn.mjTRN_JOINT), int(mujoco.mjtTrn.mjTRN_JOINTINPARENT))
-
-
-@dataclasses.dataclass(frozen=True)
-class CommandSpec:
-  """How a command row drives the actuators. Hashable (all fields static), so it can close over jit.
-
-  Build it with `CommandSpec.create(model, ...)`, which resolves names to ids and checks the model.
-  """
-
-  mode: str  # "joint" | "ee_delta"
-  nu: int
-  substeps: int  # physics steps per video frame
-  site: str = ""
-  site_id: int = -1
-  site_body: int = -1
-  rotation: bool = False  # ee_delta: the row carries an axis-angle rotation delta after the translation
-  damping: float = 0.05  # lambda of the damped least squares, in the units of the task error (m, rad)
-  closed_loop: bool = True
-  arm_actuators: tuple[int, ...] = ()
-  arm_qpos_adr: tuple[int, ...] = ()
-  arm_dof_adr: tuple[int, ...] = ()
-  arm_gear: tuple[float, ...] = ()
-  arm_lower: tuple[float, ...] = ()  # joint range, -inf/inf where the joint is unlimited
-  arm_upper: tuple[float, ...] = ()
-  gripper_actuator: int = -1
-
-  @classmethod
-  def create(cls, model: mujoco.MjModel, mode: str = "joint", *, site: str = "ee", fps: float = 16.0,
-             substeps: int | None = None, rotation: bool = False, damping: float = 0.05,
-             gripper: str | None = "gripper", closed_loop: bool = True) -> "CommandSpec":
-    """Resolves the controller for `model`.
-
-    substeps defaults to round(1 / (fps * timestep)) (the arm scene: 1 / (16 * 0.0025) = 25); an fps
-    that is not a whole number of steps is an error, since it would silently change the video's time
-    base. ee_delta: the arm joints are those of joint-transmission actuators on the site body's chain
-    (so the gripper's fingers, which do not move the site, drop out); `gripper` names the actuator that
-    takes the last column (None: no gripper column). `closed_loop` integrates the commanded deltas into
-    a reference pose and feeds back the tracking error (CLIK), so the servo lag does not accumulate.
-    """
-    if mode not in MODES:
-      raise ValueError(f"mode: expected one of {MODES}, got {mode!r}")
-    if model.nu < 1:
-      raise ValueError(f"model.nu: expected >= 1 actuator for a command, got {model.nu}")
-    steps = _substeps(model, fps, substeps)
-    if mode == "joint":
-      return cls(mode=mode, nu=int(model.nu), substeps=steps)
-    if not damping > 0:
-      raise ValueError(f"damping: expected > 0, got {damping}")
-    site_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, site)
-    if site_id < 0:
-      names = [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_SITE, i) for i in range(model.nsite)]
-      raise ValueError(f"site: expected one of the model's sites {names}, got {site!r}")
-    grip = -1
-    if gripper is not None:
-      grip = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, gripper)
-      if grip < 0:
-        names = [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_ACTUATOR, i) for i in range(model.nu)]
-        raise ValueError(f"gripper: expected one of the model's actuators {names} or None, got {gripper!r}")
-    site_body = int(model.site_bodyid[site_id])
-    chain = set(_ancestors(model, site_body))
-    arm = []
-    for a in range(model.nu):
-      joint = int(model.actuator_trnid[a, 0])
-      if a == grip or int(model.actuator_trntype[a]) not in _JOINT_TRANSMISSIONS:
-        continue
-      if int(model.jnt_type[joint]) in _SLIDE_OR_HINGE and int(model.jnt_bodyid[joint]) in chain:
-        arm.append(a)
-    if not arm:
-      raise ValueError(f"site {site!r}: expected joint actuators on its kinematic chain, got none")
-    for a in arm:  # targets are positions: the servo must be kp * (ctrl - length)
-      if (int(model.actuator_biastype[a]) != int(mujoco.mjtBias.mjBIAS_AFFINE)
-          or not model.actuator_biasprm[a, 1] < 0):
-        raise ValueError(f"actuator {a}: expected a position servo (affine bias, -kp < 0) for ee_delta, "
-                         f"got biastype {int(model.actuator_biastype[a])} biasprm {model.actuator_biasprm[a, :3]}")
-    joints = [int(model.actuator_trnid[a, 0]) for a in arm]
-    limited = np.asarray([bool(model.jnt_limited[j]) for j in joints])
-    ranges = np.asarray([model.jnt_range[j] for j in joints], np.float64)
-    return cls(
-        mode=mode, nu=int(model.nu), substeps=steps, site=site, site_id=int(site_id), site_body=site_body,
-        rotation=bool(rotation), damping=float(damping), closed_loop=bool(closed_loop),
-        arm_actuators=tuple(arm), arm_qpos_adr=tuple(int(model.jnt_qposadr[j]) for j in joints),
-        arm_dof_adr=tuple(int(model.jnt_dofadr[j]) for j in joints),
-        arm_gear=tuple(float(model.actuator_gear[a, 0]) for a in arm),
-        arm_lower=tuple(np.where(limited, ranges[:, 0], -np.inf).tolist()),
-        arm_upper=tuple(np.where(limited, ranges[:, 1], np.inf).tolist()),
-        gripper_actuator=int(grip))
-
-  @property
-  def width(self) -> int:
-    if self.mode == "joint":
-      return self.nu
-    return (6 if self.rotation else 3) + (1 if self.gripper_actuator >= 0 else 0)
-
-  def describe_width(self) -> str:
-    if self.mode == "joint":
-      return f"width {self.nu} for mode 'joint' (one position target per actuator, nu = {self.nu})"
-    parts = ["translation [3]"] + (["rotation [3]"] if self.rotation else []) + (
-        ["gripper [1]"] if self.gripper_actuator >= 0 else [])
-    return f"width {self.width} for mode 'ee_delta' ({' + '.join(parts)})"
-
-
-def _substeps(model: mujoco.MjModel, fps: float, substeps: int | None) -> int:
-  if substeps is not None:
-    if int(substeps) < 1:
-      raise ValueError(f"substeps: expected >= 1, got {substeps}")
-    return int(substeps)
-  if not fps > 0:
-    raise ValueError(f"fps: expected > 0, got {fps}")
-  exact = 1.0 / (fps * model.opt.timestep)
-  steps = max(1, int(round(exact)))
-  if abs(steps - exact) > 0.01 * exact:
-    raise ValueError(f"fps: expected a whole number of timesteps ({model.opt.timestep} s) per frame, "
-                     f"got {exact:.3f} steps at {fps} fps; pass substeps")
-  return steps
-
-
-def _ancestors(model: mujoco.MjModel, body: int) -> list[int]:
-  chain = [body]
-  while body > 0:
-    body = int(model.body_parentid[body])
-    chain.append(body)
-  return chain
-
 
 # ----------------------------------------------------------------------------- rotations (jnp)
 
@@ -234,85 +109,77 @@ def _rollout(mjx_model, mjx_data0, commands, spec: CommandSpec):
   kin0 = mjx.kinematics(mjx_model, mjx_data0)
   ref0 = ((kin0.site_xpos[spec.site_id], kin0.site_xmat[spec.site_id]) if spec.mode == "ee_delta"
           else (jnp.zeros(3, dtype), jnp.eye(3, dtype=dtype)))
+  step = lambda _, d: mjx.step(mjx_model, d)  # noqa: E731
+  if spec.driver == "mocap":
+    offset = _site_in_mocap(kin0, mjx_data0, spec)
 
   def frame(carry, command):
     data, ref_pos, ref_mat = carry
+    if spec.driver == "mocap":
+      ref_pos, substep = _mocap_control(data, command.astype(dtype), ref_pos, offset, spec)
+      stepped = jax.lax.fori_loop(0, spec.substeps, lambda k, d: mjx.step(mjx_model, substep(k, d)), data)
+      return (stepped, ref_pos, ref_mat), data.qpos
     if spec.mode == "joint":
       ctrl = command.astype(data.ctrl.dtype)
     else:
       ctrl, ref_pos, ref_mat = _ee_control(mjx_model, data, command.astype(dtype), ref_pos, ref_mat, spec)
-    stepped = jax.lax.fori_loop(0, spec.substeps, lambda _, d: mjx.step(mjx_model, d), data.replace(ctrl=ctrl))
+    stepped = jax.lax.fori_loop(0, spec.substeps, step, data.replace(ctrl=ctrl))
     return (stepped, ref_pos, ref_mat), data.qpos
 
   (last, _, _), qpos = jax.lax.scan(frame, (mjx_data0, *ref0), commands)
   return jnp.concatenate([qpos, last.qpos[None]], axis=0)
 
 
-# ----------------------------------------------------------------------------- C API reference
+# ----------------------------------------------------------------------------- mocap effectors (jnp)
+# A floating effector (a free body welded to a mocap target, as the built-in corpus' handheld gripper)
+# has no actuator to servo: an ee_delta moves the mocap pose that puts the site at the commanded pose,
+# the weld drags the body after it, and the gripper column is the finger actuator's target. The pose
+# moves linearly over the frame's substeps, as the corpus was recorded (data/synth/tasks.py `simulate`).
 
-def rollout_cpu(model: mujoco.MjModel, data0: mujoco.MjData, commands, spec: CommandSpec) -> np.ndarray:
-  """The MuJoCo C API twin of `rollout` (same control law; `mj_jacSite`, `mj_step`): qpos[T+1, nq]."""
-  commands = check_commands(commands, spec, batched=False)
-  data = mujoco.MjData(model)
-  mujoco.mj_copyData(data, model, data0)
-  out = np.empty((commands.shape[0] + 1, model.nq))
-  ref_pos = ref_mat = None
-  if spec.mode == "ee_delta":
-    mujoco.mj_kinematics(model, data)
-    ref_pos, ref_mat = data.site_xpos[spec.site_id].copy(), data.site_xmat[spec.site_id].reshape(3, 3).copy()
-  for t, command in enumerate(commands.astype(np.float64)):
-    out[t] = data.qpos
-    if spec.mode == "joint":
-      data.ctrl[:] = command
-    else:
-      ref_pos, ref_mat = _ee_control_cpu(model, data, command, ref_pos, ref_mat, spec)
-    for _ in range(spec.substeps):
-      mujoco.mj_step(model, data)
-  out[-1] = data.qpos
-  return out
+def _quat_mul(a, b):
+  w1, v1, w2, v2 = a[0], a[1:], b[0], b[1:]
+  return jnp.concatenate([(w1 * w2 - v1 @ v2)[None], w1 * v2 + w2 * v1 + jnp.cross(v1, v2)])
 
 
-def _ee_control_cpu(model, data, command, ref_pos, ref_mat, spec: CommandSpec):
-  """Writes data.ctrl from one frame of differential IK at the state in `data`; returns the reference."""
-  from scipy.spatial.transform import Rotation
+def _quat_exp(w):
+  """The unit quaternion of the axis-angle vector w (rotation |w| about w / |w|), exact as |w| -> 0."""
+  theta2 = w @ w
+  small = theta2 < 1e-12
+  theta = jnp.sqrt(jnp.where(small, 1.0, theta2))
+  half_sinc = jnp.where(small, 0.5 - theta2 / 48.0, jnp.sin(0.5 * theta) / theta)
+  return jnp.concatenate([jnp.where(small, 1.0 - theta2 / 8.0, jnp.cos(0.5 * theta))[None], half_sinc * w])
 
-  mujoco.mj_kinematics(model, data)
-  mujoco.mj_comPos(model, data)
-  jacp, jacr = np.zeros((3, model.nv)), np.zeros((3, model.nv))
-  mujoco.mj_jacSite(model, data, jacp, jacr, spec.site_id)
-  dofs = list(spec.arm_dof_adr)
-  site_pos, site_mat = data.site_xpos[spec.site_id], data.site_xmat[spec.site_id].reshape(3, 3)
+
+def _quat_rotate(q, v):
+  q = q / jnp.linalg.norm(q)
+  u, w = q[1:], q[0]
+  return v + 2.0 * jnp.cross(u, jnp.cross(u, v) + w * v)
+
+
+def _site_in_mocap(kin0, data0, spec: CommandSpec):
+  """The site's position in the mocap frame at the first state: the deltas then start where the robot is
+  (a zero command keeps the recorded mocap pose), whatever the weld's residual offset."""
+  q0 = data0.mocap_quat[spec.mocap_id]
+  inverse = q0 * jnp.asarray([1.0, -1.0, -1.0, -1.0], q0.dtype)
+  return _quat_rotate(inverse, kin0.site_xpos[spec.site_id] - data0.mocap_pos[spec.mocap_id])
+
+
+def _mocap_control(data, command, ref_pos, offset, spec: CommandSpec):
+  """(new reference site position, substep(k, data) -> data with the k-th substep's mocap pose and ctrl)."""
+  i = spec.mocap_id
+  p_from, q_from = data.mocap_pos[i], data.mocap_quat[i]
   ref_pos = ref_pos + command[:3]
-  err, J = (ref_pos - site_pos) if spec.closed_loop else command[:3], jacp[:, dofs]
-  if spec.rotation:
-    ref_mat = Rotation.from_rotvec(command[3:6]).as_matrix() @ ref_mat
-    err_rot = Rotation.from_matrix(ref_mat @ site_mat.T).as_rotvec() if spec.closed_loop else command[3:6]
-    err, J = np.concatenate([err, err_rot]), np.concatenate([J, jacr[:, dofs]])
-  dq = J.T @ np.linalg.solve(J @ J.T + spec.damping ** 2 * np.eye(J.shape[0]), err)
-  q_target = np.clip(data.qpos[list(spec.arm_qpos_adr)] + dq, spec.arm_lower, spec.arm_upper)
-  data.ctrl[list(spec.arm_actuators)] = np.asarray(spec.arm_gear) * q_target
-  if spec.gripper_actuator >= 0:
-    data.ctrl[spec.gripper_actuator] = command[-1]
-  return ref_pos, ref_mat
+  w = command[3:6] if spec.rotation else jnp.zeros(3, command.dtype)  # world-frame rotation about the site
+  p_to = ref_pos - _quat_rotate(_quat_mul(_quat_exp(w), q_from), offset)
+  ctrl = data.ctrl if spec.gripper_actuator < 0 else data.ctrl.at[spec.gripper_actuator].set(command[-1])
 
+  def substep(k, d):
+    s = (k + 1.0) / spec.substeps
+    pos = d.mocap_pos.at[i].set(p_from + s * (p_to - p_from))
+    quat = d.mocap_quat.at[i].set(_quat_mul(_quat_exp(s * w), q_from))
+    return d.replace(mocap_pos=pos, mocap_quat=quat, ctrl=ctrl)
 
-def check_commands(commands, spec: CommandSpec, *, batched: bool) -> np.ndarray:
-  """Host-side validation: commands[T, width] (or [B, T, width]) of finite numbers."""
-  commands = np.asarray(commands)
-  layout = "[B, T, width]" if batched else "[T, width]"
-  if commands.ndim != (3 if batched else 2):
-    raise ValueError(f"commands: expected shape {layout}, got {commands.shape}")
-  if commands.shape[-1] != spec.width:
-    raise ValueError(f"commands: expected {spec.describe_width()}, got width {commands.shape[-1]}")
-  if commands.shape[-2] < 1 or (batched and commands.shape[0] < 1):
-    raise ValueError(f"commands: expected at least one candidate and T >= 1 frames, got shape {commands.shape}")
-  if not np.issubdtype(commands.dtype, np.number) or np.issubdtype(commands.dtype, np.complexfloating):
-    raise ValueError(f"commands: expected a real dtype, got {commands.dtype}")
-  bad = ~np.isfinite(commands)
-  if bad.any():
-    where = tuple(int(i) for i in np.argwhere(bad)[0])
-    raise ValueError(f"commands: expected finite values, got {commands[where]} at index {where}")
-  return commands
+  return ref_pos, substep
 
 
 # ----------------------------------------------------------------------------- command -> flow

@@ -1,17 +1,18 @@
-"""The forward-mode generator: `python -m hydra0_jax.generate` from a recorded window and from a command
-executed in MJX (each writes a readable MP4 of the expected frames and size), `load_run` against a direct
-Checkpointer restore, the scene rebuilt from an episode against its recorded video, and the errors of
-bad checkpoints, episode specs and command files.
+"""The forward-mode generator: `python -m hydra0_jax.generate` from a recorded window and from the README's
+command example executed in MJX (each writes a readable MP4 of the expected frames and size), a cloth scene
+refused up front, `load_run` against a direct Checkpointer restore, the scene rebuilt from an episode
+against its recorded video, and the errors of bad checkpoints, episode specs and command files.
 
 `trained_run` trains ONE tiny run through the train CLI per session (cached under pytest's base temp);
 tests/test_rollout.py and tests/test_notebook.py import it from here. Subprocesses share a persistent
-JAX compilation cache, so the notebook reuses what the --command CLI test compiled.
+JAX compilation cache, so the notebook reuses what the README's --command example compiled.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import shlex
 import subprocess
 import sys
 
@@ -105,19 +106,52 @@ def test_episode_cli_writes_the_panel_and_scores(trained_run, tmp_path):
     assert summary[f"epe_{pool}"] >= 0.0 and summary[f"floor_epe_{pool}"] >= 0.0
 
 
-def test_command_cli_runs_mjx_and_writes_the_overlay(trained_run, tmp_path):
-  spec = generate.command_episode(trained_run["root"])
-  scene = generate.rebuild_scene(spec)
-  command = tmp_path / "command.json"
-  command.write_text(json.dumps(generate.example_command(scene, frames=16)))
-  out = tmp_path / "command.mp4"
-  done = _generate(trained_run, "--out", str(out), "--command", str(command), "--episode",
-                   f"{spec.root}:{spec.episode_id}:{spec.camera}:{spec.window}")
+def _readme_command_example() -> tuple[list[str], dict]:
+  """The README's `--command` line (argv after `python -m hydra0_jax.generate`) and its cmd.json."""
+  with open(os.path.join(ROOT, "README.md")) as handle:
+    section = handle.read().split("## Forward prediction", 1)[1].split("\n## ", 1)[0]
+  line = next(text for text in section.splitlines() if text.startswith("python -m hydra0_jax.generate")
+              and "--command" in text)
+  example = json.loads(section.split("```json", 1)[1].split("```", 1)[0])
+  return shlex.split(line)[3:], example
+
+
+def test_readme_command_example_runs_mjx_and_writes_the_overlay(trained_run, tmp_path):
+  """Exactly the README's example (its argv and cmd.json; the demo's paths mapped onto the tiny run, whose
+  corpus is the demo's first episodes, and the run's sampler steps) through the CLI: ep000003, the handheld
+  gripper, moved through its mocap body in MJX."""
+  argv, example = _readme_command_example()
+  paths = {"runs/demo": trained_run["workdir"], "cmd.json": str(tmp_path / "cmd.json"),
+           "cmd.mp4": str(tmp_path / "cmd.mp4")}
+  argv = [paths.get(arg, arg.replace("runs/data/tiny", trained_run["root"])) for arg in argv]
+  (tmp_path / "cmd.json").write_text(json.dumps(example))
+  episode = argv[argv.index("--episode") + 1]
+  scene = generate.rebuild_scene(inference.parse_episode_spec(episode))
+  assert scene.embodiment.name == "handheld" and scene.embodiment.effectors[0].mocap_body  # what the README says
+  done = subprocess.run([sys.executable, "-m", "hydra0_jax.generate", *argv, "--num-steps", str(NUM_STEPS)],
+                        cwd=ROOT, env=subprocess_env(trained_run["cache"]), capture_output=True, text=True, timeout=600)
   assert done.returncode == 0, done.stderr[-3000:]
   summary = _summary(done.stdout)
-  frames, _ = video_io.read_video(out)
-  assert frames.shape == (17, 2 * scene.height, scene.width, 3)  # flow over the generated video, then clean
-  assert summary["candidates"] == 1 and summary["frames"] == 17 and summary["tracks"] >= 1
+  frames, _ = video_io.read_video(tmp_path / "cmd.mp4")
+  rows = len(example["commands"])
+  assert frames.shape == (rows + 1, 2 * scene.height, scene.width, 3)  # flow over the generated video, then clean
+  assert summary["candidates"] == 1 and summary["frames"] == rows + 1 and summary["tracks"] >= 1
+
+
+def test_unsupported_scene_is_refused_before_loading_or_compiling(trained_run, tmp_path, capsys):
+  """A cloth episode (flex, which MJX lacks): one error naming the episode, the feature and the route that
+  works, from main() before the run loads (the checkpoint named does not even exist)."""
+  root = trained_run["root"]
+  record = next(r for r in windows.read_index(root) if "cloth" in r["task_id"])
+  command = tmp_path / "cmd.json"
+  command.write_text(json.dumps({"mode": "ee_delta", "commands": [[0.0, 0.0, 0.0, 0.04]] * 4}))
+  argv = ["--checkpoint", str(tmp_path / "no_run"), "--episode", f"{root}:{record['episode_id']}", "--command",
+          str(command), "--out", str(tmp_path / "cmd.mp4")]
+  assert generate.main(argv) == 2
+  message = capsys.readouterr().err
+  assert f"{root}:{record['episode_id']}: scene: expected a scene MJX can simulate for --command" in message
+  assert "flex object(s)" in message and "without --command" in message and "no_run" not in message
+  assert not (tmp_path / "cmd.mp4").exists()
 
 
 def test_load_run_restores_the_trained_parameters(trained_run):
@@ -205,6 +239,10 @@ def test_bad_command_files_are_errors(trained_run, tmp_path):
             r"of 4 .*got T = 6"),
            ({"mode": "teleport", "commands": good["commands"]}, r"mode: expected one of"),
            ({"rows": []}, r"commands: expected a JSON object with 'commands'")]
+  handheld = generate.rebuild_scene(inference.parse_episode_spec(f"{trained_run['root']}:ep000003"))
+  with pytest.raises(ValueError, match=r"command: mode: expected 'ee_delta' for site 'umi_ee', which the mocap body "
+                                       r"'umi_target' moves .*use mode 'ee_delta'"):
+    generate.read_command({"mode": "joint", "commands": [[0.04]] * 4}, handheld)
   for record, message in cases:
     path = tmp_path / "bad.json"
     path.write_text(json.dumps(record))

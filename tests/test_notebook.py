@@ -19,13 +19,14 @@ NOTEBOOK = os.path.join(ROOT, "notebooks", "rollout.ipynb")
 
 
 def test_rollout_notebook_runs_and_shows_the_video(trained_run, tmp_path, monkeypatch):  # noqa: F811
-  # The kernel inherits this environment: one CPU device, the run, and the compilation cache the
-  # --command CLI test filled (same scene, shapes and steps: the notebook's jit is a cache hit).
+  # The kernel inherits this environment: one CPU device, the run, and the compilation cache the README's
+  # --command example test filled (same episode, scene, shapes and steps: the notebook's jit is a cache hit).
   for name, value in subprocess_env(trained_run["cache"]).items():
     monkeypatch.setenv(name, value)
   monkeypatch.delenv("XLA_FLAGS", raising=False)
   monkeypatch.setenv("HYDRA0_CHECKPOINT", trained_run["workdir"])
   monkeypatch.setenv("HYDRA0_NUM_STEPS", str(NUM_STEPS))
+  monkeypatch.setenv("HYDRA0_EPISODE", f"{trained_run['root']}:ep000003")  # the README's example episode
   notebook = nbformat.read(NOTEBOOK, as_version=4)
   assert not any(cell.get("outputs") for cell in notebook.cells if cell.cell_type == "code")  # stored clean
   NotebookClient(notebook, timeout=300, kernel_name="python3", resources={"metadata": {"path": ROOT}}).execute()

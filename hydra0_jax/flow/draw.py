@@ -71,10 +71,40 @@ def features_to_rgb(features, size: tuple[int, int], *, lo: float = -1.0, hi: fl
   return np.stack([cv2.resize((f * 255).astype(np.uint8), size, interpolation=cv2.INTER_NEAREST) for f in features])
 
 
+# Captions: text height (cap height) ~ 1/10 of the frame height, never below LABEL_MIN_PX, so a 64-pixel
+# frame keeps most of its content and a 480p one still shows a readable label.
+LABEL_HEIGHT = 0.1
+LABEL_MIN_PX = 7
+_FONT = cv2.FONT_HERSHEY_SIMPLEX
+
+
+def label_layout(text: str, height: int, width: int):
+  """(text, font scale, thickness, (x, y) baseline origin) of a caption scaled to a height x width frame:
+  truncated with "..." where it is wider than the frame less its margins; None where not even "..." fits."""
+  cap = max(LABEL_MIN_PX, LABEL_HEIGHT * height)
+  scale = cap / cv2.getTextSize("A", _FONT, 1.0, 1)[0][1]
+  thickness = max(1, int(round(scale)))
+  margin = max(2, int(round(0.03 * height)))
+  room = width - 2 * margin - 2  # the outline adds a pixel on each side
+  fits = lambda t: cv2.getTextSize(t, _FONT, scale, thickness)[0][0] <= room  # noqa: E731
+  shown = text
+  while shown and not fits(shown if shown == text else shown + "..."):
+    shown = shown[:-1].rstrip()
+  shown = shown if shown == text else (shown + "..." if shown else "")  # "..." alone says nothing
+  if not shown or not fits(shown):
+    return None
+  return shown, scale, thickness, (margin + 1, margin + int(round(cap)) + 1)
+
+
 def label(frames, text: str) -> np.ndarray:
-  """Writes a caption in the top-left corner of every frame."""
+  """Writes a caption in the top-left corner of every frame [T, H, W, 3]: white with a dark outline, its
+  size scaled to the frame (`label_layout`: ~1/10 of the height, truncated with "..." to the width)."""
   out = np.asarray(frames).copy()
+  layout = label_layout(str(text), out.shape[1], out.shape[2]) if out.ndim == 4 else None
+  if layout is None:
+    return out
+  shown, scale, thickness, origin = layout
   for f in out:
-    cv2.putText(f, text, (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 3, cv2.LINE_AA)
-    cv2.putText(f, text, (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
+    cv2.putText(f, shown, origin, _FONT, scale, (0, 0, 0), thickness + 2, cv2.LINE_AA)
+    cv2.putText(f, shown, origin, _FONT, scale, (255, 255, 255), thickness, cv2.LINE_AA)
   return out

@@ -1,6 +1,7 @@
 """Tests for hydra0_jax.eval.panels: the rows are the inputs where they should be (exactly), the flow
 overlay changes only pixels near drawn points and paints them in their category's colour, labels stay
-in their corner, grids and timelines slice back into their parts, and an MP4 round trip reads back."""
+in their corner and scale to the frame (a bounded part of a 64-pixel frame, still drawn at 480p), grids and
+timelines slice back into their parts, and an MP4 round trip reads back."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ import pytest
 
 from hydra0_jax.data.video_io import read_video
 from hydra0_jax.eval import panels
+from hydra0_jax.flow import draw
 from hydra0_jax.flow.draw import CATEGORY_RGB
 from hydra0_jax.flow.tracks import EMBODIMENT, OBJECT, SCENE
 
@@ -87,6 +89,49 @@ def test_panel_labels_stay_in_their_corner():
   assert ((rows % H) < 24).all()  # the caption sits in the top band of its row
   with pytest.raises(ValueError, match=r"labels: expected 3 strings \(one per row\), got \['a', 'b'\]"):
     panels.panel(gt, generated, tracks, visible, category, labels=("a", "b"))
+
+
+CAPTION = "the handheld gripper picks up the blue block and places it to the right"
+
+
+def _painted(height, width, text):
+  """[H, W] bool: the pixels `draw.label` changes on a mid-grey frame of that size."""
+  frame = np.full((1, height, width, 3), 128, np.uint8)
+  return (draw.label(frame, text) != frame).any(axis=(0, -1))
+
+
+@pytest.mark.parametrize("text", [*panels.ROW_LABELS, CAPTION])
+def test_label_is_a_bounded_part_of_a_64_pixel_frame(text):
+  painted = _painted(64, 64, text)
+  rows, cols = np.nonzero(painted)
+  assert 0.01 < painted.mean() < 0.1  # drawn, and at most a tenth of the frame's pixels
+  assert rows.max() < 16 and rows.max() - rows.min() + 1 <= 12  # a band of at most 12 of the 64 rows at the top
+  assert cols.min() >= 1 and cols.max() <= 62  # inside the frame: a long caption is truncated, not clipped
+  shown = draw.label_layout(text, 64, 64)[0]
+  assert shown == text or (shown.endswith("...") and text.startswith(shown[:-3]) and len(shown) < len(text))
+
+
+def test_label_scales_up_and_stays_drawn_at_480p():
+  for width in (640, 854):
+    painted = _painted(480, width, "ground truth")
+    rows = np.flatnonzero(painted.any(axis=1))
+    assert draw.label_layout("ground truth", 480, width)[0] == "ground truth"  # fits whole
+    assert 0.06 * 480 <= rows.max() - rows.min() + 1 <= 0.2 * 480  # ~1/10 of the height, not a 64-px size
+    assert painted.mean() < 0.05
+  long = draw.label_layout(CAPTION, 480, 640)[0]
+  assert long.endswith("...") and len(long) > 12  # truncated to the width, most of it still shown
+  assert draw.label_layout("flow", 4, 4) is None and not _painted(4, 4, "flow").any()  # too small: left clean
+
+
+def test_panel_labels_of_a_64_pixel_frame_leave_its_content():
+  gt, generated = _videos(2)
+  gt, generated = (np.ascontiguousarray(np.pad(v, ((0, 0), (0, 64 - H), (0, 0), (0, 0)))) for v in (gt, generated))
+  tracks, visible, category = _flow()
+  visible[:] = False
+  plain = panels.panel(gt, generated, tracks, visible, category)
+  out = panels.panel(gt, generated, tracks, visible, category, labels=panels.ROW_LABELS)
+  changed = (out != plain).any(axis=(0, -1)).reshape(3, 64, W)
+  assert all(0.0 < row.mean() < 0.1 for row in changed)
 
 
 def test_grid_timeline_and_to_uint8():

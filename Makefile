@@ -54,9 +54,13 @@ demo: install
 flow-demo: install
 	$(BIN)/python -m hydra0_jax.flow_demo --out runs/flow_demo
 
+# Two pytest-xdist workers (the CI machine's 2 cores), each test file on one worker so its module fixtures
+# are built once; `make test TEST_WORKERS=0` runs in one process.
+TEST_WORKERS ?= 2
 test: install test-sysdeps $(ROBOSUITE_SUBSET)
 	HYDRA0_ROBOT_ASSETS=$${HYDRA0_ROBOT_ASSETS:-$(VENV)/robot-assets} \
-	HYDRA0_METRIC_ASSETS=$${HYDRA0_METRIC_ASSETS:-$(VENV)/metric-assets} $(BIN)/python -m pytest -q --durations=30 tests
+	HYDRA0_METRIC_ASSETS=$${HYDRA0_METRIC_ASSETS:-$(VENV)/metric-assets} $(BIN)/python -m pytest -q --durations=30 \
+	  -n $(TEST_WORKERS) --dist loadfile tests
 
 bench-flow: install
 	$(BIN)/python -m hydra0_jax.bench flow

@@ -17,12 +17,16 @@ import pytest  # noqa: E402
 @pytest.fixture(scope="session")
 def tiny_corpus(tmp_path_factory):
   """The built-in `tiny` corpus as the training CLI generates it by default (8 episodes, seed 0, one
-  worker), generated once per session. Tests copy it (tiny_run.copy_corpus) instead of each generating
+  worker), generated once per session (once for both pytest-xdist workers). Tests copy it (tiny_run.copy_corpus) instead of each generating
   the same episodes again; the copy has no window index, so every run builds its own."""
+  import tiny_run  # noqa: PLC0415
+
   from hydra0_jax.data.synth import generate  # noqa: PLC0415
 
-  root = tmp_path_factory.getbasetemp() / "tiny_corpus"
-  generate.generate(root, "tiny", 8, seed=0, workers=1, progress=False)  # skips finished episodes
+  base = tiny_run.shared_base(tmp_path_factory)
+  root = base / "tiny_corpus"
+  with tiny_run.locked(base / "tiny_corpus.lock"):
+    generate.generate(root, "tiny", 8, seed=0, workers=1, progress=False)  # skips finished episodes
   return root
 
 

@@ -41,15 +41,16 @@ SETTINGS = {"data.window": 17, "data.floor_px": 10.0, "data.filters": ("frozen_g
 @pytest.fixture(scope="module")
 def trained_run(tmp_path_factory, tiny_corpus):
   """{"workdir", "root", "cache"}: a tiny side-input run (6 steps, checkpoints at 3 and 6), trained once."""
-  base = tmp_path_factory.getbasetemp()
+  base = tiny_run.shared_base(tmp_path_factory)  # one run for every module (and xdist worker) that uses it
   run = {"workdir": str(base / "generate_run"), "root": str(base / "generate_data"), "cache": str(base / "jax_cache")}
-  if not os.path.exists(os.path.join(run["workdir"], "summary.json")):
-    if not os.path.exists(run["root"]):
-      tiny_run.copy_corpus(tiny_corpus, run["root"])
-    config = tiny_run.write_config(base / "generate_config.py", run["workdir"], run["root"], SETTINGS)
-    done = subprocess.run([sys.executable, "-m", "hydra0_jax.train", f"--config={config}"], cwd=ROOT,
-                          env=subprocess_env(run["cache"]), capture_output=True, text=True, timeout=600)
-    assert done.returncode == 0, done.stderr[-3000:]
+  with tiny_run.locked(base / "generate_run.lock"):
+    if not os.path.exists(os.path.join(run["workdir"], "summary.json")):
+      if not os.path.exists(run["root"]):
+        tiny_run.copy_corpus(tiny_corpus, run["root"])
+      config = tiny_run.write_config(base / "generate_config.py", run["workdir"], run["root"], SETTINGS)
+      done = subprocess.run([sys.executable, "-m", "hydra0_jax.train", f"--config={config}"], cwd=ROOT,
+                            env=subprocess_env(run["cache"]), capture_output=True, text=True, timeout=600)
+      assert done.returncode == 0, done.stderr[-3000:]
   return run
 
 

@@ -3,8 +3,31 @@ config-file writer over common settings, and the environment of the subprocesses
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import os
+import pathlib
 import shutil
+
+def shared_base(tmp_path_factory) -> pathlib.Path:
+  """A temporary folder every test process of this session sees: the base temp folder, or under pytest-xdist
+  (`make test` runs two workers) the folder above the workers' own, so what one worker built (the tiny corpus,
+  the shared tiny run) the other reuses instead of building it again."""
+  base = tmp_path_factory.getbasetemp()
+  return base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
+
+
+@contextlib.contextmanager
+def locked(path):
+  """Holds an exclusive lock on the file `path` (created) while the block runs: one worker builds, the other
+  waits and then finds it built."""
+  with open(path, "a") as handle:
+    fcntl.flock(handle, fcntl.LOCK_EX)
+    try:
+      yield
+    finally:
+      fcntl.flock(handle, fcntl.LOCK_UN)
+
 
 # XLA options for the trainer's jits (train.compiler_options) in tests: the same numerics, compiles ~3x faster on
 # CPU. Only where the program is a tiny model's train step: the MJX and tracker programs compute, and run slower.

@@ -69,3 +69,11 @@ def test_the_checker_sees_lazy_and_relative_imports(tmp_path, monkeypatch):
                     "  from ..models import dit\n")
   monkeypatch.setattr(__import__(__name__), "PACKAGE", fake)
   assert _imports(module) == {"flow", "data", "models"}
+
+
+def test_test_file_names_are_unique():
+  # The tests folders are not packages, so pytest imports each file by its base name: two files of one name
+  # (tests/test_x.py and tests/models/test_x.py) cannot both be collected in one run.
+  tests = pathlib.Path(__file__).resolve().parent
+  names = [p.name for p in tests.rglob("test_*.py")]
+  assert sorted({n for n in names if names.count(n) > 1}) == []

@@ -4,7 +4,7 @@
 #   launch/local.sh N --config configs/NAME.py [--config.key=value ...]
 #
 # Process i gets HYDRA0_COORDINATOR=localhost:PORT, HYDRA0_NUM_PROCESSES=N, HYDRA0_PROCESS_ID=i (read by
-# hydra0_jax.parallel.initialize_distributed) and writes LOG_DIR/process_i.log. If one process fails,
+# hydra0_jax.distributed.initialize_distributed) and writes LOG_DIR/process_i.log. If one process fails,
 # the others are stopped and the script exits with its status. See launch/README.md.
 #
 # Variables (all optional):

@@ -13,7 +13,7 @@
 #
 # The coordinator is the first node of SLURM_JOB_NODELIST (scontrol show hostnames); srun starts
 # launch/slurm_run.sh once per task, which sets the HYDRA0_* variables of
-# hydra0_jax.parallel.initialize_distributed and runs the train CLI. See launch/README.md.
+# hydra0_jax.distributed.initialize_distributed and runs the train CLI. See launch/README.md.
 #
 # Variables: PROCS_PER (gpu | host, default gpu), PORT (coordinator port, default from the job id),
 # REPO (the checkout, default the submit directory), GPUS_PER_NODE (default SLURM_GPUS_ON_NODE).

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # One process of launch/slurm_gpu.sbatch (srun runs this once per task): the HYDRA0_* variables of
-# hydra0_jax.parallel.initialize_distributed from SLURM's, then the train CLI with the job's arguments.
+# hydra0_jax.distributed.initialize_distributed from SLURM's, then the train CLI with the job's arguments.
 #
 # PROCS_PER=gpu: this process drives one GPU (HYDRA0_LOCAL_DEVICE_IDS=SLURM_LOCALID, or 0 when SLURM
 # already restricted CUDA_VISIBLE_DEVICES to one GPU); PROCS_PER=host: all GPUS_PER_NODE GPUs of the node.

@@ -4,7 +4,7 @@
         python tests/distributed_worker.py            # one of the processes (2 CPU devices each)
     python tests/distributed_worker.py --reference    # one process, one device, nothing sharded
 
-`parallel.initialize_distributed()` starts `jax.distributed` from the HYDRA0_* variables (what
+`distributed.initialize_distributed()` starts `jax.distributed` from the HYDRA0_* variables (what
 launch/local.sh sets). Over the global mesh (data=2, fsdp=2 on 4 devices, preset "fsdp") the worker
 computes (a) a global reduction and a matmul with the batch fed per process by
 `global_batch_from_local` and the weight fsdp-sharded, (b) two LoRA train steps of a tiny DiT with
@@ -34,7 +34,7 @@ import optax  # noqa: E402
 from flax import nnx  # noqa: E402
 from jax.sharding import NamedSharding, PartitionSpec as P  # noqa: E402
 
-from hydra0_jax import parallel  # noqa: E402
+from hydra0_jax import distributed, parallel  # noqa: E402
 from hydra0_jax.diffusion import schedule  # noqa: E402
 from hydra0_jax.models import dit, lora  # noqa: E402
 from hydra0_jax.models.configs import DiTConfig  # noqa: E402
@@ -102,7 +102,7 @@ def local_rows(sharding, shape) -> slice:
 
 
 def main():
-  summary = parallel.initialize_distributed("none" if REFERENCE else "auto")
+  summary = distributed.initialize_distributed("none" if REFERENCE else "auto")
   if "--quick" in sys.argv:  # launcher smoke test: the initialised topology only
     print(json.dumps({"summary": summary, "args": sys.argv[1:]}), flush=True)
     return

@@ -19,7 +19,7 @@ import pytest
 from flax import nnx
 from jax.sharding import NamedSharding, PartitionSpec as P
 
-from hydra0_jax import parallel
+from hydra0_jax import distributed, parallel
 from hydra0_jax.diffusion import schedule
 from hydra0_jax.models import conditioning, configs, dit, kv_cache, layers, lora
 from hydra0_jax.models.configs import DiTConfig
@@ -380,7 +380,7 @@ def fake_init(monkeypatch):
 def test_initialize_distributed_auto_detection(fake_init, monkeypatch, env, mode, expected):
   for name, value in env.items():
     monkeypatch.setenv(name, value)
-  summary = parallel.initialize_distributed()
+  summary = distributed.initialize_distributed()
   assert summary["mode"] == mode
   assert fake_init == ([] if expected is None else [expected])
   assert summary["process_count"] == jax.process_count() and summary["global_devices"] == jax.device_count()
@@ -388,7 +388,7 @@ def test_initialize_distributed_auto_detection(fake_init, monkeypatch, env, mode
 
 def test_initialize_distributed_explicit_arguments_win(fake_init, monkeypatch):
   monkeypatch.setenv("HYDRA0_COORDINATOR", "env:1")
-  parallel.initialize_distributed("explicit", coordinator="arg:2", num_processes=2, process_id=1,
+  distributed.initialize_distributed("explicit", coordinator="arg:2", num_processes=2, process_id=1,
                                   local_device_ids=0)
   assert fake_init == [dict(coordinator_address="arg:2", num_processes=2, process_id=1,
                             local_device_ids=[0])]
@@ -412,11 +412,11 @@ def test_initialize_distributed_errors(fake_init, monkeypatch, mode, env, match)
   for name, value in env.items():
     monkeypatch.setenv(name, value)
   with pytest.raises(ValueError, match=match):
-    parallel.initialize_distributed(mode)
+    distributed.initialize_distributed(mode)
   assert fake_init == []
 
 
 def test_initialize_distributed_twice_is_a_no_op(fake_init, monkeypatch):
   monkeypatch.setattr(jax.distributed, "is_initialized", lambda: True)
   monkeypatch.setenv("HYDRA0_DISTRIBUTED", "tpu")
-  assert parallel.initialize_distributed()["mode"] == "tpu" and fake_init == []
+  assert distributed.initialize_distributed()["mode"] == "tpu" and fake_init == []

@@ -37,7 +37,7 @@ def base_config() -> ml_collections.ConfigDict:
   # fresh data order), its EMA when init_from_ema and it kept one: the causal stage from the bidirectional run.
   c.init_from = ""
   c.init_from_ema = True
-  c.distributed = "auto"  # parallel.initialize_distributed mode: auto | none | slurm | tpu | explicit
+  c.distributed = "auto"  # distributed.initialize_distributed mode: auto | none | slurm | tpu | explicit
   # What the run trains: "flow" (the world model, bidirectional or causal: flow matching, paper §2.2-2.3),
   # "dmd" (the few-step causal student by self-forcing DMD2, §2.3 / distill/dmd.py; init_from the causal run) or
   # "wam" (the world action model: object-flow condition, action and state heads, §2.4 / train/wam.py; init_from

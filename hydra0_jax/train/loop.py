@@ -30,6 +30,7 @@ import jax
 import numpy as np
 
 from hydra0_jax import checkpoint, parallel
+from hydra0_jax import distributed as distributed_lib
 from hydra0_jax import resume as resume_lib
 from hydra0_jax.data import pipeline
 from hydra0_jax.files import write_json
@@ -282,7 +283,7 @@ def run(c) -> dict:
   started = time.time()
   workdir = os.path.abspath(c.workdir)
   # 1. mesh
-  distributed = parallel.initialize_distributed(c.distributed)
+  distributed = distributed_lib.initialize_distributed(c.distributed)
   job = build_job(c)
   _log0(f"devices: {jax.device_count()} ({jax.devices()[0].platform}), processes: {jax.process_count()}, mesh "
         f"{dict(job.mesh.shape)}, preset {c.mesh.preset}")

@@ -17,8 +17,9 @@ import pytest  # noqa: E402
 @pytest.fixture(scope="session")
 def tiny_corpus(tmp_path_factory):
   """The built-in `tiny` corpus as the training CLI generates it by default (8 episodes, seed 0, one
-  worker), generated once per session (once for both pytest-xdist workers). Tests copy it (tiny_run.copy_corpus) instead of each generating
-  the same episodes again; the copy has no window index, so every run builds its own."""
+  worker), generated once per session (once for both pytest-xdist workers). Tests copy it
+  (tiny_run.copy_corpus) instead of each generating the same episodes again; the copy has no window index,
+  so every run builds its own."""
   import tiny_run  # noqa: PLC0415
 
   from hydra0_jax.data.synth import generate  # noqa: PLC0415

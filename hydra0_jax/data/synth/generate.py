@@ -195,10 +195,13 @@ def choose(rng: np.random.Generator, embodiment: str | None, task: str | None) -
 
 
 def episode_scene(preset: Preset | str, seed: int, index: int, *, embodiment: str | None = None,
-                  task: str | None = None):
+                  task: str | None = None, workspace=None):
   """The scene of episode `index`: (rng after the scene draws, embodiment name, task, Embodiment,
   object specs, model, data at home). The first draws of the episode's generator; tests rebuild the
-  model with it to interpret stored segmentation (geom ids)."""
+  model with it to interpret stored segmentation (geom ids). workspace: ((x0, x1), (y0, y1)) the objects
+  are placed in (None: the embodiment's). With the embodiment and task given, the same (seed, index,
+  workspace) gives every single-effector embodiment the same objects, appearance and cameras (the
+  inverse-control pairing, eval/inverse_scenes.py)."""
   preset = get_preset(preset) if isinstance(preset, str) else preset
   rng = episode_rng(seed, index)
   name, drawn = choose(rng, embodiment, task)
@@ -210,9 +213,9 @@ def episode_scene(preset: Preset | str, seed: int, index: int, *, embodiment: st
   if task in deformables.TASKS:
     if not deformables.supports(emb):
       raise ValueError(f"task: {task!r} needs parallel grippers; embodiment {name!r} has none")
-    specs = deformables.random_deformable(rng, task, emb.workspace)
+    specs = deformables.random_deformable(rng, task, emb.workspace if workspace is None else workspace)
   else:
-    specs = obj_lib.random_objects(rng, int(rng.integers(1, 4)), emb.workspace)
+    specs = obj_lib.random_objects(rng, int(rng.integers(1, 4)), emb.workspace if workspace is None else workspace)
   model, data = build(emb, specs, rng, preset.external_cameras)
   return rng, name, task, emb, specs, model, data
 
@@ -248,20 +251,22 @@ class Simulated:
 
 
 def simulate_episode(preset: Preset | str, seed: int, index: int, *, embodiment: str | None = None,
-                     task: str | None = None, skill: float | None = None, policy=None) -> Simulated:
+                     task: str | None = None, skill: float | None = None, policy=None, workspace=None) -> Simulated:
   """Builds episode `index`'s scene, plans its task and simulates it (no rendering).
 
   skill: the plan's skill in [0, 1] (1: no waypoint noise); None draws it (the corpus). policy: None (the
   scripted plan), or a callable `policy(plan, context) -> plan-like` (eval/policies.py) that returns what
   the robot executes instead, anything with the plan's fields and `at(time) -> (position, grip)`; context
   is a dict (rng of its own, embodiment, start sites, objects, duration, fps, frames). The success
-  predicate judges the executed episode against the scripted plan's task and goal."""
+  predicate judges the executed episode against the scripted plan's task and goal. workspace: where the
+  objects are placed (`episode_scene`)."""
   import mujoco
 
   from hydra0_jax.flow import kinematic
 
   preset = get_preset(preset) if isinstance(preset, str) else preset
-  rng, name, task, emb, specs, model, data = episode_scene(preset, seed, index, embodiment=embodiment, task=task)
+  rng, name, task, emb, specs, model, data = episode_scene(preset, seed, index, embodiment=embodiment, task=task,
+                                                          workspace=workspace)
   controller = task_lib.Controller(model, emb)
   sites = place_effectors(rng, controller, data)
   duration = (preset.num_frames - 1) / FPS

@@ -5,4 +5,5 @@ features (`fvd`) and FID on Inception-v3 pool features (`fid`), both through the
 the qualitative panels of the paper's figures (`panels`), paired run comparisons (`compare`), the results
 table (`report`), the evaluation entry point `python -m hydra0_jax.eval` (`runner`, with its page `html`
 and training curves `plots`) and policy
-evaluation in the world model (`policy`, `policies`, `judge`, `policy_stats`)."""
+evaluation in the world model (`policy`, `policies`, `judge`, `policy_stats`), and inverse control with the
+world action model (`inverse`, `inverse_scenes`)."""

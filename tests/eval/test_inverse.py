@@ -164,3 +164,21 @@ def test_cli_end_to_end_on_a_tiny_wam_with_resume(tmp_path, monkeypatch):
   assert prepared == ["pick_place-e001"]
   assert os.stat(out / "episodes" / "push-e000.json").st_mtime_ns == before
   assert [json.loads(line) for line in open(out / "inverse.jsonl")][:3] == records[:3]
+
+
+def test_summary_rates_and_intervals_against_scipy():
+  from scipy.stats import binomtest
+
+  rng = np.random.default_rng(3)
+  records = [dict(task=t, **{m: bool(rng.random() < p) for m, p in zip(inverse.METHODS, (0.3, 0.9, 0.1))})
+             for t in ("push", "pick_place") for _ in range(7)]
+  rows = inverse.summarise(records, ["push", "pick_place"])["rows"]
+  assert [(r["task"], r["method"]) for r in rows] == [(t, m) for t in ("push", "pick_place", "all")
+                                                      for m in inverse.METHODS]
+  for r in rows:
+    mine = [x[r["method"]] for x in records if r["task"] in ("all", x["task"])]
+    assert (r["successes"], r["trials"]) == (sum(mine), len(mine))
+    ci = binomtest(sum(mine), len(mine)).proportion_ci(confidence_level=0.95, method="wilson")
+    np.testing.assert_allclose(r["wilson"], [ci.low, ci.high], atol=1e-9)
+  table = inverse.markdown(dict(demo_embodiment="handheld", robot="arm7", step=0, summary={"rows": rows}))
+  assert table.count("\n| ") == len(rows) + 1

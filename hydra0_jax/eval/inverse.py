@@ -230,7 +230,7 @@ def run(loaded, pairs, out: str, *, seed: int, demo: str, robot: str, batch: int
     inputs = inference.replicated(job.mesh, inputs)
     actions, _, video = jax.device_get(fn(loaded.params, inputs["first_frame"], inputs["tracks"], inputs["visible"],
                                           inputs["category"], inputs["context"],
-                                          jax.random.fold_in(key, begin)))
+                                          jax.random.fold_in(key, group[0]["pair"].index)))
     for k, prep in enumerate(group):
       done[prep["pair"].episode_id] = finish(prep, np.asarray(actions[k], np.float64), np.asarray(video[k]),
                                              preset=preset, size=size, step=loaded.step, folder=out,

@@ -130,11 +130,11 @@ def _wam_run(workdir):
   return mean
 
 
-def test_cli_end_to_end_on_a_tiny_wam_with_resume(tmp_path, monkeypatch):
+def test_cli_end_to_end_on_a_tiny_wam_with_resume(tmp_path, monkeypatch, compile_cache):
   run, out = tmp_path / "wam", tmp_path / "inverse"
   mean = _wam_run(run)
   argv = ["--checkpoint", str(run), "--out", str(out), "--tasks", "push,pick_place", "--episodes", "2",
-          "--batch", "4", "--seed", "11", "--no-progress"]
+          "--batch", "4", "--seed", "11", "--devices", "1", "--no-progress"]
   assert inverse.main(argv) == 0
   records = [json.loads(line) for line in open(out / "inverse.jsonl")]
   assert [r["episode_id"] for r in records] == ["push-e000", "push-e001", "pick_place-e000", "pick_place-e001"]

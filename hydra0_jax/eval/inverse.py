@@ -244,11 +244,12 @@ def run(loaded, pairs, out: str, *, seed: int, demo: str, robot: str, batch: int
 
 
 def summarise(records, tasks) -> dict:
-  """{"rows": [{task, method, successes, trials, rate, wilson, jeffreys}], tasks "all" included}."""
+  """{"rows": [{task, method, successes, trials, rate, wilson, jeffreys}]}: every task and "all", every method
+and the demonstrations' own success (method "demo_success")."""
   rows = []
   for task in list(tasks) + ["all"]:
     mine = [r for r in records if task in ("all", r["task"])]
-    for method in METHODS:
+    for method in METHODS + ("demo_success",):  # the demonstrator's own success: how good the desired flow is
       s, n = sum(bool(r[method]) for r in mine), len(mine)
       rows.append(dict(task=task, method=method, successes=s, trials=n, rate=s / n if n else None,
                        wilson=list(stats.wilson_interval(s, n)), jeffreys=list(stats.beta_interval(s, n))))

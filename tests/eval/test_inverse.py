@@ -170,11 +170,11 @@ def test_summary_rates_and_intervals_against_scipy():
   from scipy.stats import binomtest
 
   rng = np.random.default_rng(3)
-  records = [dict(task=t, **{m: bool(rng.random() < p) for m, p in zip(inverse.METHODS, (0.3, 0.9, 0.1))})
+  methods = inverse.METHODS + ("demo_success",)
+  records = [dict(task=t, **{m: bool(rng.random() < p) for m, p in zip(methods, (0.3, 0.9, 0.1, 0.8))})
              for t in ("push", "pick_place") for _ in range(7)]
   rows = inverse.summarise(records, ["push", "pick_place"])["rows"]
-  assert [(r["task"], r["method"]) for r in rows] == [(t, m) for t in ("push", "pick_place", "all")
-                                                      for m in inverse.METHODS]
+  assert [(r["task"], r["method"]) for r in rows] == [(t, m) for t in ("push", "pick_place", "all") for m in methods]
   for r in rows:
     mine = [x[r["method"]] for x in records if r["task"] in ("all", x["task"])]
     assert (r["successes"], r["trials"]) == (sum(mine), len(mine))

@@ -4,7 +4,7 @@
 
   python -m hydra0_jax.eval.inverse --checkpoint RUN --out DIR [--tasks push,pick_place] [--episodes 20]
       [--demo-embodiment handheld] [--robot arm7] [--seed 2000003] [--batch 4] [--num-steps N] [--step N]
-      [--num-tracks 128] [--devices N] [--no-video] [--no-progress]
+      [--num-tracks 128] [--workers N] [--devices N] [--no-video] [--no-progress]
 
 Per task and episode k (scene index task_number * 10_000 + k of `--seed`, which must not be the training
 corpus' seed):
@@ -30,6 +30,7 @@ robot's first frame | generated robot video | executed result).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import os
@@ -143,7 +144,13 @@ def prepare(pair: scenes.Pair, *, preset, seed: int, demo: str, robot: str, num_
   random = scenes.simulate(preset, seed, pair.index, pair.task, robot, robot, policy=policies.get("random"))
   return dict(pair=pair, camera=camera, demo_success=bool(demo_sim.success), demo_video=demo_video, tracks=tracks,
               visible=visible, category=category, start=start, frame0=frame0, caption=start.plan.caption,
-              expert=expert, random=random)
+              expert_success=bool(expert.success), expert_ctrl=expert.result["ctrl"],
+              random_success=bool(random.success))
+
+
+def _prepare_work(args) -> dict:
+  pair, options = args
+  return prepare(pair, **options)
 
 
 def fit_video(video, stored, size) -> np.ndarray:
@@ -171,10 +178,10 @@ def finish(prep: dict, actions, generated, *, preset, size, step: int, folder: s
   pair, start = prep["pair"], prep["start"]
   nu = start.model.nu
   executed = scenes.execute(start, actions)
-  expert_ctrl = prep["expert"].result["ctrl"]
+  expert_ctrl = prep["expert_ctrl"]
   record = dict(episode_id=pair.episode_id, task=pair.task, index=pair.index, camera=prep["camera"],
                 caption=prep["caption"], demo_success=prep["demo_success"], wam=executed["success"],
-                expert=bool(prep["expert"].success), random=bool(prep["random"].success),
+                expert=prep["expert_success"], random=prep["random_success"],
                 wam_goal_error_m=_goal_error(start, executed["object_xyz"]),
                 wam_ctrl_rmse_vs_expert=float(np.sqrt(np.mean(np.square(actions[:len(expert_ctrl), :nu]
                                                                          - expert_ctrl)))),
@@ -195,8 +202,11 @@ def finish(prep: dict, actions, generated, *, preset, size, step: int, folder: s
 
 
 def run(loaded, pairs, out: str, *, seed: int, demo: str, robot: str, batch: int = 4, num_steps: int | None = None,
-        num_tracks: int | None = None, progress: bool = True, write_video: bool = True, key_seed: int = 0) -> list:
-  """Every episode of `pairs` not yet recorded in OUT/episodes, in batches of `batch`; returns all records."""
+        num_tracks: int | None = None, progress: bool = True, write_video: bool = True, key_seed: int = 0,
+        workers: int = 1) -> list:
+  """Every episode of `pairs` not yet recorded in OUT/episodes, in batches of `batch`; returns all records.
+  workers > 1 simulates and renders the episodes (`prepare`) in that many spawned processes, in order, while
+  the accelerator works on the previous batch."""
   import jax
   from tqdm import tqdm
 
@@ -204,8 +214,8 @@ def run(loaded, pairs, out: str, *, seed: int, demo: str, robot: str, batch: int
   from hydra0_jax.train import config as config_lib
   from hydra0_jax.train import inference
 
-  if batch < 1:
-    raise ValueError(f"--batch: expected >= 1, got {batch}")
+  if batch < 1 or workers < 1:
+    raise ValueError(f"--batch / --workers: expected >= 1, got {batch} / {workers}")
   c, job = loaded.config, loaded.job
   preset = dataclasses.replace(generate.get_preset(str(c.data.generate_preset) or "small"),
                                num_frames=int(c.data.window))
@@ -220,9 +230,31 @@ def run(loaded, pairs, out: str, *, seed: int, demo: str, robot: str, batch: int
   fn = make_inverse(job.model, job.codec, settings)
   key = jax.random.key(key_seed)
   bar = tqdm(total=len(pairs), initial=len(done), desc="inverse control", unit="ep", disable=not progress)
-  for begin in range(0, len(todo), batch):
-    group = [prepare(p, preset=preset, seed=seed, demo=demo, robot=robot, num_tracks=num_tracks, size=size)
-             for p in todo[begin:begin + batch]]
+  options = dict(preset=preset, seed=seed, demo=demo, robot=robot, num_tracks=num_tracks, size=size)
+  with contextlib.ExitStack() as stack:
+    if workers > 1:
+      import multiprocessing
+
+      pool = stack.enter_context(multiprocessing.get_context("spawn").Pool(workers, initializer=generate._init_worker))
+      prepared = pool.imap(_prepare_work, [(p, options) for p in todo])  # in order, ahead of the consumer
+    else:
+      prepared = map(_prepare_work, [(p, options) for p in todo])
+    _batches(loaded, fn, key, prepared, len(todo), done, batch=batch, preset=preset, size=size, out=out,
+             write_video=write_video, bar=bar)
+  bar.close()
+  return [done[p.episode_id] for p in pairs]
+
+
+def _batches(loaded, fn, key, prepared, count: int, done: dict, *, batch, preset, size, out, write_video, bar):
+  import itertools
+
+  import jax
+
+  from hydra0_jax.train import inference
+
+  job = loaded.job
+  for _ in range(0, count, batch):
+    group = list(itertools.islice(prepared, batch))
     padded = group + [group[-1]] * (batch - len(group))  # one compiled shape; the padding is dropped
     inputs = dict(first_frame=np.stack([g["frame0"] for g in padded]), tracks=np.stack([g["tracks"] for g in padded]),
                   visible=np.stack([g["visible"] for g in padded]), category=np.stack([g["category"] for g in padded]),
@@ -236,8 +268,6 @@ def run(loaded, pairs, out: str, *, seed: int, demo: str, robot: str, batch: int
                                              preset=preset, size=size, step=loaded.step, folder=out,
                                              write_video=write_video)
       bar.update(1)
-  bar.close()
-  return [done[p.episode_id] for p in pairs]
 
 
 # ---------------------------------------------------------------------------------------------- report
@@ -285,6 +315,7 @@ def main(argv=None) -> int:
   parser.add_argument("--batch", type=int, default=4)
   parser.add_argument("--num-steps", type=int, default=None)
   parser.add_argument("--num-tracks", type=int, default=None, help="object tracks of the condition (default 128)")
+  parser.add_argument("--workers", type=int, default=1, help="processes that simulate and render the episodes")
   parser.add_argument("--no-ema", action="store_true")
   parser.add_argument("--devices", type=int, default=None)
   parser.add_argument("--no-video", action="store_true", help="skip the per-episode panels")
@@ -301,7 +332,7 @@ def main(argv=None) -> int:
   out = os.path.abspath(args.out)
   records = run(loaded, pairs, out, seed=args.seed, demo=args.demo_embodiment, robot=args.robot, batch=args.batch,
                 num_steps=args.num_steps, num_tracks=args.num_tracks, progress=not args.no_progress,
-                write_video=not args.no_video)
+                write_video=not args.no_video, workers=args.workers)
   report = dict(checkpoint=os.path.abspath(args.checkpoint), step=int(loaded.step), seed=int(args.seed), tasks=tasks,
                 episodes_per_task=int(args.episodes), demo_embodiment=args.demo_embodiment, robot=args.robot,
                 summary=summarise(records, tasks))

@@ -4,9 +4,11 @@
 [noise 48 | M 48 | g 1] = 97 input channels (zero rows added to the pretrained patch embedding), LoRA
 rank 64 on q, k, v, o and both FFN projections, the patch embedding trained; bf16 compute, fp32 LoRA
 and optimizer, the frozen base stored in bf16. 81-frame windows at 480 x 832 through the Wan2.2 VAE
-(21 x 30 x 52 latents, 48 channels). Needs `model.pretrained` (a diffusers WanTransformer3DModel
-directory of Wan2.2-TI2V-5B) and the Wan2.2 VAE or precomputed latents to train; builds
-abstractly anywhere:  python -m hydra0_jax.train --config configs/wan22_ti2v_5b.py --abstract 8
+(21 x 30 x 52 latents, 48 channels). Needs `model.pretrained` (Wan2.2-TI2V-5B: the official or diffusers
+download, or its `python -m hydra0_jax.convert` output), `model.codec_path` (the Wan2.2 VAE) and
+`model.text_embeddings` to train: README "Pretrained Wan weights" lists the commands, which
+tests/test_paper_path.py runs at tiny shapes; builds abstractly anywhere:
+python -m hydra0_jax.train --config configs/wan22_ti2v_5b.py --abstract 8
 """
 
 from hydra0_jax.train.config import base_config

@@ -40,7 +40,7 @@ import tiny_run  # noqa: E402
 torch = pytest.importorskip("torch")
 pytest.importorskip("diffusers")
 transformers = pytest.importorskip("transformers")
-tokenizers = pytest.importorskip("tokenizers")
+pytest.importorskip("tokenizers")
 safetensors_numpy = pytest.importorskip("safetensors.numpy")
 
 import convert_helpers as helpers  # noqa: E402

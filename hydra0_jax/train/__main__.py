@@ -2,7 +2,9 @@
 
 The config file's `get_config()` returns a locked `ml_collections.ConfigDict` (start from
 `hydra0_jax.train.config.base_config()`); `--config.section.key=value` overrides any key and a misspelt
-key is an error. The run writes into `config.workdir` and resumes there when restarted (loop.py).
+key is an error. The run writes into `config.workdir` and resumes there when restarted (loop.py). Relative
+paths of the config (`PATH_KEYS`, `data.roots`) are taken against the directory the command runs in and
+stored absolute, so `generate`, `eval` and a resume started elsewhere find the same files.
 `--abstract N` prints the memory plan of the config on N devices instead (train/plan.py).
 """
 
@@ -11,6 +13,25 @@ from __future__ import annotations
 import json
 import os
 import sys
+
+
+# The config's file paths; "" (unset) stays "".
+PATH_KEYS = ("workdir", "resume", "init_from", "model.pretrained", "model.codec_path", "model.text_embeddings",
+             "model.text_encoder_path", "model.text_tokenizer")
+
+
+def absolute_paths(c):
+  """`c` with the paths of PATH_KEYS and data.roots made absolute against the current directory (in place:
+  a locked ConfigDict still takes new values of its own keys); returns it."""
+  for key in PATH_KEYS:
+    node, name = c, key
+    if "." in key:
+      section, name = key.split(".")
+      node = c[section]
+    if name in node and isinstance(node[name], str) and node[name]:
+      node[name] = os.path.abspath(node[name])
+  c.data.roots = tuple(os.path.abspath(root) for root in c.data.roots)
+  return c
 
 
 def main(argv=None) -> int:
@@ -33,14 +54,15 @@ def main(argv=None) -> int:
   if flag_values.config is None:
     print("python -m hydra0_jax.train: --config: expected a config file such as configs/demo.py", file=sys.stderr)
     return 2
+  config = absolute_paths(flag_values.config)
   if flag_values.abstract:
     from hydra0_jax.train import plan  # noqa: PLC0415
 
-    print(json.dumps(plan.memory_report(flag_values.config, flag_values.abstract), indent=1))
+    print(json.dumps(plan.memory_report(config, flag_values.abstract), indent=1))
     return 0
   from hydra0_jax.train import loop  # noqa: PLC0415 (after flags: fast --help and errors)
 
-  summary = loop.run(flag_values.config)
+  summary = loop.run(config)
   import jax  # noqa: PLC0415
 
   if jax.process_index() == 0:

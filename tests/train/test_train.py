@@ -262,6 +262,21 @@ def test_misspelt_config_key_is_an_error(tmp_path):
   assert "dimm" in run.stderr
 
 
+def test_the_cli_stores_absolute_paths(tmp_path, monkeypatch):
+  # A run started with relative paths stores them absolute (against the directory the command ran in), so that
+  # generate / eval / a resume started elsewhere find the same files; unset paths stay unset.
+  from hydra0_jax.train import __main__ as train_cli  # noqa: PLC0415
+
+  c = config_lib.from_file(os.path.join(ROOT, "configs", "wan22_ti2v_5b.py"))
+  monkeypatch.chdir(tmp_path)
+  with c.unlocked():
+    c.model.codec_path, c.resume, c.data.roots = "ckpt/vae22", "", ("data/a", str(tmp_path / "b"))
+  c = train_cli.absolute_paths(c)
+  assert c.workdir == str(tmp_path / "runs" / "wan22_ti2v_5b") and c.model.codec_path == str(tmp_path / "ckpt/vae22")
+  assert c.model.text_embeddings == str(tmp_path / "data" / "corpus" / "umt5.npz") and c.resume == ""
+  assert c.data.roots == (str(tmp_path / "data" / "a"), str(tmp_path / "b"))
+
+
 def _lora_count(cfg: dit_configs.DiTConfig, rank: int) -> int:
   """Independent count: rank x (in + out) for q, k, v, o of both attentions and the two FFN layers."""
   d, f = cfg.dim, cfg.ffn_dim

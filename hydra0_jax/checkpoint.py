@@ -342,6 +342,20 @@ def _leaf_stats(x: jax.Array) -> jax.Array:
   return jnp.stack([jnp.sum(jnp.abs(x)), jnp.sum(x), jnp.sum(x * x), jnp.sum(x * w)])
 
 
+# Leaves up to this many elements are summed on the host in float64: one jitted reduction per leaf shape cost
+# more in compiles than the sums themselves for the small leaves (norms, biases, LoRA factors, tiny models).
+_HOST_STATS_MAX = 1 << 20
+
+
+def _stats(x) -> np.ndarray:
+  """`_leaf_stats` of one leaf: on the host for a small, fully addressable one, else on its devices."""
+  if int(np.prod(np.shape(x))) <= _HOST_STATS_MAX and getattr(x, "is_fully_addressable", True):
+    x = np.atleast_1d(np.asarray(x)).astype(np.float64)
+    w = (np.arange(x.shape[-1]) % 7 - 3).astype(np.float64)
+    return np.array([np.sum(np.abs(x)), np.sum(x), np.sum(x * x), np.sum(x * w)])
+  return np.asarray(_leaf_stats(x))
+
+
 def fingerprint(params, *, checked_leaves: int | None = None) -> dict:
   """{"leaves": path/shape/dtype of every leaf, "checksums": {path: 4 sums}} of every leaf (or of the
   `checked_leaves` largest): one reduction pass over the weights, cheap next to writing them, and it tells
@@ -355,7 +369,7 @@ def fingerprint(params, *, checked_leaves: int | None = None) -> dict:
   for i in chosen:
     names, _, value = leaves[i]
     value = jax.random.key_data(value) if _is_key(value.dtype) else value
-    checksums["/".join(names)] = [float(s) for s in np.asarray(_leaf_stats(value))]
+    checksums["/".join(names)] = [float(s) for s in _stats(value)]
   return {"format": _FORMAT, "leaves": [_entry(n, v) for n, _, v in leaves], "checksums": checksums}
 
 

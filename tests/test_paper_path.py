@@ -1,4 +1,4 @@
-"""The paper-scale path end to end at tiny shapes (issue 16 item 4): README.md's "Pretrained Wan weights"
+"""The paper-scale path end to end at tiny shapes: README.md's "Pretrained Wan weights"
 commands, exactly as written there, run as subprocesses on tiny random checkpoints in the released layouts, then
 the README's generate line on the trained run.
 

@@ -13,7 +13,7 @@ import tempfile
 import threading
 import zipfile
 import zlib
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -40,19 +40,39 @@ def require_keys(where: str, record, keys) -> None:
       fail(where, key, "a field of this name", f"fields {sorted(record)}")
 
 
-def write_text(path: str, text: str) -> None:
-  """Atomic text write: a temporary file in the same folder, fsynced, then renamed over `path`."""
-  fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=os.path.splitext(path)[1], dir=os.path.dirname(os.path.abspath(path)))
+def write_file(path: str, write: Callable, *, mode: str = "wb") -> None:
+  """Atomic write: `write(handle)` fills a temporary file in `path`'s folder (created), which is fsynced, made
+  readable like any other file (mkstemp makes it owner-only) and renamed over `path`; removed on failure."""
+  path = os.fspath(path)
+  folder = os.path.dirname(os.path.abspath(path))
+  os.makedirs(folder, exist_ok=True)
+  fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=os.path.splitext(path)[1], dir=folder)
   try:
-    with os.fdopen(fd, "w") as handle:
-      handle.write(text)
+    with os.fdopen(fd, mode) as handle:
+      write(handle)
       handle.flush()
       os.fsync(handle.fileno())
+    os.chmod(tmp, 0o644)
     os.replace(tmp, path)
   except BaseException:
     if os.path.exists(tmp):
       os.remove(tmp)
     raise
+
+
+def write_text(path: str, text: str) -> None:
+  """Atomic text write (`write_file`)."""
+  write_file(path, lambda handle: handle.write(text), mode="w")
+
+
+def write_npz(path: str, **arrays) -> None:
+  """Atomic uncompressed .npz write (`write_file`)."""
+  write_file(path, lambda handle: np.savez(handle, **arrays))
+
+
+def write_npy(path: str, array) -> None:
+  """Atomic .npy write (`write_file`)."""
+  write_file(path, lambda handle: np.save(handle, np.asarray(array)))
 
 
 def write_json(path: str, record: dict) -> None:

@@ -22,14 +22,13 @@ import argparse
 import json
 import os
 import sys
-import tempfile
 from collections.abc import Callable, Sequence
 
 import numpy as np
 
-from hydra0_jax.data import layout
-from hydra0_jax.files import fail, load_npz
 from hydra0_jax.convert.umt5 import load_text_encoder
+from hydra0_jax.data import layout
+from hydra0_jax.files import fail, load_npz, write_npz
 from hydra0_jax.models import umt5_text
 
 STORE_DTYPES = ("float32", "float16")
@@ -59,23 +58,6 @@ def unique(captions: Sequence[str]) -> list[str]:
 
 def partial_path(out: str) -> str:
   return out[:-len(".npz")] + ".partial.npz" if out.endswith(".npz") else out + ".partial.npz"
-
-
-def write_npz(path: str, **arrays) -> None:
-  """Atomic .npz write: a temporary file beside `path`, fsynced, then renamed over it."""
-  folder = os.path.dirname(os.path.abspath(path))
-  os.makedirs(folder, exist_ok=True)
-  fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".npz", dir=folder)
-  try:
-    with os.fdopen(fd, "wb") as handle:
-      np.savez(handle, **arrays)
-      handle.flush()
-      os.fsync(handle.fileno())
-    os.replace(tmp, path)
-  except BaseException:
-    if os.path.exists(tmp):
-      os.remove(tmp)
-    raise
 
 
 def _read_done(path: str, encoder: dict) -> dict[str, np.ndarray]:

@@ -12,7 +12,7 @@ import os
 
 import numpy as np
 
-from hydra0_jax.files import read_jsonl
+from hydra0_jax.files import read_jsonl, write_file
 
 # (metric key, label, its reference key or None): the panels, per split.
 CURVES = (("psnr", "PSNR (dB) ↑", "psnr_still"), ("ssim", "SSIM ↑", "ssim_still"), ("lpips", "LPIPS ↓", "lpips_still"),
@@ -63,11 +63,11 @@ def training_curves(runs, out: str) -> list[dict]:
     ax.set_xlabel("training step")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
-    os.makedirs(out, exist_ok=True)
-    tmp = os.path.join(out, ".tmp-" + filename)
-    fig.savefig(tmp, dpi=100, bbox_inches="tight", format="png")
-    plt.close(fig)
-    os.replace(tmp, os.path.join(out, filename))
+    try:
+      write_file(os.path.join(out, filename), lambda handle: fig.savefig(handle, dpi=100, bbox_inches="tight",
+                                                                         format="png"))
+    finally:
+      plt.close(fig)
     figures.append({"title": title, "path": os.path.join(os.path.basename(out), filename)})
 
   for split in SPLITS:

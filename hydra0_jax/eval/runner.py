@@ -55,13 +55,12 @@ from hydra0_jax import rollout as rollout_lib
 from hydra0_jax.data import pipeline
 from hydra0_jax.data.video_io import read_video, write_mp4
 from hydra0_jax.eval import frechet, html, panels, plots, report, tracking
-from hydra0_jax.eval.runner_state import (WINDOWS_FILE, Settings, append_lines, atomic_npy, atomic_npz,  # noqa: F401
-                                          check_settings, check_videos_from, parse_checkpoint, read_windows,
-                                          safe_name)
+from hydra0_jax.eval.runner_state import (WINDOWS_FILE, Settings, append_lines, check_settings,  # noqa: F401
+                                          check_videos_from, parse_checkpoint, read_windows, safe_name)
 from hydra0_jax.eval import fvd as fvd_lib
 from hydra0_jax.eval import lpips as lpips_lib
 from hydra0_jax.train import config as config_lib
-from hydra0_jax.files import fail, write_json, write_text
+from hydra0_jax.files import fail, write_json, write_npy, write_npz, write_text
 from hydra0_jax.train import evaluate, inference
 
 def cotracker_queries(flow: dict) -> np.ndarray:
@@ -170,7 +169,7 @@ class CheckpointEvaluation:
         os.makedirs(os.path.dirname(base), exist_ok=True)
         write_mp4(base + ".generated.mp4", generated[i], fps, lossless=True)
         write_mp4(base + ".gt.mp4", gt[i], fps, lossless=True)
-        atomic_npy(base + ".queries.npy", cotracker_queries(flows[i]))
+        write_npy(base + ".queries.npy", cotracker_queries(flows[i]))
 
   def _write_features(self, split: str, indices, batch, generated) -> None:
     """Each window's I3D logits (generated, ground truth, still) for the split's FVD at the end."""
@@ -181,7 +180,7 @@ class CheckpointEvaluation:
                 (("generated", generated[i]), ("gt", gt[i]), ("still", still))}
       path = os.path.join(self.folder, "features", split, f"{index:04d}.npz")
       os.makedirs(os.path.dirname(path), exist_ok=True)
-      atomic_npz(path, arrays)
+      write_npz(path, **arrays)
 
   def run(self) -> dict:
     s, c = self.settings, self.config

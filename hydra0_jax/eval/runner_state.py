@@ -1,13 +1,11 @@
 """The state of an evaluation folder (eval/runner.py): its settings and the check on resume, the per-window
-lines appended one batch at a time, and the atomic writes of its arrays."""
+lines appended one batch at a time."""
 
 from __future__ import annotations
 
 import dataclasses
 import json
 import os
-
-import numpy as np
 
 from hydra0_jax.files import fail, read_json, read_jsonl, write_json, write_text
 
@@ -98,26 +96,6 @@ def append_lines(path: str, records: list[dict]) -> None:
     handle.write(text)
     handle.flush()
     os.fsync(handle.fileno())
-
-
-def _atomic(path: str, write) -> None:
-  tmp = os.path.join(os.path.dirname(path), ".tmp-" + os.path.basename(path))
-  write(tmp)
-  os.replace(tmp, path)
-
-
-def atomic_npy(path: str, array) -> None:
-  def write(tmp):
-    with open(tmp, "wb") as handle:
-      np.save(handle, np.asarray(array))
-  _atomic(path, write)
-
-
-def atomic_npz(path: str, arrays: dict) -> None:
-  def write(tmp):
-    with open(tmp, "wb") as handle:
-      np.savez(handle, **arrays)
-  _atomic(path, write)
 
 
 def safe_name(name: str) -> str:

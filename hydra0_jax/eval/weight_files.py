@@ -21,11 +21,12 @@ import io
 import os
 import pickle
 import tarfile
-import tempfile
 import zipfile
 from typing import Any
 
 import numpy as np
+
+from hydra0_jax.files import write_file
 
 ASSETS_ENV = "HYDRA0_METRIC_ASSETS"
 CACHE_FOLDER = "hydra0_jax"
@@ -185,24 +186,9 @@ def cache_dir() -> str:
 
 
 def write_safetensors(path: str | os.PathLike, arrays: dict[str, np.ndarray], metadata: dict[str, str]) -> None:
-  """Write `arrays` and `metadata` to the safetensors file `path` atomically: a temporary file in the same
-  folder (so os.replace stays on one file system), fsync, mode 0o644 (a cache others may read), then
-  os.replace over `path`. On any failure the temporary file is removed and the error raised."""
+  """Write `arrays` and `metadata` to the safetensors file `path` atomically (`files.write_file`: a temporary
+  file beside it, fsynced, mode 0o644 so others may read the cache, renamed over `path`)."""
   import safetensors.numpy  # noqa: PLC0415
 
-  path = os.fspath(path)
   data = safetensors.numpy.save({k: np.ascontiguousarray(v) for k, v in arrays.items()}, metadata=metadata)
-  folder = os.path.dirname(os.path.abspath(path))
-  os.makedirs(folder, exist_ok=True)
-  fd, tmp = tempfile.mkstemp(prefix=f".{os.path.basename(path)}.", suffix=".tmp", dir=folder)
-  try:
-    with os.fdopen(fd, "wb") as f:
-      f.write(data)
-      f.flush()
-      os.fsync(f.fileno())
-    os.chmod(tmp, 0o644)  # mkstemp makes it owner-only
-    os.replace(tmp, path)
-  except BaseException:
-    if os.path.exists(tmp):
-      os.remove(tmp)
-    raise
+  write_file(path, lambda handle: handle.write(data))

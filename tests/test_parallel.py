@@ -19,7 +19,7 @@ import pytest
 from flax import nnx
 from jax.sharding import NamedSharding, PartitionSpec as P
 
-from hydra0_jax import distributed, parallel
+from hydra0_jax import parallel
 from hydra0_jax.diffusion import schedule
 from hydra0_jax.models import conditioning, configs, dit, kv_cache, layers, lora
 from hydra0_jax.models.configs import DiTConfig
@@ -340,83 +340,3 @@ def test_shardings_for_names_the_bad_leaf():
                                   eager_sharding=False)})
   with pytest.raises(ValueError, match=r"\['w'\].*expected 2 names"):
     parallel.shardings_for(bad, parallel.make_mesh(MESHES["fsdp"]), "fsdp")
-
-
-# ---------------------------------------------------------------------------------------------------
-# Distributed-mode detection (no real multi-process init here: tests/test_distributed.py runs one)
-
-_DIST_ENV = ("HYDRA0_DISTRIBUTED", "HYDRA0_COORDINATOR", "HYDRA0_NUM_PROCESSES", "HYDRA0_PROCESS_ID",
-             "HYDRA0_LOCAL_DEVICE_IDS", "SLURM_JOB_ID", "SLURM_NTASKS", "SLURM_PROCID",
-             "SLURM_JOB_NUM_NODES", "SLURM_NNODES", "SLURM_GPUS_ON_NODE", "TPU_WORKER_HOSTNAMES")
-
-
-@pytest.fixture
-def fake_init(monkeypatch):
-  for name in _DIST_ENV:
-    monkeypatch.delenv(name, raising=False)
-  calls = []
-  monkeypatch.setattr(jax.distributed, "initialize", lambda **kw: calls.append(kw))
-  monkeypatch.setattr(jax.distributed, "is_initialized", lambda: False)
-  return calls
-
-
-@pytest.mark.parametrize("env, mode, expected", [
-    ({}, "none", None),
-    ({"HYDRA0_COORDINATOR": "h:1234", "HYDRA0_NUM_PROCESSES": "4", "HYDRA0_PROCESS_ID": "3"}, "explicit",
-     dict(coordinator_address="h:1234", num_processes=4, process_id=3, local_device_ids=None)),
-    ({"HYDRA0_COORDINATOR": "h:1", "HYDRA0_NUM_PROCESSES": "2", "HYDRA0_PROCESS_ID": "0",
-      "HYDRA0_LOCAL_DEVICE_IDS": "2,3"}, "explicit",
-     dict(coordinator_address="h:1", num_processes=2, process_id=0, local_device_ids=[2, 3])),
-    ({"SLURM_JOB_ID": "7", "SLURM_NTASKS": "16", "SLURM_PROCID": "5"}, "slurm",
-     dict(coordinator_address=None, num_processes=16, process_id=5, local_device_ids=None)),
-    ({"SLURM_JOB_ID": "7", "SLURM_NTASKS": "2", "SLURM_PROCID": "1", "SLURM_JOB_NUM_NODES": "2",
-      "SLURM_GPUS_ON_NODE": "4"}, "slurm",
-     dict(coordinator_address=None, num_processes=2, process_id=1, local_device_ids=[0, 1, 2, 3])),
-    ({"SLURM_JOB_ID": "7", "SLURM_NTASKS": "1", "SLURM_PROCID": "0"}, "none", None),
-    ({"TPU_WORKER_HOSTNAMES": "w0,w1,w2,w3"}, "tpu",
-     dict(coordinator_address=None, num_processes=None, process_id=None, local_device_ids=None)),
-    ({"HYDRA0_DISTRIBUTED": "none", "TPU_WORKER_HOSTNAMES": "w0,w1"}, "none", None),
-])
-def test_initialize_distributed_auto_detection(fake_init, monkeypatch, env, mode, expected):
-  for name, value in env.items():
-    monkeypatch.setenv(name, value)
-  summary = distributed.initialize_distributed()
-  assert summary["mode"] == mode
-  assert fake_init == ([] if expected is None else [expected])
-  assert summary["process_count"] == jax.process_count() and summary["global_devices"] == jax.device_count()
-
-
-def test_initialize_distributed_explicit_arguments_win(fake_init, monkeypatch):
-  monkeypatch.setenv("HYDRA0_COORDINATOR", "env:1")
-  distributed.initialize_distributed("explicit", coordinator="arg:2", num_processes=2, process_id=1,
-                                  local_device_ids=0)
-  assert fake_init == [dict(coordinator_address="arg:2", num_processes=2, process_id=1,
-                            local_device_ids=[0])]
-
-
-@pytest.mark.parametrize("mode, env, match", [
-    ("auto", {"HYDRA0_COORDINATOR": "h:1"}, r"missing \['HYDRA0_NUM_PROCESSES', 'HYDRA0_PROCESS_ID'\]"),
-    ("explicit", {"HYDRA0_COORDINATOR": "h:1", "HYDRA0_NUM_PROCESSES": "2"},
-     r"missing \['HYDRA0_PROCESS_ID'\]"),
-    ("explicit", {"HYDRA0_COORDINATOR": "h", "HYDRA0_NUM_PROCESSES": "2", "HYDRA0_PROCESS_ID": "0"},
-     "host:port"),
-    ("explicit", {"HYDRA0_COORDINATOR": "h:1", "HYDRA0_NUM_PROCESSES": "2", "HYDRA0_PROCESS_ID": "2"},
-     "HYDRA0_PROCESS_ID: expected 0 <= id < HYDRA0_NUM_PROCESSES=2"),
-    ("explicit", {"HYDRA0_COORDINATOR": "h:1", "HYDRA0_NUM_PROCESSES": "two", "HYDRA0_PROCESS_ID": "0"},
-     "HYDRA0_NUM_PROCESSES: expected an integer"),
-    ("auto", {"HYDRA0_DISTRIBUTED": "mpi"}, "HYDRA0_DISTRIBUTED"),
-    ("slurm", {}, "SLURM_JOB_ID"),
-    ("cluster", {}, "mode"),
-])
-def test_initialize_distributed_errors(fake_init, monkeypatch, mode, env, match):
-  for name, value in env.items():
-    monkeypatch.setenv(name, value)
-  with pytest.raises(ValueError, match=match):
-    distributed.initialize_distributed(mode)
-  assert fake_init == []
-
-
-def test_initialize_distributed_twice_is_a_no_op(fake_init, monkeypatch):
-  monkeypatch.setattr(jax.distributed, "is_initialized", lambda: True)
-  monkeypatch.setenv("HYDRA0_DISTRIBUTED", "tpu")
-  assert distributed.initialize_distributed()["mode"] == "tpu" and fake_init == []

@@ -25,7 +25,10 @@ def get_config():
   c.workdir = "runs/small_flow"
   c.data.roots = ("runs/data/small",)
   c.data.generate_preset = "small"
-  c.data.generate_episodes = 400
+  # 200 episodes (2 external cameras each: ~260 training windows of the training embodiments) were learnt by
+  # heart: after 3400 steps of batch 32 the flow model scored 29.5 dB on training windows against 24.3 for the
+  # still frame, and 24.0 against 24.9 on val (docs/results.md, 2026-12-22). More episodes are the next lever.
+  c.data.generate_episodes = 1000
   c.data.generate_workers = 8
   c.data.window = 81
   # The static filter over *all* tracks (the paper's) rejects nearly every fixed-camera window of the
@@ -37,7 +40,9 @@ def get_config():
   # its action flow (the robot's own points, nearly fixed in that view) does not say how (egomotion is a
   # separate condition, flow/egomotion.py). Evaluation uses the same cameras.
   c.data.cameras = ("ext0", "ext1", "ext2")
-  c.data.batch_size = 16
+  # Batch 32 with rematerialised blocks (model.remat below): 424 samples/s alone on an H200 against 266 at batch 16
+  # without remat (docs/perf.md, 2026-12-22).
+  c.data.batch_size = 32
   c.data.num_threads = 8
   c.data.prefetch = 8
   c.data.cache_gb = 8.0  # the whole small corpus' decoded windows (~5 GB for 160 episodes) stay in memory
@@ -46,11 +51,18 @@ def get_config():
   c.model.text_dim, c.model.text_len = 128, 32
   c.model.dtype = "bfloat16"
   c.model.attention = "auto"
+  # Recompute each block's activations in the backward pass, keeping the matmul outputs: faster than storing
+  # everything at this width (the step is bound by memory traffic, not matmuls): 75.5 against 93.1 ms a step
+  # at batch 32 on an H200, 7.6 against 35.6 GB (docs/perf.md).
+  c.model.remat = "dots_saveable"
   c.model.codec, c.model.codec_stride, c.model.codec_channels = "dct", 8, 48
   c.model.condition = "side_input"
   c.model.target, c.model.prediction = "change", "sample"
   c.model.prior = "warp"  # the network adds to the flow-warped first frame (configs/small_flow_plain.py: not)
   c.model.trainable = (".*",)
+  # The x-loss (every noise level weighted alike; objective.py) as in configs/demo.py: the one-step evaluation
+  # reads the network's estimate at the highest noise level, which the v-loss's 1 / sigma^2 weights underweight.
+  c.objective.loss_space = "sample"
   c.optim.learning_rate = 3e-4
   c.optim.warmup_steps = 200
   c.optim.decay = "constant"  # runs stop on a wall-clock budget (train.max_minutes), not a step count
@@ -60,5 +72,6 @@ def get_config():
   c.train.checkpoint_every = 1000
   c.train.sample_every = 0
   c.eval.num_windows = 64
+  c.eval.train_windows = 16  # training windows beside val / held-out: the memorisation gap (train/evaluate.py)
   c.eval.num_steps = 30
   return c.lock()

@@ -12,12 +12,12 @@
 #      (python -m hydra0_jax.train.evaluate; $RESULTS/<run>.eval.json): one step is the network's mean
 #      estimate of the change, which scores higher PSNR than a multi-step sample (docs/results.md).
 # Summaries, metrics, per-window scores, sample videos and logs go to $RESULTS.
-# Usage: RESULTS=DIR [EPISODES=240] [STEPS=100000] [MINUTES=6] [RUNS="small_flow:0 small_native:0"]
+# Usage: RESULTS=DIR [EPISODES=1000] [STEPS=100000] [MINUTES=6] [RUNS="small_flow:0 small_native:0"]
 #        [EVAL_STEPS=1,30] [EVAL_WINDOWS=64 [EVAL_NUM_STEPS=1] [EVAL_BATCH=16]]
 #        bash launch/gpu_world_model.sh [--config.key=value ...]   (overrides apply to every run)
 set -euo pipefail
 : "${RESULTS:?set RESULTS to the folder for the summaries, metrics and videos}"
-EPISODES=${EPISODES:-240}
+EPISODES=${EPISODES:-1000}
 STEPS=${STEPS:-100000}
 MINUTES=${MINUTES:-6}
 RUNS=${RUNS:-"small_flow:0 small_native:0"}

@@ -116,7 +116,8 @@ def table(evaluations: list[tuple[str, dict]], splits=("val", "heldout"), *, epe
   return out
 
 
-SPLIT_NAMES = {"val": "val (training embodiments)", "heldout": "held-out embodiment"}
+SPLIT_NAMES = {"val": "val (training embodiments)", "heldout": "held-out embodiment",
+               "train": "training windows (seen in training)"}
 
 
 def format_cell(c: dict | None, key: str) -> str:

@@ -1,7 +1,7 @@
 """One evaluation entry point for runs and checkpoints (paper §4 "Metrics", Table "Checkpoint evaluation").
 
     python -m hydra0_jax.eval --checkpoint RUN[@STEP] [--checkpoint RUN2 ...] [--name NAME ...]
-        [--split val,heldout] [--windows 100] [--out DIR] [--batch 8] [--num-steps N] [--no-epe]
+        [--split val,heldout[,train]] [--windows 100] [--out DIR] [--batch 8] [--num-steps N] [--no-epe]
         [--lpips alex|vgg|none] [--fvd] [--tracks DIR] [--export-tracking] [--videos-from OUT] [--panels 8]
         [--devices N]
 
@@ -197,7 +197,7 @@ class CheckpointEvaluation:
     bar = tqdm(total=total, initial=sum((t, e.id) in done for t, v in splits.items() for e in v),
                desc=f"eval {s.name}", unit="window", disable=not self.progress, file=sys.stderr, dynamic_ncols=True)
     for split, entries in splits.items():
-      split_index = evaluate.SPLITS.index(split)
+      split_index = (evaluate.SPLITS + (evaluate.TRAIN,)).index(split)  # the key stream of the split's windows
       for chunk in range(0, (len(entries) + s.batch - 1) // s.batch):
         indices = list(range(chunk * s.batch, min(len(entries), (chunk + 1) * s.batch)))
         todo = [i for i in indices if (split, entries[i].id) not in done]
@@ -291,7 +291,8 @@ def main(argv=None) -> int:
   parser.add_argument("--checkpoint", action="append", required=True,
                       help="a run's workdir (latest step), RUN@STEP, or a weights folder; repeat for more rows")
   parser.add_argument("--name", action="append", default=[], help="a row label per --checkpoint, in order")
-  parser.add_argument("--split", default="val,heldout", help="comma-separated: val, heldout")
+  parser.add_argument("--split", default="val,heldout",
+                      help="comma-separated: val, heldout, train (training windows: the memorisation gap)")
   parser.add_argument("--windows", type=int, default=100, help="windows per split (the paper: 100 clips)")
   parser.add_argument("--out", default="", help="the output folder (default: <first checkpoint>/eval)")
   parser.add_argument("--batch", type=int, default=8, help="windows generated at once")
@@ -317,8 +318,8 @@ def main(argv=None) -> int:
       raise ValueError(f"--name: expected one per --checkpoint ({len(args.checkpoint)}), got {len(args.name)}")
     splits = tuple(s for s in args.split.split(",") if s)
     for s in splits:
-      if s not in ("val", "heldout"):
-        raise ValueError(f"--split: expected val and/or heldout, got {s!r}")
+      if s not in evaluate.SPLITS + (evaluate.TRAIN,):
+        raise ValueError(f"--split: expected some of {evaluate.SPLITS + (evaluate.TRAIN,)}, got {s!r}")
     for flag, value, low in (("--windows", args.windows, 1), ("--batch", args.batch, 1), ("--panels", args.panels, 0)):
       if value < low:
         raise ValueError(f"{flag}: expected an integer >= {low}, got {value}")

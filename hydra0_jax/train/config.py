@@ -170,6 +170,7 @@ def base_config() -> ml_collections.ConfigDict:
 
   c.eval = ml_collections.ConfigDict()
   c.eval.num_windows = 4  # held-out windows per split sampled for PSNR / SSIM / EPE
+  c.eval.train_windows = 0  # also this many training windows (split "train"; train/evaluate.py: memorisation)
   c.eval.panel_windows = 8  # of which the first this many go into the sample panel video
   c.eval.num_steps = 20
   c.eval.shift = 5.0

@@ -4,7 +4,10 @@ Paper §4 (metrics; the qualitative figures' layout: action-flow overlay, genera
 architecture.md §1.9. Two fixed sets of windows, the first `eval.num_windows` of each in index order, always
 the same ones: "val" (windows of the `data.eval_splits` of the training embodiments) and "heldout"
 (windows of the embodiments the manifest marks as held out: zero-shot; never in the training split of
-the built-in corpus). `data.eval_keep_only` restricts both to windows that pass the filters. Each
+the built-in corpus). With `eval.train_windows = N` a third set, "train", holds the first N windows of the
+training split of the training embodiments: windows the model was trained on, so the gap between "train"
+and "val" shows memorisation (a small corpus learnt by heart scores far above the still frame on "train"
+and below it on "val"). `data.eval_keep_only` restricts the sets to windows that pass the filters. Each
 window is conditioned as at deployment: the robot's own action flow (flow mode "embodiment": the robot is
 the only thing whose
 motion a command determines), or the native actions for the baseline. The rollout (rollout.py) starts
@@ -124,6 +127,19 @@ def reference_flow(root: str, record: dict, resolution) -> dict:
 
 
 SPLITS = ("val", "heldout")  # the evaluation splits (module docstring)
+TRAIN = "train"  # the optional set of training windows (eval.train_windows)
+
+
+def split_limits(c) -> dict[str, int]:
+  """{split tag: windows} of the trainer's evaluation: `eval.num_windows` of each of `SPLITS`, and
+  `eval.train_windows` training windows when that is set."""
+  limits = {tag: int(c.eval.num_windows) for tag in SPLITS}
+  train = int(c.eval.get("train_windows", 0))
+  if train < 0:
+    raise ValueError(f"eval.train_windows: expected an integer >= 0, got {train}")
+  if train:
+    limits[TRAIN] = train
+  return limits
 
 
 @dataclasses.dataclass(frozen=True)
@@ -140,13 +156,16 @@ class EvalWindow:
 
 def eval_windows(c, tag: str, limit: int) -> list[EvalWindow]:
   """The first `limit` windows of split `tag` ("val": the `data.eval_splits` of the training embodiments;
-  "heldout": the `data.heldout_splits` of the held-out ones), in index order over `data.roots`."""
-  if tag not in SPLITS:
-    raise ValueError(f"split: expected one of {SPLITS}, got {tag!r}")
-  splits = tuple(c.data.eval_splits) if tag == "val" else tuple(c.data.heldout_splits)
+  "heldout": the `data.heldout_splits` of the held-out ones; "train": the training split of the training
+  embodiments), in index order over `data.roots`."""
+  if tag not in SPLITS + (TRAIN,):
+    raise ValueError(f"split: expected one of {SPLITS + (TRAIN,)}, got {tag!r}")
+  splits = {"val": tuple(c.data.eval_splits), "heldout": tuple(c.data.heldout_splits), TRAIN: ("train",)}[tag]
   out = []
   for dataset, root in enumerate(c.data.roots):
-    spec = pipeline.DatasetSpec(root=root, split=None, keep_only=bool(c.data.eval_keep_only),
+    # Training windows are those the training pipeline reads: the ones that pass the filters.
+    keep_only = True if tag == TRAIN else bool(c.data.eval_keep_only)
+    spec = pipeline.DatasetSpec(root=root, split=None, keep_only=keep_only,
                                 cameras=tuple(c.data.cameras) or None)  # the cameras the run trains on
     name = os.path.basename(os.path.normpath(root))
     held = held_out_embodiments(root)
@@ -223,8 +242,8 @@ class Evaluator:
     c, job = self.config, self.job
     pcfg = eval_pipeline_config(c, job)
     out = {}
-    for tag in SPLITS:
-      entries = eval_windows(c, tag, int(c.eval.num_windows))
+    for tag, limit in split_limits(c).items():
+      entries = eval_windows(c, tag, limit)
       if entries:
         samples, flows = load_windows(entries, pcfg, with_flows=bool(c.eval.flow_epe))
         out[tag] = {"batch": pipeline.collate(samples, pcfg, encode=functools.partial(_ENCODE, job.codec)),
@@ -303,7 +322,8 @@ def _flow_epe(split: str, generated: np.ndarray, gt: np.ndarray, flows) -> dict:
 
 
 def main(argv=None) -> int:
-  """`python -m hydra0_jax.train.evaluate RUN [--num-steps 1,4,30] [--windows N] [--epe] [--json PATH]`: the
+  """`python -m hydra0_jax.train.evaluate RUN [--num-steps 1,4,30] [--windows N] [--train-windows N] [--epe]
+  [--json PATH]`: the
   trainer's held-out evaluation of a run (or a shipped weights folder) at other sampler settings, one line
   of JSON per setting (the sampler-steps ablation of docs/results.md)."""
   import argparse  # noqa: PLC0415
@@ -320,6 +340,9 @@ def main(argv=None) -> int:
   parser.add_argument("--num-steps", default="",
                       help="comma-separated sampler steps (default: the run's eval.num_steps)")
   parser.add_argument("--windows", type=int, default=0, help="windows per split (default: the run's eval.num_windows)")
+  parser.add_argument("--train-windows", type=int, default=None,
+                      help="also this many training windows (split 'train': memorisation against 'val'; default: "
+                           "the run's eval.train_windows)")
   parser.add_argument("--epe", action="store_true", help="also the gripper / robot / object EPE (tracker on CPU)")
   parser.add_argument("--out", default="", help="folder for the sample panels (default: <run>/eval)")
   parser.add_argument("--json", default="", help="write every setting's metrics here (a JSON list)")
@@ -336,6 +359,8 @@ def main(argv=None) -> int:
     c.eval.num_steps, c.eval.flow_epe = n, bool(args.epe)
     if args.windows:
       c.eval.num_windows = int(args.windows)
+    if args.train_windows is not None:
+      c.eval.train_windows = int(args.train_windows)
     job = dataclasses.replace(loaded.job, config=c.lock())
     out = os.path.join(args.out or os.path.join(loaded.config.workdir, "eval"), f"steps{n}")
     results = Evaluator(job, out).run({"params": loaded.params, "ema": None}, nnx.State({}), loaded.step, final=True)

@@ -1,0 +1,60 @@
+"""train/evaluate.py's evaluation sets: "val", "heldout" and the optional "train" windows (eval.train_windows),
+read from the window index of a generated corpus and checked against its manifest."""
+
+import json
+import pathlib
+
+import pytest
+import tiny_run
+
+from hydra0_jax.train import config as config_lib
+from hydra0_jax.train import data as data_lib
+from hydra0_jax.train import evaluate
+
+
+@pytest.fixture(scope="module")
+def indexed(tiny_corpus, tmp_path_factory):
+  root = pathlib.Path(tiny_run.copy_corpus(tiny_corpus, tmp_path_factory.mktemp("splits") / "tiny"))
+  c = config_lib.base_config()
+  c.data.roots = (str(root),)
+  c.data.generate_preset, c.data.generate_episodes = "tiny", 8
+  c.data.filters = ("frozen_gripper", "caption")
+  data_lib.ensure_corpus(c, log=lambda *_: None)
+  manifest = json.loads((root / "manifest.json").read_text())
+  return c, manifest
+
+
+def _held(manifest) -> set[str]:
+  return {name for name, text in manifest["embodiments"].items() if text.startswith("held_out")}
+
+
+def test_train_windows_are_training_windows_of_training_embodiments(indexed):
+  c, manifest = indexed
+  held = _held(manifest)
+  train_episodes = set(manifest["splits"]["train"])
+  got = {tag: evaluate.eval_windows(c, tag, 1000) for tag in ("train", "val", "heldout")}
+  assert got["train"], "the tiny corpus has training windows"
+  for w in got["train"]:  # what the training pipeline reads: the training split, filtered
+    assert w.record["episode_id"] in train_episodes and w.record["embodiment_id"] not in held and w.record["keep"]
+  for w in got["val"]:
+    assert w.record["split"] in c.data.eval_splits and w.record["embodiment_id"] not in held
+  for w in got["heldout"]:
+    assert w.record["embodiment_id"] in held
+  ids = {tag: {w.id for w in ws} for tag, ws in got.items()}
+  assert not ids["train"] & ids["val"] and not ids["train"] & ids["heldout"] and not ids["val"] & ids["heldout"]
+  # The first N in index order, always the same ones.
+  assert [w.id for w in evaluate.eval_windows(c, "train", 2)] == [w.id for w in got["train"][:2]]
+
+
+def test_split_limits_add_train_only_when_asked(indexed):
+  c, _ = indexed
+  c = c.copy_and_resolve_references()
+  c.eval.num_windows = 3
+  assert evaluate.split_limits(c) == {"val": 3, "heldout": 3}
+  c.eval.train_windows = 5
+  assert evaluate.split_limits(c) == {"val": 3, "heldout": 3, "train": 5}
+  c.eval.train_windows = -1
+  with pytest.raises(ValueError, match="eval.train_windows"):
+    evaluate.split_limits(c)
+  with pytest.raises(ValueError, match="split: expected one of"):
+    evaluate.eval_windows(c, "test", 1)

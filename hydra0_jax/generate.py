@@ -226,6 +226,9 @@ def main(argv=None) -> int:
   parser.add_argument("--first-frame", choices=("render", "video"), default="render")
   parser.add_argument("--no-ema", action="store_true", help="the live weights even when the run kept an EMA")
   parser.add_argument("--devices", type=int, default=None, help="local devices of the mesh (default: all)")
+  parser.add_argument("--other-expert", default=None,
+                      help="a run that tuned one Wan2.2-A14B expert: the checkpoint of the other one (both experts' "
+                           "directory or its own; default: the run's model.pretrained when it holds both)")
   parser.add_argument("--json", default=None, help="also write the printed summary (metrics) to this .json")
   args = parser.parse_args(argv)
   try:
@@ -238,7 +241,8 @@ def main(argv=None) -> int:
       scene = rebuild_scene(spec)
       check_command_scene(scene)
       read_command(args.command, scene)
-    loaded = load_run(args.checkpoint, step=args.step, use_ema=not args.no_ema, devices=args.devices)
+    loaded = load_run(args.checkpoint, step=args.step, use_ema=not args.no_ema, devices=args.devices,
+                      other_expert=args.other_expert)
     c = loaded.config
     settings = config_lib.make_sample_settings(c, num_steps=args.num_steps, guidance=float(args.guidance))
     key = jax.random.key(args.seed)

@@ -268,6 +268,20 @@ def umt5_path(path: str) -> str:
   return path
 
 
+def expert_names(path) -> tuple[str, ...]:
+  """The experts a DiT checkpoint directory holds, without reading its tensors: ("high", "low") for
+  Wan2.2-A14B's two (official, diffusers or converted layout), () for a single model."""
+  from hydra0_jax.convert import export  # noqa: PLC0415 (export imports this module)
+
+  path = os.fspath(path)
+  if not os.path.exists(path):
+    raise FileNotFoundError(f"{path}: expected a checkpoint directory, got no such path")
+  if export.is_converted(path):
+    return tuple(export.read_manifest(path).get("experts") or ())
+  source = open_dit(path)
+  return tuple(source.experts) if source.boundary is not None else ()
+
+
 def load_pretrained(path, *, strict: bool = True, model: str | None = None, expert: str | None = None,
                     **overrides):
   """`(config, params)` from any pretrained directory of the module docstring.

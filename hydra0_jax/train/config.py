@@ -78,6 +78,9 @@ def base_config() -> ml_collections.ConfigDict:
   # or "low" (pristine condition, t in [0, boundary]); its timestep range is the objective's unless t_min / t_max
   # narrow it. "" for single-expert backbones.
   c.model.expert = ""
+  # A custom backbone of two experts (Wan2.2-A14B's layout at another size, e.g. a tiny one for tests): > 0 is the
+  # boundary timestep between them (A14B: 900); 0 for one model. Named backbones carry their own.
+  c.model.custom_boundary = 0.0
   c.model.dim, c.model.ffn_dim, c.model.num_heads, c.model.num_layers = 128, 512, 4, 4
   c.model.text_dim, c.model.text_len = 64, 32
   c.model.dtype = "float32"
@@ -188,9 +191,13 @@ def dit_config(c: ml_collections.ConfigDict, latent_channels: int) -> dit_config
   extra = dict(dtype=m.dtype, param_dtype=m.param_dtype, remat=m.remat, attention=m.attention)
   channels = latent_channels + (4 + latent_channels if m.condition == "i2v" else 0)
   if m.backbone == "custom":
+    boundary = float(m.get("custom_boundary", 0.0))
+    if not 0.0 <= boundary < 1000.0:
+      raise ValueError(f"model.custom_boundary: expected 0 (one model) or a timestep in (0, 1000), got {boundary}")
+    experts = dict(experts=("high", "low"), boundary=boundary) if boundary else {}
     return dit_configs.DiTConfig(in_channels=channels, out_channels=latent_channels, dim=m.dim, ffn_dim=m.ffn_dim,
                                  num_heads=m.num_heads, num_layers=m.num_layers, text_dim=m.text_dim,
-                                 text_len=m.text_len, **extra)
+                                 text_len=m.text_len, **experts, **extra)
   if m.backbone not in dit_configs.CONFIGS:
     raise ValueError(f"model.backbone: expected 'custom' or one of {sorted(dit_configs.CONFIGS)}, got {m.backbone!r}")
   return dataclasses.replace(dit_configs.CONFIGS[m.backbone], **extra)  # experts kept: model.expert picks one
@@ -303,10 +310,20 @@ def from_file(path: str) -> ml_collections.ConfigDict:
 
 def expert_t_range(c: ml_collections.ConfigDict) -> tuple[float, float] | None:
   """The timesteps of `model.expert` ([boundary, 1000] high, [0, boundary] low; `WorldModel.expert_t_range`)."""
-  named = dit_configs.CONFIGS.get(c.model.backbone)
-  if not c.model.expert or named is None or c.model.expert not in named.experts:
+  experts, boundary = _backbone_experts(c)
+  if not c.model.expert or c.model.expert not in experts:
     return None  # no expert (make_world_model names a wrong one)
-  return (float(named.boundary), 1000.0) if c.model.expert == named.experts[0] else (0.0, float(named.boundary))
+  return (float(boundary), 1000.0) if c.model.expert == experts[0] else (0.0, float(boundary))
+
+
+def _backbone_experts(c: ml_collections.ConfigDict) -> tuple[tuple[str, ...], float | None]:
+  """(experts, boundary) of `model.backbone` without building it: a named backbone's, or the custom one's
+  (`model.custom_boundary`)."""
+  if c.model.backbone == "custom":
+    boundary = float(c.model.get("custom_boundary", 0.0))
+    return (("high", "low"), boundary) if boundary else ((), None)
+  named = dit_configs.CONFIGS.get(c.model.backbone)
+  return (named.experts, named.boundary) if named is not None else ((), None)
 
 
 def make_objective(c: ml_collections.ConfigDict) -> Objective:

@@ -44,6 +44,7 @@ from hydra0_jax.data import pipeline, windows
 from hydra0_jax.eval import metrics
 from hydra0_jax.files import is_int
 from hydra0_jax.flow import sampling
+from hydra0_jax.models import world
 from hydra0_jax.train import config as config_lib
 from hydra0_jax.train.evaluate import EMBODIMENT_ONLY
 from hydra0_jax.train import loop
@@ -161,11 +162,72 @@ def _load_weights(path: str, *, step: int | None, use_ema: bool, devices: int | 
   return Loaded(job=job, params=params, step=int(index["step"]), config=c)
 
 
-def load_run(workdir, *, step: int | None = None, use_ema: bool = True, devices: int | None = None) -> Loaded:
+def load_run(workdir, *, step: int | None = None, use_ema: bool = True, devices: int | None = None,
+             other_expert: str | None = None) -> Loaded:
   """Loads a training run for sampling (module docstring): the latest step (or `step`), the EMA weights
   when kept and `use_ema`, on the first `devices` local devices (None: all of them). `workdir` may be a
-  shipped weights folder (`checkpoint.is_weights_dir`)."""
+  shipped weights folder (`checkpoint.is_weights_dir`).
+
+  A run that tuned one expert of two (Wan2.2-A14B, `model.expert`) samples with both when the other one is
+  found (`with_other_expert`): in `other_expert` (a two-expert checkpoint or that expert's own directory), else
+  in the run's `model.pretrained` when that holds both; without it the run's expert denoises every step, with a
+  warning."""
   workdir = os.path.abspath(os.fspath(workdir))
+  loaded = _load(workdir, step=step, use_ema=use_ema, devices=devices)
+  model = loaded.job.model
+  if model.expert is None:
+    if other_expert is not None:
+      raise ValueError(f"{workdir}: other_expert: the run is not one expert of two (model.expert is unset), got "
+                       f"{other_expert!r}")
+    return loaded
+  source = other_expert or _two_expert_pretrained(loaded.config)
+  if source is None:
+    warnings.warn(f"{workdir}: the run tuned expert {model.expert!r} of {model.backbone.experts} and no other expert "
+                  f"was given (other_expert / --other-expert) or found in model.pretrained: it denoises every "
+                  f"step alone", stacklevel=2)
+    return loaded
+  return with_other_expert(loaded, source)
+
+
+def _two_expert_pretrained(c: ml_collections.ConfigDict) -> str | None:
+  """The run's model.pretrained when it is a checkpoint of both experts that is still there."""
+  from hydra0_jax.convert.pretrained import expert_names  # noqa: PLC0415
+
+  path = str(c.model.get("pretrained", "") or "")
+  if not path or not os.path.isdir(path):
+    return None
+  try:
+    return path if expert_names(path) else None
+  except (OSError, ValueError):
+    return None
+
+
+def with_other_expert(loaded: Loaded, path: str) -> Loaded:
+  """The sampling model of both experts (`WorldModel.expert = None`, rollout.py routes each step) from a run
+  that tuned one of them: that expert as trained, the other from the pretrained checkpoint `path` with its
+  LoRA at zero and its adapters at their initial values (the pretrained expert itself: paper appendix "Wan2.2
+  Implementation" tunes the high-noise expert only), placed with the trained expert's shardings."""
+  model = loaded.job.model
+  other = next(e for e in model.backbone.experts if e != model.expert)
+  other_model = model.expert_model(other)
+  backbone = loop.load_backbone(other_model, path)
+  params = jax.jit(lambda b: world.init_params(other_model, jax.random.key(0), b))(backbone)
+  flat_trained = dict(nnx.to_flat_state(loaded.params))
+  flat_other = list(nnx.to_flat_state(params))
+  if set(flat_trained) != {p for p, _ in flat_other}:
+    raise ValueError(f"{path}: expert {other!r}: expected the parameter paths of the run's expert {model.expert!r}, got "
+                     f"{sorted({p for p, _ in flat_other} ^ set(flat_trained))[:4]} differing")
+  placed = []
+  for names, var in flat_other:
+    ref = flat_trained[names].get_value()
+    placed.append((names, var.replace(jax.device_put(var.get_value().astype(ref.dtype), ref.sharding))))
+  both = dataclasses.replace(model, expert=None)
+  job = dataclasses.replace(loaded.job, model=both)
+  return Loaded(job=job, params=nnx.State({model.expert: loaded.params, other: nnx.from_flat_state(placed)}),
+                step=loaded.step, config=loaded.config)
+
+
+def _load(workdir: str, *, step: int | None, use_ema: bool, devices: int | None) -> Loaded:
   if checkpoint.is_weights_dir(workdir):
     return _load_weights(workdir, step=step, use_ema=use_ema, devices=devices)
   steps = checkpoint_steps(workdir)

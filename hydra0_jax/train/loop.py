@@ -150,15 +150,27 @@ def _new_stage(job: Job, restored: dict, key) -> dict:
 
 
 def _load_backbone(job: Job, path: str):
-  from hydra0_jax.convert import load_pretrained  # noqa: PLC0415
+  return load_backbone(job.model, path)
 
-  want = job.model.backbone
+
+def load_backbone(model: world.WorldModel, path: str):
+  """The pretrained backbone of `model` (one expert's tree) from `path` (model.pretrained), checked against
+  `model.backbone`'s architecture."""
+  from hydra0_jax.convert import load_pretrained  # noqa: PLC0415
+  from hydra0_jax.convert.pretrained import expert_names  # noqa: PLC0415
+
+  want = model.backbone
+  # A two-expert checkpoint (Wan2.2-A14B) gives the expert this run tunes (model.expert): the trainer tunes
+  # one at a time, from the whole checkpoint or from that expert's own directory.
+  expert = getattr(model, "expert", None)
+  experts = expert_names(path)
+  if experts and expert is None:
+    raise ValueError(f"model.pretrained: {path}: expected one expert's directory (the trainer tunes one at a "
+                     f"time: <converted>/high or /low, high_noise_model/, transformer/) or model.expert naming one "
+                     f"of them, got experts {experts} and no model.expert")
   # Any directory convert.load_pretrained reads (diffusers, official Wan, `python -m hydra0_jax.convert`
   # output), in the run's param_dtype, so the state matches its abstract twin (and later restores).
-  config, params = load_pretrained(path, param_dtype=want.param_dtype)
-  if config.experts:
-    raise ValueError(f"model.pretrained: {path}: expected one expert's directory (the trainer tunes one at a "
-                     f"time: <converted>/high or /low, high_noise_model/, transformer/), got experts {config.experts}")
+  config, params = load_pretrained(path, param_dtype=want.param_dtype, expert=expert if experts else None)
   fields = ("dim", "num_layers", "in_channels", "out_channels", "ffn_dim", "num_heads", "text_dim", "patch")
   if any(getattr(config, f) != getattr(want, f) for f in fields):
     describe = lambda c: ", ".join(f"{f} {getattr(c, f)}" for f in fields)  # noqa: E731

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import os
 
+import jax
 import numpy as np
 import pytest
 
@@ -54,6 +55,8 @@ def test_trainer_starts_from_the_converted_backbone(tmp_path):
 
   loaded = inference.load_run(tmp_path / "run", devices=1)
   assert loaded.step == 2
+  with pytest.raises(ValueError, match="not one expert of two"):
+    inference.load_run(tmp_path / "run", devices=1, other_expert=str(converted))
   got, want = helpers.flat(loaded.params), helpers.flat(backbone)
   trained = [k for k in want if k.startswith("patch_embedding.")]
   assert trained and any(not np.array_equal(got[k], want[k]) for k in trained)  # the trainable part moved
@@ -73,10 +76,61 @@ def test_trainer_refuses_two_experts_and_another_architecture(tmp_path):
   convert(["--from", str(tmp_path / "src"), "--to", str(tmp_path / "out"), "--model", "auto", "--quiet"])
   tiny = configs.DiTConfig(in_channels=4, out_channels=4, dim=24, ffn_dim=32, num_heads=2, num_layers=2, text_dim=16)
   job = types.SimpleNamespace(model=types.SimpleNamespace(backbone=tiny))
-  with pytest.raises(ValueError, match=r"expected one expert's directory .* got experts \('high', 'low'\)"):
+  with pytest.raises(ValueError, match=r"expected one expert's directory .* got experts \('high', 'low'\) and no "
+                                       r"model.expert"):
     loop._load_backbone(job, str(tmp_path / "out"))
   helpers.assert_same_params(loop._load_backbone(job, str(tmp_path / "out" / "low")),
                              load_pretrained(tmp_path / "src" / "low_noise_model")[1])
+  # model.expert picks one expert of the whole checkpoint, converted or official; its own folder works too.
+  for name, source in (("high", "high_noise_model"), ("low", "low_noise_model")):
+    job.model.expert = name
+    want = load_pretrained(tmp_path / "src" / source)[1]
+    helpers.assert_same_params(loop._load_backbone(job, str(tmp_path / "out")), want)
+    helpers.assert_same_params(loop._load_backbone(job, str(tmp_path / "src")), want)
+    helpers.assert_same_params(loop._load_backbone(job, str(tmp_path / "out" / name)), want)
+  job.model.expert = None
   job.model.backbone = configs.DiTConfig(**{**tiny.__dict__, "ffn_dim": 64})
   with pytest.raises(ValueError, match=r"expected a backbone with .*ffn_dim 64.* got .*ffn_dim 32"):
     loop._load_backbone(job, str(tmp_path / "out" / "high"))
+
+
+@pytest.mark.slow
+def test_a_tuned_expert_samples_with_the_pretrained_other_one(tmp_path):
+  """Wan2.2-A14B's layout at a tiny size (`model.custom_boundary`): the trainer tunes the high-noise expert (LoRA)
+  from the converted two-expert checkpoint (`model.pretrained` = both, `model.expert` = high); `load_run` then
+  samples with both experts, the low-noise one the pretrained expert exactly, found through model.pretrained or
+  given as `other_expert` (the official directory), and a rollout routes between them."""
+  from hydra0_jax import rollout as rollout_lib  # noqa: PLC0415
+
+  for name, seed in (("high_noise_model", 0), ("low_noise_model", 1)):
+    m = helpers.tiny_model(seed, in_channels=36, out_channels=16, heads=2, head_dim=16, ffn=64, layers=1, text_dim=16)
+    helpers.write_official(tmp_path / "src" / name, helpers.state_dict(m), helpers.official_config(m, "i2v"))
+  convert(["--from", str(tmp_path / "src"), "--to", str(tmp_path / "out"), "--model", "auto", "--quiet"])
+  c = _config(tmp_path / "run", tmp_path / "data", tmp_path / "out").unlock()
+  c.model.condition, c.model.custom_boundary, c.model.expert, c.model.lora_rank = "i2v", 900.0, "high", 4
+  summary = loop.run(c.lock())
+  assert summary["start"] == "pretrained" and summary["steps"] == 2
+
+  alone = inference._load(str(tmp_path / "run"), step=None, use_ema=True, devices=1)  # noqa: SLF001
+  assert alone.job.model.expert == "high"
+  low = load_pretrained(tmp_path / "out", expert="low")[1]
+  for other in (None, str(tmp_path / "src")):
+    both = inference.load_run(tmp_path / "run", devices=1, other_expert=other)
+    assert both.job.model.two_expert and sorted(both.params) == ["high", "low"]
+    helpers.assert_same_params(both.params["high"], alone.params)
+    got = helpers.flat(both.params["low"])
+    for k, v in helpers.flat(low).items():
+      np.testing.assert_array_equal(got[k], v, err_msg=k)
+    lora_b = [k for k in got if k.endswith(".lora.b")]
+    assert lora_b and all(np.all(got[k] == 0) for k in lora_b)  # the other expert's LoRA is zero
+  # The trained expert differs from the pretrained high one (the LoRA moved), so routing is observable.
+  assert any(k.endswith(".lora.b") and np.any(v != 0) for k, v in helpers.flat(both.params["high"]).items())
+
+  rng = np.random.default_rng(0)
+  frame = rng.integers(0, 256, (1, 64, 64, 3), dtype=np.uint8)
+  tracks = rng.uniform(4, 60, (1, 17, 8, 2)).astype(np.float32)
+  context = both.job.text_encoder.encode(["a tiny test"])
+  settings = rollout_lib.SampleSettings(num_steps=2, sampler="euler")
+  video = rollout_lib.make_rollout(both.job.model, both.job.codec, settings)(
+      both.params, frame, tracks, np.ones(tracks.shape[:3], bool), context, jax.random.key(0))
+  assert video.shape == (1, 17, 64, 64, 3) and np.all(np.isfinite(np.asarray(video)))

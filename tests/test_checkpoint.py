@@ -24,6 +24,7 @@ from flax import nnx
 from jax.sharding import NamedSharding, PartitionSpec as P, SingleDeviceSharding
 
 from hydra0_jax import checkpoint
+from hydra0_jax import frozen as frozen_lib
 from hydra0_jax import files
 from hydra0_jax import resume
 from hydra0_jax.models import configs, dit, lora
@@ -216,7 +217,7 @@ def test_frozen_base_and_fingerprint(run, tmp_path):
   _, frozen, _ = run
   target = checkpoint.frozen_dir(tmp_path)
   os.makedirs(tmp_path / ".frozen.partial")  # left by a killed save_frozen: replaced
-  fp = checkpoint.save_frozen(target, frozen)
+  fp = frozen_lib.save_frozen(target, frozen)
   assert sorted(os.listdir(tmp_path)) == ["frozen"]  # no stale .frozen.partial left
   assert sorted(os.listdir(target)) == ["fingerprint.json", "params"]
   ref = {"/".join(map(str, path)): v.get_value() for path, v in nnx.to_flat_state(frozen)}
@@ -227,38 +228,38 @@ def test_frozen_base_and_fingerprint(run, tmp_path):
     np.testing.assert_allclose(sums, _stats64(ref[path]), rtol=1e-5, atol=1e-4)
   # A fingerprint of the earlier form (the 4 largest leaves) is checked on those; a checksum the other side
   # lacks is an error, not a pass.
-  old = checkpoint.fingerprint(frozen, checked_leaves=4)
+  old = frozen_lib.fingerprint(frozen, checked_leaves=4)
   assert len(old["checksums"]) == 4
-  checkpoint.check_fingerprint(old, fp, "here")
+  frozen_lib.check_fingerprint(old, fp, "here")
   with pytest.raises(ValueError, match=r"here: leaf '.*' checksum: expected a checksum of it \(expected has one\), "
                                        r"got none in the fingerprint"):
-    checkpoint.check_fingerprint(fp, old, "here")
+    frozen_lib.check_fingerprint(fp, old, "here")
 
   mesh = jax.make_mesh((8,), ("fsdp",))
-  restored = checkpoint.restore_frozen(target, _abstract(frozen, lambda s: _fsdp(mesh, s)), expect=fp)
+  restored = frozen_lib.restore_frozen(target, _abstract(frozen, lambda s: _fsdp(mesh, s)), expect=fp)
   _assert_same(restored, frozen)
   assert isinstance(restored, nnx.State)
 
   # Saving the same base again keeps the copy; another base is refused.
   stamp = os.stat(os.path.join(target, "fingerprint.json")).st_mtime_ns
-  assert checkpoint.save_frozen(target, frozen) == fp
+  assert frozen_lib.save_frozen(target, frozen) == fp
   assert os.stat(os.path.join(target, "fingerprint.json")).st_mtime_ns == stamp
   other = jax.tree.map(lambda x: x + 0.01 if jnp.issubdtype(x.dtype, jnp.floating) else x, frozen)
   with pytest.raises(ValueError, match=f"{re.escape(target)}: leaf .* checksum: .*different weights"):
-    checkpoint.save_frozen(target, other)
+    frozen_lib.save_frozen(target, other)
   with pytest.raises(ValueError, match=f"{re.escape(target)}: leaf .* checksum: .*resumed run's backbone"):
-    checkpoint.restore_frozen(target, jax.eval_shape(lambda: frozen), expect=checkpoint.fingerprint(other))
+    frozen_lib.restore_frozen(target, jax.eval_shape(lambda: frozen), expect=frozen_lib.fingerprint(other))
   # One small leaf changed (the smallest float leaf, not one of the 4 largest the fingerprint used to sum).
   floats = [p for p, x in ref.items() if np.issubdtype(x.dtype, np.floating)]
   smallest = min(floats, key=lambda p: ref[p].size)
   nudged = nnx.from_flat_state({path: (v.replace(v.get_value() + 0.01) if "/".join(map(str, path)) == smallest else v)
                                 for path, v in nnx.to_flat_state(frozen)})
   with pytest.raises(ValueError, match=f"{re.escape(target)}: leaf '{re.escape(smallest)}' checksum: .*different"):
-    checkpoint.save_frozen(target, nudged)
+    frozen_lib.save_frozen(target, nudged)
   # Another architecture: the first differing leaf, both shapes.
   wider = dit.abstract_params(dataclasses.replace(configs.CONFIGS["tiny"], ffn_dim=40))
   with pytest.raises(ValueError, match=rf"{re.escape(target)}: leaf 'blocks/ffn/fc1/\w+': .*40.*32"):
-    checkpoint.restore_frozen(target, nnx.filter_state(wider, nnx.Param))
+    frozen_lib.restore_frozen(target, nnx.filter_state(wider, nnx.Param))
   # Weights that do not match their own fingerprint (corrupt files) are refused after the read.
   tampered = str(tmp_path / "tampered")
   shutil.copytree(target, tampered)
@@ -267,11 +268,11 @@ def test_frozen_base_and_fingerprint(run, tmp_path):
   record["checksums"][first][1] += 0.5 * record["checksums"][first][0]
   files.write_json(os.path.join(tampered, "fingerprint.json"), record)
   with pytest.raises(ValueError, match=f"{re.escape(tampered)}: leaf '{first}' checksum: .*fingerprint.json"):
-    checkpoint.restore_frozen(tampered, jax.eval_shape(lambda: frozen))
+    frozen_lib.restore_frozen(tampered, jax.eval_shape(lambda: frozen))
   with pytest.raises(ValueError, match="fingerprint.json: expected a frozen checkpoint"):
-    checkpoint.restore_frozen(tmp_path, jax.eval_shape(lambda: frozen))
+    frozen_lib.restore_frozen(tmp_path, jax.eval_shape(lambda: frozen))
   with pytest.raises(ValueError, match="fingerprint.json: expected a frozen checkpoint"):
-    checkpoint.save_frozen(tmp_path, frozen)  # an existing directory that is not a frozen copy
+    frozen_lib.save_frozen(tmp_path, frozen)  # an existing directory that is not a frozen copy
 
 
 def test_resume_plan_order(tmp_path):
@@ -280,7 +281,7 @@ def test_resume_plan_order(tmp_path):
   with checkpoint.Checkpointer(checkpoint.checkpoint_dir(other), async_save=False) as ckpt:
     ckpt.save(4, small)
     ckpt.save(8, small)
-  checkpoint.save_frozen(checkpoint.frozen_dir(other), small)
+  frozen_lib.save_frozen(checkpoint.frozen_dir(other), small)
   diffusers = tmp_path / "wan"
   os.makedirs(diffusers)
   (diffusers / "config.json").write_text("{}")

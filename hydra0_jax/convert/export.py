@@ -4,9 +4,9 @@ Layout (one model, DiT or VAE):
   <dir>/hydra0_converted.json   manifest: format, kind ("dit" | "vae"), model (--model), source path,
                                 layout ("official" | "diffusers" | ...), config (DiTConfig / VAEConfig
                                 fields), dtype, parameters, bytes, unused source tensors, skipped .pth
-  <dir>/backbone/               checkpoint.save_frozen's layout: params/ (Orbax, a nested dict by
-                                parameter path) and fingerprint.json (`checkpoint.fingerprint`), so
-                                `checkpoint.restore_frozen(<dir>/backbone, abstract params)` reads it too
+  <dir>/backbone/               frozen.save_frozen's layout: params/ (Orbax, a nested dict by
+                                parameter path) and fingerprint.json (`frozen.fingerprint`), so
+                                `frozen.restore_frozen(<dir>/backbone, abstract params)` reads it too
 Two experts (Wan2.2-A14B): the manifest holds experts ["high", "low"], boundary and expert_dirs; each
 expert is a complete one-model directory <dir>/high/, <dir>/low/ (point the trainer, which tunes one
 expert at a time, at one of them: `--config.model.pretrained=<dir>/high`).
@@ -37,6 +37,7 @@ import orbax.checkpoint as ocp
 from flax import nnx
 
 from hydra0_jax import checkpoint
+from hydra0_jax import frozen as frozen_lib
 from hydra0_jax.files import fail, read_json, write_json
 
 MANIFEST = checkpoint.CONVERTED
@@ -56,7 +57,7 @@ def is_converted(path) -> bool:
 
 
 def nest(flat: dict[str, object]) -> dict:
-  """{"a.b.c": x} -> {"a": {"b": {"c": x}}}: the tree `checkpoint.save_frozen` stores for an nnx.State
+  """{"a.b.c": x} -> {"a": {"b": {"c": x}}}: the tree `frozen.save_frozen` stores for an nnx.State
   whose flat paths are ("a", "b", "c")."""
   root: dict = {}
   for dotted, value in flat.items():
@@ -91,7 +92,7 @@ def write_params(directory: str, flat: dict[str, np.ndarray]) -> dict:
   cpu = jax.devices("cpu")[0]
   aliases = {k: jax.device_put(v, cpu, may_alias=True) if isinstance(v, np.ndarray) else v
              for k, v in flat.items()}
-  fingerprint = checkpoint.fingerprint(nest(aliases))
+  fingerprint = frozen_lib.fingerprint(nest(aliases))
   del aliases
   os.makedirs(directory, exist_ok=True)
   tree = nest(flat)
@@ -131,8 +132,8 @@ def read_params(directory: str, abstract: nnx.State) -> nnx.State:
   per-leaf calls cost ~0.4 s each, groups cost the model plus about one group."""
   saved = read_json(os.path.join(directory, checkpoint.FINGERPRINT))
   flat = list(nnx.to_flat_state(abstract))
-  wanted = checkpoint.fingerprint(abstract, checked_leaves=0)
-  checkpoint.check_fingerprint(wanted, {**saved, "checksums": {}}, directory, "the model config")
+  wanted = frozen_lib.fingerprint(abstract, checked_leaves=0)
+  frozen_lib.check_fingerprint(wanted, {**saved, "checksums": {}}, directory, "the model config")
   leaves = []
   with ocp.Checkpointer(ocp.PyTreeCheckpointHandler(restore_concurrent_gb=1)) as reader:
     for group in _groups(flat, GROUP_BYTES):
@@ -148,7 +149,7 @@ def read_params(directory: str, abstract: nnx.State) -> nnx.State:
         leaves.append((path, var.replace(value=value)))
       del restored
   params = nnx.from_flat_state(leaves)
-  checkpoint.check_fingerprint(saved, checkpoint.fingerprint(params), directory, checkpoint.FINGERPRINT)
+  frozen_lib.check_fingerprint(saved, frozen_lib.fingerprint(params), directory, checkpoint.FINGERPRINT)
   return params
 
 

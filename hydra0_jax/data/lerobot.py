@@ -10,7 +10,7 @@ Frames are selected as lerobot does: row i of an episode is the video frame pres
 
 Conversion follows the paper's video-only route (§2.1 "Video-only construction"): tracks come from a
 supplied tracker output (`flow.video.load_tracks`) or the weight-free fallback tracker
-(`flow.video.track_video`), are labelled by embodiment/object masks when supplied, and states and
+(`flow.tracker.track_video`), are labelled by embodiment/object masks when supplied, and states and
 actions are mapped from parquet columns (`observation.state` -> qpos, `action` -> joint targets;
 optionally an end-effector pose and gripper column). The caption is the episode's task string; fps and
 resolution come from info.json. LeRobot carries no camera calibration, so K is a placeholder from a
@@ -38,6 +38,7 @@ from hydra0_jax.data import layout
 from hydra0_jax.data.lerobot_read import (TOLERANCE_S, Source, episode_files, open_dataset, read_columns,
                                           read_frames, slug)
 from hydra0_jax.files import fail, load_npz
+from hydra0_jax.flow import tracker as flow_tracker
 from hydra0_jax.flow import video as flow_video
 from hydra0_jax.flow.camera import intrinsics_from_fovy
 
@@ -99,7 +100,7 @@ def _tracks(frames: np.ndarray, options: Options, fields: dict) -> tuple:
   """(flow, query_grid) at the video's native size, labelled by masks when a template is given."""
   t, h, w, _ = frames.shape
   if options.tracker == "lk":
-    flow, grid = flow_video.track_video(frames, grid=options.grid), tuple(options.grid)
+    flow, grid = flow_tracker.track_video(frames, grid=options.grid), tuple(options.grid)
   else:
     path = options.tracker.format(**fields)
     if not os.path.isfile(path):

@@ -5,7 +5,7 @@ The protocol of trajectory-controlled video evaluation (Motion Prompting, Wan-Mo
 tracker on the generated video at the reference's frame-0 positions, and measure how far its tracks end
 up from the reference tracks, over the point-frames visible in the reference. Here the reference is the
 ground-truth action flow of the clip (the tracks the data carry) and the tracker is the weight-free
-fallback of flow/video.py (OpenCV pyramidal Lucas-Kanade with a forward-backward check, `LucasKanade`) or
+fallback of flow/tracker.py (OpenCV pyramidal Lucas-Kanade with a forward-backward check, `LucasKanade`) or
 another tracker's output read from files (`ImportedTracks`: CoTracker point tracks of the queried points, or
 AllTracker dense flows sampled at them; the paper uses AllTracker). A tracker is any callable
 `tracker(video, queries_uv, name=...) -> (tracks[T, N, 2], visible[T, N])`; `name` says which video it is
@@ -29,7 +29,8 @@ import jax
 import numpy as np
 
 from hydra0_jax.eval.metrics import EPE, check_epe_inputs, pool_mask, track_epe
-from hydra0_jax.flow.video import load_tracks, track_lucas_kanade
+from hydra0_jax.flow.tracker import track_lucas_kanade
+from hydra0_jax.flow.video import load_tracks
 
 
 class FlowEPE(NamedTuple):
@@ -44,7 +45,7 @@ class FlowEPE(NamedTuple):
 def track_video(video, queries_uv, **lk_options) -> tuple[np.ndarray, np.ndarray]:
   """Tracks `queries_uv[N, 2]` (architecture.md §3 pixels at frame 0) through `video` uint8 [T, H, W, 3] with the
   fallback tracker: (tracks[T, N, 2] float32, visible[T, N] bool). lk_options go to
-  `flow.video.track_lucas_kanade` (win, levels, fb_threshold). A lost point keeps its last position."""
+  `flow.tracker.track_lucas_kanade` (win, levels, fb_threshold). A lost point keeps its last position."""
   flow = track_lucas_kanade(video, queries_uv, **lk_options)
   return np.asarray(flow.tracks, np.float32), np.asarray(flow.visible, bool)
 
@@ -57,7 +58,7 @@ class Tracker(Protocol):
 
 
 class LucasKanade:
-  """The weight-free fallback tracker (`track_video`); options go to `flow.video.track_lucas_kanade`."""
+  """The weight-free fallback tracker (`track_video`); options go to `flow.tracker.track_lucas_kanade`."""
 
   label = "lucas_kanade"
 

@@ -4,12 +4,12 @@ Construction Details"): tracks + visibility from a point tracker, labelled by em
 The paper tracks with AllTracker and grounds the tracks with SAM masks. Tracker outputs are imported
 from `.npy` / `.npz` files (no pickle) in CoTracker's or AllTracker's layout; both trackers put pixel
 centres on integers, so coordinates are shifted by +0.5 into architecture.md §3's corner-origin convention.
-A weight-free pyramidal Lucas-Kanade tracker (OpenCV, forward-backward checked) is the fallback when no
-tracker weights are at hand. `resample_time` / `resize` bring tracks to the training rate and size
+A weight-free pyramidal Lucas-Kanade tracker (OpenCV, forward-backward checked; flow/tracker.py) is the
+fallback when no tracker weights are at hand. `resample_time` / `resize` bring tracks to the training rate and size
 (480p, 16 fps, architecture.md §1.10); `label_by_masks` assigns categories from the frame-0 point.
 File keys, thresholds and the choices made here are documented in docs/tracks_import.md.
 
-Import, export and tracking run on the host (numpy / OpenCV); `resample_time`, `resize` and the
+Import and export run on the host (numpy); `resample_time`, `resize` and the
 labelling arithmetic are jnp with static shapes.
 """
 
@@ -17,15 +17,11 @@ from __future__ import annotations
 
 import os
 import tempfile
-from typing import Mapping, Sequence
-
-import cv2
 import jax.numpy as jnp
 import numpy as np
 
 from hydra0_jax.files import NPY_LOCK
-from hydra0_jax.flow.tracks import (EMBODIMENT, OBJECT, PADDING, SCENE, ActionFlow, inside_image,
-                                    validate_flow)
+from hydra0_jax.flow.tracks import EMBODIMENT, OBJECT, PADDING, SCENE, ActionFlow, validate_flow
 
 # CoTracker's online predictor and evaluation threshold vis * conf at 0.6; its offline predictor
 # thresholds sigmoid(vis) alone at 0.9. AllTracker's TAP-Vid evaluation uses vis * conf at 0.6.
@@ -129,7 +125,7 @@ def _field(arrays, source: str, key: str, description: str) -> np.ndarray:
   return np.asarray(arrays[key])
 
 
-def _finite(value: np.ndarray, source: str, key: str) -> np.ndarray:
+def require_finite(value: np.ndarray, source: str, key: str) -> np.ndarray:
   if not np.issubdtype(value.dtype, np.number):
     raise ValueError(f"{source}:{key}: expected a numeric array, got dtype {value.dtype}")
   bad = ~np.isfinite(value)
@@ -140,7 +136,7 @@ def _finite(value: np.ndarray, source: str, key: str) -> np.ndarray:
 
 
 def _probabilities(value: np.ndarray, source: str, key: str) -> np.ndarray:
-  value = _finite(value, source, key)  # no dtype copy: dense AllTracker maps are large
+  value = require_finite(value, source, key)  # no dtype copy: dense AllTracker maps are large
   if value.min() < 0 or value.max() > 1:
     raise ValueError(f"{source}:{key}: expected probabilities in [0, 1] (sigmoid applied), "
                      f"got range [{value.min()}, {value.max()}]")
@@ -165,7 +161,7 @@ def _image_size(arrays, source: str, width, height, found: tuple[int, int] | Non
 def _native_flow(arrays, source, width, height) -> ActionFlow:
   if "layout" in arrays and str(arrays["layout"]) != NATIVE_LAYOUT:
     raise ValueError(f"{source}:layout: expected {NATIVE_LAYOUT!r}, got {str(arrays['layout'])!r}")
-  tracks = _finite(_field(arrays, source, "tracks", "[T, N, 2] float pixels"), source, "tracks")
+  tracks = require_finite(_field(arrays, source, "tracks", "[T, N, 2] float pixels"), source, "tracks")
   visible = _field(arrays, source, "visible", "[T, N] bool")
   category = _field(arrays, source, "category", "[N] int8")
   for key in ("width", "height"):
@@ -188,7 +184,7 @@ def _cotracker_flow(arrays, source, width, height, threshold) -> ActionFlow:
     tracks = tracks[0]
   if tracks.ndim != 3 or tracks.shape[-1] != 2:
     raise ValueError(f"{source}:tracks: expected shape [T, N, 2] or [1, T, N, 2], got {tracks.shape}")
-  tracks = _finite(tracks, source, "tracks").astype(np.float64)
+  tracks = require_finite(tracks, source, "tracks").astype(np.float64)
   t, n, _ = tracks.shape
   vis = _per_point(_field(arrays, source, "visibility", "[T, N] bool or probabilities"), source,
                    "visibility", t, n)
@@ -223,7 +219,7 @@ def _dense_maps(arrays, source: str, key: str) -> np.ndarray:
 
 
 def _alltracker_flow(arrays, source, width, height, threshold, grid, sampling, points=None) -> ActionFlow:
-  flows = _finite(_dense_maps(arrays, source, "flows"), source, "flows")
+  flows = require_finite(_dense_maps(arrays, source, "flows"), source, "flows")
   visconf = _dense_maps(arrays, source, "visconf")
   if visconf.shape != flows.shape:
     raise ValueError(f"{source}:visconf: expected the shape of flows {flows.shape}, got {visconf.shape}")
@@ -231,8 +227,8 @@ def _alltracker_flow(arrays, source, width, height, threshold, grid, sampling, p
   h, w = flows.shape[2:]
   size = _image_size(arrays, source, width, height, (w, h))
   if points is None:
-    rows, cols = _grid_shape(grid)
-    query = _grid_points(h, w, rows, cols)
+    rows, cols = grid_shape(grid)
+    query = grid_points(h, w, rows, cols)
   else:
     query = np.asarray(points, np.float64)
     if query.ndim != 2 or query.shape[-1] != 2 or not np.isfinite(query).all():
@@ -248,14 +244,14 @@ def _alltracker_flow(arrays, source, width, height, threshold, grid, sampling, p
                            width=size[0], height=size[1], name=source)
 
 
-def _grid_shape(grid) -> tuple[int, int]:
+def grid_shape(grid) -> tuple[int, int]:
   rows, cols = (int(g) for g in grid)
   if rows < 1 or cols < 1:
     raise ValueError(f"grid: expected (rows, cols) >= 1, got {tuple(grid)}")
   return rows, cols
 
 
-def _grid_points(height: int, width: int, rows: int, cols: int) -> np.ndarray:
+def grid_points(height: int, width: int, rows: int, cols: int) -> np.ndarray:
   """[rows * cols, 2] row-major cell centres `((j + 0.5) W / cols, (i + 0.5) H / rows)` in our pixels."""
   v, u = np.meshgrid((np.arange(rows) + 0.5) * height / rows, (np.arange(cols) + 0.5) * width / cols,
                      indexing="ij")
@@ -363,78 +359,3 @@ def _categories(flow: ActionFlow, embodiment, objects):
   category = jnp.where(seen & objects[row, col], OBJECT, SCENE)
   category = jnp.where(seen & embodiment[row, col], EMBODIMENT, category)
   return jnp.where(flow.valid, category, PADDING).astype(jnp.int8)
-
-
-# ------------------------------------------------------------------------------- fallback tracker
-
-
-def _check_video(video) -> np.ndarray:
-  video = np.asarray(video)
-  if video.ndim != 4 or video.shape[-1] != 3 or video.dtype != np.uint8:
-    raise ValueError(f"video: expected uint8 [T, H, W, 3], got shape {video.shape} dtype {video.dtype}")
-  if video.shape[0] < 1:
-    raise ValueError(f"video: expected T >= 1 frames, got {video.shape[0]}")
-  return video
-
-
-def track_lucas_kanade(video, query_uv, *, win: int = 21, levels: int = 3, fb_threshold: float = 1.0
-                       ) -> ActionFlow:
-  """Weight-free fallback tracker: OpenCV pyramidal Lucas-Kanade, frame to frame, on grayscale.
-
-  `query_uv[N, 2]` are our pixels at frame 0; `win` the square window side, `levels` OpenCV's maxLevel
-  (pyramid levels above full resolution). Each step is checked forward-backward: a point is lost when
-  either direction's status is 0, the t -> t+1 -> t round trip misses by more than `fb_threshold` px,
-  or it leaves the image. A lost point stays invisible for the rest of the clip (no re-detection) and
-  its position holds at the last good value. Queries outside the image are invisible from frame 0.
-  """
-  video = _check_video(video)
-  query = np.asarray(query_uv, np.float64)
-  if query.ndim != 2 or query.shape[-1] != 2:
-    raise ValueError(f"query_uv: expected shape [N, 2], got {query.shape}")
-  _finite(query, "track_lucas_kanade", "query_uv")
-  if win < 3 or levels < 0 or not fb_threshold > 0:
-    raise ValueError(f"track_lucas_kanade: expected win >= 3, levels >= 0, fb_threshold > 0, "
-                     f"got win={win} levels={levels} fb_threshold={fb_threshold}")
-  t, h, w, _ = video.shape
-  tracks = np.empty((t, len(query), 2), np.float32)
-  visible = np.zeros((t, len(query)), bool)
-  # OpenCV puts pixel centres on integers: its coordinates are ours - 0.5.
-  current = (query - 0.5).astype(np.float32)
-  alive = inside_image(query, w, h)
-  tracks[0], visible[0] = query, alive
-  params = dict(winSize=(int(win), int(win)), maxLevel=int(levels),
-                criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01))
-  gray = [cv2.cvtColor(frame, cv2.COLOR_RGB2GRAY) for frame in video]
-  for step in range(1, t):
-    ids = np.flatnonzero(alive)
-    if ids.size:
-      start = current[ids].reshape(-1, 1, 2)
-      forward, ok_f, _ = cv2.calcOpticalFlowPyrLK(gray[step - 1], gray[step], start, None, **params)
-      backward, ok_b, _ = cv2.calcOpticalFlowPyrLK(gray[step], gray[step - 1], forward, None, **params)
-      round_trip = np.linalg.norm((backward - start).reshape(-1, 2), axis=-1)
-      moved = forward.reshape(-1, 2)
-      good = ((ok_f.ravel() == 1) & (ok_b.ravel() == 1) & (round_trip <= fb_threshold)
-              & inside_image(moved.astype(np.float64) + 0.5, w, h))
-      current[ids[good]] = moved[good]
-      alive[ids[~good]] = False
-    tracks[step], visible[step] = current + 0.5, alive
-  return ActionFlow.create(tracks, visible, np.zeros(len(query), np.int8), width=w, height=h, name="lk")
-
-
-def track_video(video, *, grid: tuple[int, int] = (32, 32), masks: Sequence | Mapping | None = None,
-                **lk_options) -> ActionFlow:
-  """Lucas-Kanade on a frame-0 grid of cell centres, then `label_by_masks` if `masks` is given as
-  (embodiment_mask, object_mask) or {"embodiment": ..., "object": ...} (either may be None)."""
-  video = _check_video(video)
-  rows, cols = _grid_shape(grid)
-  flow = track_lucas_kanade(video, _grid_points(video.shape[1], video.shape[2], rows, cols), **lk_options)
-  if masks is None:
-    return flow
-  if isinstance(masks, Mapping):
-    unknown = set(masks) - {"embodiment", "object"}
-    if unknown:
-      raise ValueError(f"masks: expected keys 'embodiment' / 'object', got {sorted(unknown)}")
-    masks = (masks.get("embodiment"), masks.get("object"))
-  if len(masks) != 2:
-    raise ValueError(f"masks: expected (embodiment_mask, object_mask), got {len(masks)} items")
-  return label_by_masks(flow, masks[0], masks[1])

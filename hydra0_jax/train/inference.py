@@ -39,6 +39,7 @@ from flax import nnx
 from jax.sharding import NamedSharding, PartitionSpec
 
 from hydra0_jax import checkpoint, parallel
+from hydra0_jax import frozen as frozen_lib
 from hydra0_jax import rollout as rollout_lib
 from hydra0_jax.data import pipeline, windows
 from hydra0_jax.eval import metrics
@@ -250,7 +251,7 @@ def _load(workdir: str, *, step: int | None, use_ema: bool, devices: int | None)
     if not os.path.isfile(os.path.join(directory, checkpoint.FINGERPRINT)):
       raise ValueError(f"{workdir}: frozen: expected the run's frozen base in {directory} (the model has "
                        f"frozen parameters), got no such checkpoint")
-    frozen = checkpoint.restore_frozen(directory, abstract_frozen, expect=metadata.get("frozen_fingerprint"))
+    frozen = frozen_lib.restore_frozen(directory, abstract_frozen, expect=metadata.get("frozen_fingerprint"))
   params = step_lib.eval_params(restored.state, frozen, use_ema=bool(use_ema))
   return Loaded(job=job, params=params, step=int(restored.step), config=c)
 

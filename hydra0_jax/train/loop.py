@@ -30,6 +30,7 @@ import jax
 import numpy as np
 
 from hydra0_jax import checkpoint, parallel
+from hydra0_jax import frozen as frozen_lib
 from hydra0_jax import distributed as distributed_lib
 from hydra0_jax import resume as resume_lib
 from hydra0_jax.data import pipeline
@@ -210,14 +211,14 @@ def restore_or_init(job: Job, workdir: str):
     frozen = abstract_frozen  # an empty state when everything is trained
     if jax.tree.leaves(abstract_frozen):
       expect = (restored.metadata or {}).get("frozen_fingerprint")  # refuses another backbone's weights
-      frozen = checkpoint.restore_frozen(plan.frozen or checkpoint.frozen_dir(workdir), abstract_frozen,
+      frozen = frozen_lib.restore_frozen(plan.frozen or checkpoint.frozen_dir(workdir), abstract_frozen,
                                          expect=expect)
     _log0(f"restored step {restored.step} from {plan.path} ({plan.source})")
     if plan.source == "init":
       return _new_stage(job, restored.state, key), frozen, None, plan
     return restored.state, frozen, restored.data_state, plan
   if plan.format == "frozen":
-    backbone = checkpoint.restore_frozen(plan.path, abstract_frozen)
+    backbone = frozen_lib.restore_frozen(plan.path, abstract_frozen)
     state, _ = _fresh(job, key)
     return state, backbone, None, plan
   if plan.format == "diffusers":
@@ -312,7 +313,7 @@ def run(c) -> dict:
   _log0(parallel.describe(job.mesh, job.state_shardings["params"], state["params"]))
   fingerprint = None
   if jax.tree.leaves(frozen):  # written once; every checkpoint refers to it by its fingerprint
-    fingerprint = checkpoint.save_frozen(checkpoint.frozen_dir(workdir), frozen)
+    fingerprint = frozen_lib.save_frozen(checkpoint.frozen_dir(workdir), frozen)
   # 5. step
   objective = config_lib.make_objective(c)
 

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 import convert_helpers as helpers
-from hydra0_jax import checkpoint
+from hydra0_jax import frozen as frozen_lib
 from hydra0_jax.convert import export, load_pretrained
 from hydra0_jax.convert.__main__ import main
 from hydra0_jax.models import dit
@@ -53,8 +53,8 @@ def test_round_trip_one_expert(official, tmp_path, capsys):
   want_config, want = load_pretrained(official)
   assert config == want_config
   helpers.assert_same_params(params, want)
-  # The backbone/ folder is checkpoint.save_frozen's layout: restore_frozen reads it as well.
-  frozen = checkpoint.restore_frozen(out / export.BACKBONE, dit.abstract_params(config))
+  # The backbone/ folder is frozen_lib.save_frozen's layout: restore_frozen reads it as well.
+  frozen = frozen_lib.restore_frozen(out / export.BACKBONE, dit.abstract_params(config))
   helpers.assert_same_params(frozen, want)
   # Overrides as for the other sources; another param_dtype is cast on load.
   tuned, half = load_pretrained(out, text_len=8, param_dtype="bfloat16")

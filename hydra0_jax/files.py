@@ -28,6 +28,11 @@ def is_real(value) -> bool:
   return isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_))
 
 
+def split_csv(text) -> list[str]:
+  """The non-empty items of a comma-separated command-line value ("a,b," -> ["a", "b"])."""
+  return [t for t in str(text).split(",") if t]
+
+
 def fail(where: str, field: str, expected, got):
   raise ValueError(f"{where}: {field}: expected {expected}, got {got}")
 

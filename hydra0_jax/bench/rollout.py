@@ -26,6 +26,7 @@ import jax.numpy as jnp
 
 from hydra0_jax import rollout
 from hydra0_jax.bench.common import emit, executable_bytes, peak_device_bytes, time_fn
+from hydra0_jax.files import split_csv
 from hydra0_jax.models import configs, vae, world
 
 MODES = ("bidirectional", "causal", "student", "student_vae")
@@ -51,7 +52,7 @@ def _parse(argv):
   args = parser.parse_args(argv)
   if args.config not in configs.CONFIGS:
     raise SystemExit(f"bench rollout: --config expected one of {sorted(configs.CONFIGS)}, got {args.config!r}")
-  modes = tuple(m for m in args.modes.split(",") if m)
+  modes = tuple(split_csv(args.modes))
   if not modes or any(m not in MODES for m in modes):
     raise SystemExit(f"bench rollout: --modes expected a comma list of {MODES}, got {args.modes!r}")
   if any(m != "bidirectional" for m in modes) and args.frames % args.chunk_frames:

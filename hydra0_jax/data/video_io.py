@@ -1,19 +1,19 @@
 """Video files through PyAV: H.264 MP4 (optionally lossless), written atomically, and read back as uint8.
 
 Videos are uint8 [T, H, W, 3] RGB on disk and in memory (architecture.md §3). A write goes to a temporary name
-in the destination folder and is renamed into place, so a killed writer never leaves a truncated file.
+in the destination folder and is renamed into place (files.write_file), so a killed writer never leaves a
+truncated file.
 """
 
 from __future__ import annotations
 
 import os
-import tempfile
 from fractions import Fraction
 
 import av
 import numpy as np
 
-from hydra0_jax.files import fail
+from hydra0_jax.files import fail, write_file
 
 
 def write_mp4(path: str | os.PathLike, frames, fps: float = 16.0, *, lossless: bool = False, crf: int = 18) -> str:
@@ -28,12 +28,9 @@ def write_mp4(path: str | os.PathLike, frames, fps: float = 16.0, *, lossless: b
   if not lossless and (frames.shape[1] % 2 or frames.shape[2] % 2):
     frames = np.pad(frames, ((0, 0), (0, frames.shape[1] % 2), (0, frames.shape[2] % 2), (0, 0)), mode="edge")
   path = os.fspath(path)
-  folder = os.path.dirname(os.path.abspath(path))
-  os.makedirs(folder, exist_ok=True)
-  fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".mp4", dir=folder)
-  os.close(fd)
-  try:
-    with av.open(tmp, mode="w", format="mp4") as container:
+
+  def encode(handle) -> None:
+    with av.open(handle, mode="w", format="mp4") as container:
       codec = "libx264rgb" if lossless else "libx264"
       stream = container.add_stream(codec, rate=Fraction(fps).limit_denominator(1000))
       stream.width, stream.height = frames.shape[2], frames.shape[1]
@@ -44,11 +41,8 @@ def write_mp4(path: str | os.PathLike, frames, fps: float = 16.0, *, lossless: b
           container.mux(packet)
       for packet in stream.encode():
         container.mux(packet)
-    os.replace(tmp, path)
-  except BaseException:
-    if os.path.exists(tmp):
-      os.remove(tmp)
-    raise
+
+  write_file(path, encode)
   return path
 
 

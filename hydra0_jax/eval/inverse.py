@@ -43,7 +43,7 @@ import numpy as np  # noqa: E402
 
 from hydra0_jax.eval import inverse_scenes as scenes  # noqa: E402
 from hydra0_jax.eval import policy_stats as stats  # noqa: E402
-from hydra0_jax.files import read_json, write_json, write_text  # noqa: E402
+from hydra0_jax.files import read_json, split_csv, write_json, write_text  # noqa: E402
 
 DEFAULT_SEED = 2_000_003
 METHODS = ("wam", "expert", "random")
@@ -297,10 +297,6 @@ def markdown(report: dict) -> str:
   return "\n".join(lines) + "\n"
 
 
-def _csv(text: str) -> list[str]:
-  return [t for t in str(text).split(",") if t]
-
-
 def main(argv=None) -> int:
   parser = argparse.ArgumentParser(prog="python -m hydra0_jax.eval.inverse", description=__doc__.split("\n\n")[0],
                                    formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -324,7 +320,7 @@ def main(argv=None) -> int:
 
   from hydra0_jax.train import inference
 
-  tasks = _csv(args.tasks)
+  tasks = split_csv(args.tasks)
   pairs = scenes.plan_pairs(tasks, args.episodes)
   scenes.check_embodiments(args.demo_embodiment, args.robot, tasks)
   loaded = inference.load_run(args.checkpoint, step=args.step, use_ema=not args.no_ema, devices=args.devices)

@@ -49,7 +49,7 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 import numpy as np  # noqa: E402
 
 from hydra0_jax.data import layout  # noqa: E402
-from hydra0_jax.files import read_json, write_json, write_text  # noqa: E402
+from hydra0_jax.files import read_json, split_csv, write_json, write_text  # noqa: E402
 from hydra0_jax.eval import judge as judge_lib  # noqa: E402
 from hydra0_jax.eval import policies as policy_lib  # noqa: E402
 from hydra0_jax.eval import policy_stats as stats  # noqa: E402
@@ -299,10 +299,6 @@ def generate_rollouts(root: str, out: str, loaded, rollouts: Sequence[Rollout], 
 # -------------------------------------------------------------------------------------------------- CLI
 
 
-def _csv(text: str) -> list[str]:
-  return [t for t in str(text).split(",") if t]
-
-
 def main(argv=None) -> int:
   parser = argparse.ArgumentParser(prog="python -m hydra0_jax.eval.policy", description=__doc__.split("\n\n")[0],
                                    formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -344,12 +340,12 @@ def main(argv=None) -> int:
   preset_obj = generate.get_preset(preset or "small")
   if loaded is not None:  # each rollout is one window of the model (its reference outcome is the window's)
     preset_obj = dataclasses.replace(preset_obj, num_frames=window)
-  rollouts = plan_rollouts(_csv(args.policies), _csv(args.tasks), args.rollouts, _csv(args.embodiments))
+  rollouts = plan_rollouts(split_csv(args.policies), split_csv(args.tasks), args.rollouts, split_csv(args.embodiments))
   record(root, rollouts, preset=preset_obj, seed=args.seed, workers=args.workers, progress=not args.no_progress)
 
   truth = judge_ground_truth(root, rollouts, camera=args.camera)
-  report = dict(seed=int(args.seed), preset=preset_obj.name, policies=_csv(args.policies), tasks=_csv(args.tasks),
-                rollouts_per_pair=int(args.rollouts), embodiments=_csv(args.embodiments), camera=args.camera,
+  report = dict(seed=int(args.seed), preset=preset_obj.name, policies=split_csv(args.policies), tasks=split_csv(args.tasks),
+                rollouts_per_pair=int(args.rollouts), embodiments=split_csv(args.embodiments), camera=args.camera,
                 judge_on_ground_truth=stats.summarise(truth, "judged"))
   rows = [dict(**t) for t in truth]
   if loaded is not None:

@@ -13,6 +13,8 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
+from hydra0_jax.files import write_file
+
 
 def wilson_interval(successes: int, trials: int, *, z: float = 1.959963984540054) -> tuple[float, float]:
   """The Wilson score interval of a binomial proportion (95% by default); (0, 1) for no trials."""
@@ -142,9 +144,6 @@ def scatter_plot(path: str, pairs: Sequence[Mapping], *, title: str = "Open-loop
   """Reference (x) against generated (y) success rate per policy-task pair, one marker colour per policy,
   Wilson intervals on both axes, the identity line and a dashed least-squares fit per policy (the
   paper's figure), written atomically as PNG."""
-  import os
-  import tempfile
-
   import matplotlib
 
   matplotlib.use("Agg")
@@ -181,15 +180,8 @@ def scatter_plot(path: str, pairs: Sequence[Mapping], *, title: str = "Open-loop
   ax.legend(fontsize=7, loc="upper left", frameon=False)
   ax.set_aspect("equal")
   fig.tight_layout()
-  folder = os.path.dirname(os.path.abspath(path))
-  os.makedirs(folder, exist_ok=True)
-  handle, tmp = tempfile.mkstemp(prefix=".plot-", suffix=".png", dir=folder)
-  os.close(handle)
   try:
-    fig.savefig(tmp)
-    os.replace(tmp, path)
+    write_file(path, lambda handle: fig.savefig(handle, format="png"))
   finally:
     plt.close(fig)
-    if os.path.exists(tmp):
-      os.remove(tmp)
   return path

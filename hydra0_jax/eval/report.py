@@ -28,7 +28,7 @@ import sys
 
 import numpy as np
 
-from hydra0_jax.files import fail, is_real, read_json, write_json, write_text
+from hydra0_jax.files import fail, is_real, read_json, split_csv, write_json, write_text
 
 # (column header, metric key, better): the paper's columns in its order.
 COLUMNS = (("PSNR ↑", "psnr", "higher"), ("SSIM ↑", "ssim", "higher"), ("LPIPS ↓", "lpips", "lower"),
@@ -165,7 +165,7 @@ def main(argv=None) -> int:
       raise ValueError(f"--name: expected one per RUN ({len(args.runs)}), got {len(args.name)}")
     names = args.name or [None] * len(args.runs)
     evaluations = [e for run, name in zip(args.runs, names) for e in load_evaluations(run, name)]
-    tables = table(evaluations, tuple(s for s in args.splits.split(",") if s), epe480=args.epe480)
+    tables = table(evaluations, tuple(split_csv(args.splits)), epe480=args.epe480)
   except ValueError as err:
     print(f"error: {err}", file=sys.stderr)
     return 2

@@ -60,7 +60,7 @@ from hydra0_jax.eval.runner_state import (WINDOWS_FILE, Settings, append_lines, 
 from hydra0_jax.eval import fvd as fvd_lib
 from hydra0_jax.eval import lpips as lpips_lib
 from hydra0_jax.train import config as config_lib
-from hydra0_jax.files import fail, write_json, write_npy, write_npz, write_text
+from hydra0_jax.files import fail, split_csv, write_json, write_npy, write_npz, write_text
 from hydra0_jax.train import evaluate, inference
 
 def cotracker_queries(flow: dict) -> np.ndarray:
@@ -316,7 +316,7 @@ def main(argv=None) -> int:
   try:
     if args.name and len(args.name) != len(args.checkpoint):
       raise ValueError(f"--name: expected one per --checkpoint ({len(args.checkpoint)}), got {len(args.name)}")
-    splits = tuple(s for s in args.split.split(",") if s)
+    splits = tuple(split_csv(args.split))
     for s in splits:
       if s not in evaluate.SPLITS + (evaluate.TRAIN,):
         raise ValueError(f"--split: expected some of {evaluate.SPLITS + (evaluate.TRAIN,)}, got {s!r}")

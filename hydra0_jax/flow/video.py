@@ -16,11 +16,10 @@ labelling arithmetic are jnp with static shapes.
 from __future__ import annotations
 
 import os
-import tempfile
 import jax.numpy as jnp
 import numpy as np
 
-from hydra0_jax.files import NPY_LOCK
+from hydra0_jax.files import NPY_LOCK, write_npz
 from hydra0_jax.flow.tracks import EMBODIMENT, OBJECT, PADDING, SCENE, ActionFlow, validate_flow
 
 # CoTracker's online predictor and evaluation threshold vis * conf at 0.6; its offline predictor
@@ -77,26 +76,14 @@ def load_tracks(path, *, layout: str = "auto", width: int | None = None, height:
 
 def save_tracks(path, flow: ActionFlow) -> None:
   """Writes our native `.npz` (tracks, visible, category, width, height, layout) atomically: a temporary
-  file in the same folder, then `os.replace`, so readers never see a half-written file."""
+  file in the same folder, then `os.replace` (files.write_npz), so readers never see a half-written file."""
   target = os.fspath(path)
   arrays = dict(tracks=np.asarray(flow.tracks, np.float32), visible=np.asarray(flow.visible, bool),
                 category=np.asarray(flow.category, np.int8), width=np.int64(flow.width),
                 height=np.int64(flow.height), layout=np.str_(NATIVE_LAYOUT))
   validate_flow(arrays["tracks"], arrays["visible"], arrays["category"], width=flow.width,
                 height=flow.height, name=target)
-  folder = os.path.dirname(os.path.abspath(target))
-  handle = tempfile.NamedTemporaryFile(dir=folder, prefix=f".{os.path.basename(target)}.", suffix=".tmp",
-                                       delete=False)
-  try:
-    with handle:
-      np.savez(handle, **arrays)
-      handle.flush()
-      os.fsync(handle.fileno())
-    os.replace(handle.name, target)
-  except BaseException:
-    if os.path.exists(handle.name):
-      os.remove(handle.name)
-    raise
+  write_npz(target, **arrays)
 
 
 def _read_arrays(source: str) -> dict[str, np.ndarray]:

@@ -332,7 +332,7 @@ def main(argv=None) -> int:
 
   from flax import nnx  # noqa: PLC0415
 
-  from hydra0_jax.files import write_json  # noqa: PLC0415
+  from hydra0_jax.files import split_csv, write_json  # noqa: PLC0415
   from hydra0_jax.train import inference  # noqa: PLC0415 (inference imports this module)
 
   parser = argparse.ArgumentParser(prog="python -m hydra0_jax.train.evaluate", description=main.__doc__.split("\n")[0])
@@ -349,7 +349,7 @@ def main(argv=None) -> int:
   args = parser.parse_args(argv)
   try:
     loaded = inference.load_run(args.run)
-    steps = [int(s) for s in args.num_steps.split(",") if s] or [int(loaded.config.eval.num_steps)]
+    steps = [int(s) for s in split_csv(args.num_steps)] or [int(loaded.config.eval.num_steps)]
   except ValueError as err:
     print(f"error: {err}", file=sys.stderr)
     return 2

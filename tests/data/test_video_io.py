@@ -26,6 +26,7 @@ def test_lossless_round_trip_is_exact(tmp_path):
   np.testing.assert_array_equal(back, frames)
   assert fps == pytest.approx(16.0)
   assert not [p for p in os.listdir(tmp_path) if p.startswith(".tmp-")]
+  assert os.stat(path).st_mode & 0o777 == 0o644  # readable like any other output, not owner-only
 
 
 def test_lossy_round_trip_is_close(tmp_path):
@@ -43,3 +44,13 @@ def test_bad_frames_name_the_file(tmp_path):
   with pytest.raises(ValueError, match="c.mp4: frames expected uint8"):
     video_io.write_mp4(tmp_path / "c.mp4", np.zeros((2, 8, 8, 3), np.float32))
   assert not os.path.exists(tmp_path / "c.mp4")
+
+
+def test_a_failed_encode_leaves_neither_file_nor_temporary(tmp_path, monkeypatch):
+  def broken(*args, **kwargs):
+    raise RuntimeError("encoder died")
+
+  monkeypatch.setattr(video_io.av.VideoFrame, "from_ndarray", broken)
+  with pytest.raises(RuntimeError, match="encoder died"):
+    video_io.write_mp4(tmp_path / "d.mp4", np.zeros((2, 8, 8, 3), np.uint8))
+  assert os.listdir(tmp_path) == []

@@ -18,6 +18,7 @@ from flax import nnx
 import tiny_run
 
 from hydra0_jax import checkpoint
+from hydra0_jax import frozen as frozen_lib
 from hydra0_jax.data.synth import generate
 from hydra0_jax.eval import inverse, inverse_scenes as scenes
 from hydra0_jax.flow.tracks import EMBODIMENT, OBJECT
@@ -124,7 +125,7 @@ def _wam_run(workdir):
   params = nnx.State({**base, action_heads.HEADS_KEY: action_heads.with_statistics(heads, stats)})
   trainable, frozen = step_lib.split_params(job.model, params)
   state = step_lib.init_state(trainable, job.tx, jax.random.key(1), ema=job.optim.ema_decay is not None)
-  fingerprint = checkpoint.save_frozen(checkpoint.frozen_dir(workdir), frozen) if jax.tree.leaves(frozen) else None
+  fingerprint = frozen_lib.save_frozen(checkpoint.frozen_dir(workdir), frozen) if jax.tree.leaves(frozen) else None
   with checkpoint.Checkpointer(checkpoint.checkpoint_dir(workdir), async_save=False) as writer:
     writer.save(0, state, metadata=loop._metadata(job, fingerprint), force=True)
   return mean

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from hydra0_jax.data import layout
+from hydra0_jax.data.synth import deformable_plans as plans
 from hydra0_jax.data.synth import deformables as dfm
 from hydra0_jax.data.synth import embodiments as emb_lib
 from hydra0_jax.data.synth import flex_tracks
@@ -50,7 +51,7 @@ def test_deformable_stays_stable_while_a_gripper_drags_it(task, monkeypatch):
   below lifting it 20 cm at 1 m/s; and the grasped point really was dragged (contact happened)."""
   rng, emb, specs, model, data, controller, sites = _scene(task, "handheld", 0, 1)
   spec = specs[0]
-  plan = dfm.make_plan(task, rng, emb, sites, specs, 2.0, dfm.fingertip_reach(model, data, controller), skill=1.0)
+  plan = plans.make_plan(task, rng, emb, sites, specs, 2.0, plans.fingertip_reach(model, data, controller), skill=1.0)
   dofs, bodies = _deformable_dofs_and_bodies(model, spec)
   mass = model.body_mass[bodies].sum()
   z0 = data.xipos[bodies, 2].copy()
@@ -125,7 +126,7 @@ def test_success_predicates_on_constructed_and_simulator_states():
   assert not dfm.fold_cloth_success(lifted, 0, n * n - 1, side)
   # On simulator states: the cloth's corner moved onto its opposite through the vertex's slide joints.
   rng, emb, specs, model, data, controller, sites = _scene("fold_cloth", "arm7", 0, 0)
-  plan = dfm.make_plan("fold_cloth", rng, emb, sites, specs, 1.0, dfm.fingertip_reach(model, data, controller))
+  plan = plans.make_plan("fold_cloth", rng, emb, sites, specs, 1.0, plans.fingertip_reach(model, data, controller))
   rest = dfm.cloth_rest_vertices(specs[0])
   body = model.flex_vertbodyid[plan.point]
   joints = model.body_jntadr[body] + np.arange(3)  # three slide joints along the cloth frame's axes
@@ -133,8 +134,8 @@ def test_success_predicates_on_constructed_and_simulator_states():
   onto = rest[plan.other] - rest[plan.point] + [0, 0, 2 * specs[0].radius]
   qpos[1, model.jnt_qposadr[joints]] = data.xaxis[joints] @ onto
   xpos, xmat = kinematic.body_poses_cpu(model, qpos)
-  assert dfm.evaluate(model, plan, specs, xpos, xmat)
-  assert not dfm.evaluate(model, plan, specs, xpos[[1, 0]], xmat[[1, 0]])
+  assert plans.evaluate(model, plan, specs, xpos, xmat)
+  assert not plans.evaluate(model, plan, specs, xpos[[1, 0]], xmat[[1, 0]])
 
 
 def _pinhole(model, data, camera, points):
@@ -318,20 +319,20 @@ def test_captions():
       ("arm7", "straighten_rope", rope, "left", "the robot arm straightens the blue rope"),
       ("arm7", "fold_cloth", cloth, "left", "the robot arm folds the red cloth corner to corner"),
       ("handheld", "drag_cloth", cloth, "forward", "the handheld gripper drags the red cloth forward")]:
-    assert dfm._caption(emb_lib.get(emb), task, spec, direction) == caption
+    assert plans._caption(emb_lib.get(emb), task, spec, direction) == caption
 
 
 def test_bad_input():
   rng, emb, specs, model, data, controller, sites = _scene("drag_cloth", "arm7", 0, 0)
-  reach = dfm.fingertip_reach(model, data, controller)
+  reach = plans.fingertip_reach(model, data, controller)
   with pytest.raises(ValueError, match="task"):
-    dfm.make_plan("fold_rope", rng, emb, sites, specs, 1.0, reach)
+    plans.make_plan("fold_rope", rng, emb, sites, specs, 1.0, reach)
   with pytest.raises(ValueError, match="task"):
-    dfm.make_plan("drag_cloth", rng, emb_lib.get("hand"), sites, specs, 1.0, reach)
+    plans.make_plan("drag_cloth", rng, emb_lib.get("hand"), sites, specs, 1.0, reach)
   with pytest.raises(ValueError, match="kind"):
-    dfm.make_plan("drag_rope", rng, emb, sites, specs, 1.0, reach)  # the scene holds a cloth
+    plans.make_plan("drag_rope", rng, emb, sites, specs, 1.0, reach)  # the scene holds a cloth
   with pytest.raises(ValueError, match="skill"):
-    dfm.make_plan("drag_cloth", rng, emb, sites, specs, 1.0, reach, skill=1.5)
+    plans.make_plan("drag_cloth", rng, emb, sites, specs, 1.0, reach, skill=1.5)
   with pytest.raises(ValueError, match="task"):
     dfm.random_deformable(rng, "reach", emb.workspace)
   with pytest.raises(ValueError, match="kind"):

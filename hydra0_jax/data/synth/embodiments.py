@@ -76,7 +76,7 @@ class Embodiment:
   # (the fragments above are then empty): their meshes, classes and compiler settings survive no splicing.
   compile_scene: Callable | None = None
   # Whether rope / cloth episodes are drawn for it (deformables.supports decides if they can be): False
-  # where deformables.fingertip_reach, which bounds a mesh geom by its largest half-size, misjudges the hand.
+  # where deformable_plans.fingertip_reach, which bounds a mesh geom by its largest half-size, misjudges the hand.
   deformables: bool = True
 
 

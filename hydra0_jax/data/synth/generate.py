@@ -25,7 +25,7 @@ from typing import Sequence
 
 import numpy as np
 
-from hydra0_jax.data.synth import deformables
+from hydra0_jax.data.synth import deformable_plans, deformables
 from hydra0_jax.data.synth import embodiments as emb_lib
 from hydra0_jax.data.synth import flex_tracks
 from hydra0_jax.data.synth import objects as obj_lib
@@ -272,8 +272,8 @@ def simulate_episode(preset: Preset | str, seed: int, index: int, *, embodiment:
   duration = (preset.num_frames - 1) / FPS
   deformable = task in deformables.TASKS
   if deformable:
-    reach = deformables.fingertip_reach(model, data, controller)
-    plan = deformables.make_plan(task, rng, emb, sites, specs, duration, reach, skill=skill)
+    reach = deformable_plans.fingertip_reach(model, data, controller)
+    plan = deformable_plans.make_plan(task, rng, emb, sites, specs, duration, reach, skill=skill)
   else:
     plan = task_lib.make_plan(task, rng, emb, sites, specs, duration, skill=skill)
   if policy is not None:
@@ -283,7 +283,7 @@ def simulate_episode(preset: Preset | str, seed: int, index: int, *, embodiment:
   result = task_lib.simulate(model, data, controller, plan, sites, preset.num_frames, FPS)
   xpos, xmat = kinematic.body_poses_cpu(model, result["qpos"], result["mocap_pos"], result["mocap_quat"])
   if deformable:
-    success = deformables.evaluate(model, plan, specs, xpos, xmat)
+    success = deformable_plans.evaluate(model, plan, specs, xpos, xmat)
   else:
     object_ids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, s.name) for s in specs]
     success = task_lib.evaluate(plan, result, xpos[:, object_ids], specs)

@@ -129,14 +129,13 @@ def render_start(scene: Scene) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
   """(rgb [H, W, 3] uint8, depth [H, W], geom segmentation [H, W]) at the scene's state, as the generator renders."""
   import mujoco  # noqa: PLC0415
 
-  from hydra0_jax.data.synth import generate as synth  # noqa: PLC0415
+  from hydra0_jax.data.synth.render import render_camera  # noqa: PLC0415
 
   m, d = scene.model, scene.data
   mocap = (d.mocap_pos[None].copy(), d.mocap_quat[None].copy()) if m.nmocap else (None, None)
   renderer = mujoco.Renderer(m, scene.height, scene.width)
   try:
-    rgb, depth, seg = synth.render_camera(renderer, m, d.qpos[None].copy(), *mocap, scene.camera,
-                                          shadows=scene.shadows)
+    rgb, depth, seg = render_camera(renderer, m, d.qpos[None].copy(), *mocap, scene.camera, shadows=scene.shadows)
   finally:
     renderer.close()
   return rgb[0], depth[0], seg[0]

@@ -124,11 +124,11 @@ def prepare(pair: scenes.Pair, *, preset, seed: int, demo: str, robot: str, num_
   """The simulator's part of one episode: the demonstration, its object flow, the robot's start and first
   frame (fitted to the model's `size` (W, H)), and the two baselines."""
   from hydra0_jax.data import pipeline
-  from hydra0_jax.data.synth import generate
+  from hydra0_jax.data.synth.render import render_episode
   from hydra0_jax.eval import policies
 
   demo_sim = scenes.simulate(preset, seed, pair.index, pair.task, demo, robot)
-  episode = generate.render_episode(demo_sim)
+  episode = render_episode(demo_sim)
   camera = scenes.judged_camera(demo_sim, episode)
   data = episode.cameras[camera]
   tracks, visible, category = scenes.object_flow(data.flow, num_tracks,

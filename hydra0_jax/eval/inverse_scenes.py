@@ -184,14 +184,14 @@ def render(model, qpos, camera: str, preset, mocap=None) -> np.ndarray:
   """uint8 [T, H, W, 3] of recorded states `qpos[T, nq]` (mocap: (pos, quat) per frame) in `camera`."""
   import mujoco
 
-  from hydra0_jax.data.synth import generate
+  from hydra0_jax.data.synth.render import render_camera
 
   qpos = np.asarray(qpos)
   if mocap is None and model.nmocap:
     raise ValueError("mocap: the scene has mocap bodies: expected their per-frame (pos, quat), got None")
   renderer = mujoco.Renderer(model, preset.height, preset.width)
   try:
-    rgb, _, _ = generate.render_camera(renderer, model, qpos, *(mocap or (None, None)), camera, shadows=preset.shadows)
+    rgb, _, _ = render_camera(renderer, model, qpos, *(mocap or (None, None)), camera, shadows=preset.shadows)
   finally:
     renderer.close()
   return rgb

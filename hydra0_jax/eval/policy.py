@@ -106,12 +106,12 @@ def plan_rollouts(policies: Sequence[str], tasks: Sequence[str], rollouts: int, 
 def record_rollout(rollout: Rollout, *, preset, seed: int, shadows: bool | None = None):
   """Simulates, renders and tracks one rollout: a `layout.Episode` whose extra[SPEC_KEY] holds the policy,
   task, reference success and the judge spec of every fixed camera."""
-  from hydra0_jax.data.synth import generate
+  from hydra0_jax.data.synth.render import render_episode
 
   policy = policy_lib.get(rollout.policy)
   sim = policy_lib.rollout(policy, rollout.task, preset=preset, seed=seed, index=rollout.index,
                            embodiment=rollout.embodiment)
-  episode = generate.render_episode(sim, shadows=shadows)
+  episode = render_episode(sim, shadows=shadows)
   specs = {}
   for name, data in episode.cameras.items():
     if np.ndim(data.T_CW) != 2:

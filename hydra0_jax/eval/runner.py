@@ -197,7 +197,7 @@ class CheckpointEvaluation:
     bar = tqdm(total=total, initial=sum((t, e.id) in done for t, v in splits.items() for e in v),
                desc=f"eval {s.name}", unit="window", disable=not self.progress, file=sys.stderr, dynamic_ncols=True)
     for split, entries in splits.items():
-      split_index = (evaluate.SPLITS + (evaluate.TRAIN,)).index(split)  # the key stream of the split's windows
+      split_index = evaluate.ALL_SPLITS.index(split)  # the key stream of the split's windows
       for chunk in range(0, (len(entries) + s.batch - 1) // s.batch):
         indices = list(range(chunk * s.batch, min(len(entries), (chunk + 1) * s.batch)))
         todo = [i for i in indices if (split, entries[i].id) not in done]
@@ -318,8 +318,8 @@ def main(argv=None) -> int:
       raise ValueError(f"--name: expected one per --checkpoint ({len(args.checkpoint)}), got {len(args.name)}")
     splits = tuple(split_csv(args.split))
     for s in splits:
-      if s not in evaluate.SPLITS + (evaluate.TRAIN,):
-        raise ValueError(f"--split: expected some of {evaluate.SPLITS + (evaluate.TRAIN,)}, got {s!r}")
+      if s not in evaluate.ALL_SPLITS:
+        raise ValueError(f"--split: expected some of {evaluate.ALL_SPLITS}, got {s!r}")
     for flag, value, low in (("--windows", args.windows, 1), ("--batch", args.batch, 1), ("--panels", args.panels, 0)):
       if value < low:
         raise ValueError(f"{flag}: expected an integer >= {low}, got {value}")

@@ -191,10 +191,8 @@ def dit_config(c: ml_collections.ConfigDict, latent_channels: int) -> dit_config
   extra = dict(dtype=m.dtype, param_dtype=m.param_dtype, remat=m.remat, attention=m.attention)
   channels = latent_channels + (4 + latent_channels if m.condition == "i2v" else 0)
   if m.backbone == "custom":
-    boundary = float(m.get("custom_boundary", 0.0))
-    if not 0.0 <= boundary < 1000.0:
-      raise ValueError(f"model.custom_boundary: expected 0 (one model) or a timestep in (0, 1000), got {boundary}")
-    experts = dict(experts=("high", "low"), boundary=boundary) if boundary else {}
+    names, boundary = _backbone_experts(c)
+    experts = dict(experts=names, boundary=boundary) if names else {}
     return dit_configs.DiTConfig(in_channels=channels, out_channels=latent_channels, dim=m.dim, ffn_dim=m.ffn_dim,
                                  num_heads=m.num_heads, num_layers=m.num_layers, text_dim=m.text_dim,
                                  text_len=m.text_len, **experts, **extra)
@@ -320,7 +318,9 @@ def _backbone_experts(c: ml_collections.ConfigDict) -> tuple[tuple[str, ...], fl
   """(experts, boundary) of `model.backbone` without building it: a named backbone's, or the custom one's
   (`model.custom_boundary`)."""
   if c.model.backbone == "custom":
-    boundary = float(c.model.get("custom_boundary", 0.0))
+    boundary = float(c.model.custom_boundary)
+    if not 0.0 <= boundary < 1000.0:
+      raise ValueError(f"model.custom_boundary: expected 0 (one model) or a timestep in (0, 1000), got {boundary}")
     return (("high", "low"), boundary) if boundary else ((), None)
   named = dit_configs.CONFIGS.get(c.model.backbone)
   return (named.experts, named.boundary) if named is not None else ((), None)

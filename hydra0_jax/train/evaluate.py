@@ -128,13 +128,14 @@ def reference_flow(root: str, record: dict, resolution) -> dict:
 
 SPLITS = ("val", "heldout")  # the evaluation splits (module docstring)
 TRAIN = "train"  # the optional set of training windows (eval.train_windows)
+ALL_SPLITS = SPLITS + (TRAIN,)
 
 
 def split_limits(c) -> dict[str, int]:
   """{split tag: windows} of the trainer's evaluation: `eval.num_windows` of each of `SPLITS`, and
   `eval.train_windows` training windows when that is set."""
   limits = {tag: int(c.eval.num_windows) for tag in SPLITS}
-  train = int(c.eval.get("train_windows", 0))
+  train = int(c.eval.train_windows)
   if train < 0:
     raise ValueError(f"eval.train_windows: expected an integer >= 0, got {train}")
   if train:
@@ -158,8 +159,8 @@ def eval_windows(c, tag: str, limit: int) -> list[EvalWindow]:
   """The first `limit` windows of split `tag` ("val": the `data.eval_splits` of the training embodiments;
   "heldout": the `data.heldout_splits` of the held-out ones; "train": the training split of the training
   embodiments), in index order over `data.roots`."""
-  if tag not in SPLITS + (TRAIN,):
-    raise ValueError(f"split: expected one of {SPLITS + (TRAIN,)}, got {tag!r}")
+  if tag not in ALL_SPLITS:
+    raise ValueError(f"split: expected one of {ALL_SPLITS}, got {tag!r}")
   splits = {"val": tuple(c.data.eval_splits), "heldout": tuple(c.data.heldout_splits), TRAIN: ("train",)}[tag]
   out = []
   for dataset, root in enumerate(c.data.roots):
@@ -323,9 +324,8 @@ def _flow_epe(split: str, generated: np.ndarray, gt: np.ndarray, flows) -> dict:
 
 def main(argv=None) -> int:
   """`python -m hydra0_jax.train.evaluate RUN [--num-steps 1,4,30] [--windows N] [--train-windows N] [--epe]
-  [--json PATH]`: the
-  trainer's held-out evaluation of a run (or a shipped weights folder) at other sampler settings, one line
-  of JSON per setting (the sampler-steps ablation of docs/results.md)."""
+  [--json PATH]`: the trainer's held-out evaluation of a run (or a shipped weights folder) at other sampler
+  settings, one line of JSON per setting (the sampler-steps ablation of docs/results.md)."""
   import argparse  # noqa: PLC0415
   import json  # noqa: PLC0415
   import sys  # noqa: PLC0415

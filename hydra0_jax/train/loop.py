@@ -30,8 +30,8 @@ import jax
 import numpy as np
 
 from hydra0_jax import checkpoint, parallel
-from hydra0_jax import frozen as frozen_lib
 from hydra0_jax import distributed as distributed_lib
+from hydra0_jax import frozen as frozen_lib
 from hydra0_jax import resume as resume_lib
 from hydra0_jax.data import pipeline
 from hydra0_jax.files import write_json
@@ -150,10 +150,6 @@ def _new_stage(job: Job, restored: dict, key) -> dict:
   return jax.jit(init, out_shardings=job.state_shardings, compiler_options=_compiler_options(job.config))(params, key)
 
 
-def _load_backbone(job: Job, path: str):
-  return load_backbone(job.model, path)
-
-
 def load_backbone(model: world.WorldModel, path: str):
   """The pretrained backbone of `model` (one expert's tree) from `path` (model.pretrained), checked against
   `model.backbone`'s architecture."""
@@ -163,7 +159,7 @@ def load_backbone(model: world.WorldModel, path: str):
   want = model.backbone
   # A two-expert checkpoint (Wan2.2-A14B) gives the expert this run tunes (model.expert): the trainer tunes
   # one at a time, from the whole checkpoint or from that expert's own directory.
-  expert = getattr(model, "expert", None)
+  expert = model.expert
   experts = expert_names(path)
   if experts and expert is None:
     raise ValueError(f"model.pretrained: {path}: expected one expert's directory (the trainer tunes one at a "
@@ -222,7 +218,7 @@ def restore_or_init(job: Job, workdir: str):
     state, _ = _fresh(job, key)
     return state, backbone, None, plan
   if plan.format == "diffusers":
-    state, frozen = _fresh(job, key, _load_backbone(job, plan.path))
+    state, frozen = _fresh(job, key, load_backbone(job.model, plan.path))
     return state, frozen, None, plan
   if job.model.lora_spec is not None:
     raise ValueError("model.lora_rank: LoRA on a freshly initialised backbone trains nothing (Wan's "

@@ -75,23 +75,23 @@ def test_trainer_refuses_two_experts_and_another_architecture(tmp_path):
     helpers.write_official(tmp_path / "src" / name, helpers.state_dict(m), helpers.official_config(m, "t2v"))
   convert(["--from", str(tmp_path / "src"), "--to", str(tmp_path / "out"), "--model", "auto", "--quiet"])
   tiny = configs.DiTConfig(in_channels=4, out_channels=4, dim=24, ffn_dim=32, num_heads=2, num_layers=2, text_dim=16)
-  job = types.SimpleNamespace(model=types.SimpleNamespace(backbone=tiny))
+  model = types.SimpleNamespace(backbone=tiny, expert=None)
   with pytest.raises(ValueError, match=r"expected one expert's directory .* got experts \('high', 'low'\) and no "
                                        r"model.expert"):
-    loop._load_backbone(job, str(tmp_path / "out"))
-  helpers.assert_same_params(loop._load_backbone(job, str(tmp_path / "out" / "low")),
+    loop.load_backbone(model, str(tmp_path / "out"))
+  helpers.assert_same_params(loop.load_backbone(model, str(tmp_path / "out" / "low")),
                              load_pretrained(tmp_path / "src" / "low_noise_model")[1])
   # model.expert picks one expert of the whole checkpoint, converted or official; its own folder works too.
   for name, source in (("high", "high_noise_model"), ("low", "low_noise_model")):
-    job.model.expert = name
+    model.expert = name
     want = load_pretrained(tmp_path / "src" / source)[1]
-    helpers.assert_same_params(loop._load_backbone(job, str(tmp_path / "out")), want)
-    helpers.assert_same_params(loop._load_backbone(job, str(tmp_path / "src")), want)
-    helpers.assert_same_params(loop._load_backbone(job, str(tmp_path / "out" / name)), want)
-  job.model.expert = None
-  job.model.backbone = configs.DiTConfig(**{**tiny.__dict__, "ffn_dim": 64})
+    helpers.assert_same_params(loop.load_backbone(model, str(tmp_path / "out")), want)
+    helpers.assert_same_params(loop.load_backbone(model, str(tmp_path / "src")), want)
+    helpers.assert_same_params(loop.load_backbone(model, str(tmp_path / "out" / name)), want)
+  model.expert = None
+  model.backbone = configs.DiTConfig(**{**tiny.__dict__, "ffn_dim": 64})
   with pytest.raises(ValueError, match=r"expected a backbone with .*ffn_dim 64.* got .*ffn_dim 32"):
-    loop._load_backbone(job, str(tmp_path / "out" / "high"))
+    loop.load_backbone(model, str(tmp_path / "out" / "high"))
 
 
 @pytest.mark.slow

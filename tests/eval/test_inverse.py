@@ -19,7 +19,7 @@ import tiny_run
 
 from hydra0_jax import checkpoint
 from hydra0_jax import frozen as frozen_lib
-from hydra0_jax.data.synth import generate
+from hydra0_jax.data.synth import generate, render
 from hydra0_jax.eval import inverse, inverse_scenes as scenes
 from hydra0_jax.flow.tracks import EMBODIMENT, OBJECT
 from hydra0_jax.models import action_heads, world
@@ -61,7 +61,7 @@ def test_demo_and_robot_scenes_share_objects_goal_and_cameras(task):
 
 def test_object_flow_holds_only_object_tracks():
   sim = scenes.simulate(PRESET, SEED, 1, "push", "handheld", "arm7")
-  episode = generate.render_episode(sim)
+  episode = render.render_episode(sim)
   camera = scenes.judged_camera(sim, episode)
   data = episode.cameras[camera]
   category = np.asarray(data.flow.category)

@@ -2,11 +2,13 @@
 read from the window index of a generated corpus and checked against its manifest."""
 
 import json
+import os
 import pathlib
 
 import pytest
 import tiny_run
 
+from hydra0_jax.data import pipeline
 from hydra0_jax.train import config as config_lib
 from hydra0_jax.train import data as data_lib
 from hydra0_jax.train import evaluate
@@ -42,6 +44,10 @@ def test_train_windows_are_training_windows_of_training_embodiments(indexed):
     assert w.record["embodiment_id"] in held
   ids = {tag: {w.id for w in ws} for tag, ws in got.items()}
   assert not ids["train"] & ids["val"] and not ids["train"] & ids["heldout"] and not ids["val"] & ids["heldout"]
+  # Exactly the windows the training pipeline reads (its own dataset specs), in index order.
+  trained = [evaluate.window_id(os.path.basename(os.path.normpath(spec.root)), record)
+             for spec in data_lib.specs(c, "train") for _, record in pipeline.load_records(spec)]
+  assert [w.id for w in got["train"]] == trained
   # The first N in index order, always the same ones.
   assert [w.id for w in evaluate.eval_windows(c, "train", 2)] == [w.id for w in got["train"][:2]]
 

@@ -2,7 +2,7 @@
 
 One episode = one procedural scene (an embodiment from embodiments.py, a table, 1-3 objects or a rope or a
 cloth, randomised lighting, table / floor / sky colours and external look-at cameras) and one scripted task
-(tasks.py, deformables.py). Every camera is rendered with `mujoco.Renderer` at 16 fps (RGB, z-depth, geom
+(tasks.py, deformables.py). Every camera is rendered (render.py) with `mujoco.Renderer` at 16 fps (RGB, z-depth, geom
 segmentation). Ground-truth tracks follow the geometry-aware route of §2.1 applied to every body:
 query-grid pixels of frame 0 are unprojected with the rendered depth and attached to the body the
 segmentation shows (`surface.points_from_depth`; category robot 1, objects 2, scene 0; robot tracks on an
@@ -27,12 +27,10 @@ import numpy as np
 
 from hydra0_jax.data.synth import deformable_plans, deformables
 from hydra0_jax.data.synth import embodiments as emb_lib
-from hydra0_jax.data.synth import flex_tracks
 from hydra0_jax.data.synth import objects as obj_lib
 from hydra0_jax.data.synth import real_robots
 from hydra0_jax.data.synth import tasks as task_lib
 from hydra0_jax.data.synth.arm import look_at_xyaxes
-from hydra0_jax.flow.tracks import EMBODIMENT, OBJECT
 
 FPS = 16.0
 TIMESTEP = 0.0025  # 25 physics steps per video frame
@@ -157,33 +155,6 @@ def build(emb: emb_lib.Embodiment, specs, rng, external_cameras: int):
   return model, data
 
 
-# --------------------------------------------------------------------------------------- rendering
-
-
-def render_camera(renderer, model, qpos, mocap_pos, mocap_quat, camera: str, *, shadows: bool = True):
-  """(rgb[T, H, W, 3] uint8, depth[T, H, W] float32 m, segmentation[T, H, W] int32 geom ids, -1 none)."""
-  import mujoco
-
-  from hydra0_jax.flow.states import iter_states
-
-  cid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
-  renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = bool(shadows)
-  rgb, depth, seg = [], [], []
-  for _, data in iter_states(model, qpos, mocap_pos, mocap_quat):
-    renderer.update_scene(data, camera=cid)
-    renderer.disable_depth_rendering()
-    renderer.disable_segmentation_rendering()
-    rgb.append(renderer.render().copy())
-    renderer.enable_depth_rendering()
-    depth.append(renderer.render().astype(np.float32))
-    renderer.disable_depth_rendering()
-    renderer.enable_segmentation_rendering()
-    raw = renderer.render()
-    seg.append(np.where(raw[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM), raw[..., 0], -1).astype(np.int32))
-    renderer.disable_segmentation_rendering()
-  return np.stack(rgb), np.stack(depth), np.stack(seg)
-
-
 # ---------------------------------------------------------------------------------------- episodes
 
 
@@ -296,76 +267,10 @@ def make_episode(preset: Preset | str, seed: int, index: int, *, embodiment: str
                  task: str | None = None, shadows: bool | None = None, skill: float | None = None, policy=None):
   """Simulates, renders and tracks episode `index` of seed `seed`; returns a `layout.Episode`.
   shadows: None takes the preset's; skill, policy: as for `simulate_episode`."""
+  from hydra0_jax.data.synth.render import render_episode  # noqa: PLC0415 (render.py imports this module)
+
   sim = simulate_episode(preset, seed, index, embodiment=embodiment, task=task, skill=skill, policy=policy)
   return render_episode(sim, shadows=shadows)
-
-
-def render_episode(sim: Simulated, *, shadows: bool | None = None):
-  """Renders and tracks a simulated episode into a `layout.Episode` (every camera of the preset)."""
-  import mujoco
-
-  from hydra0_jax.data import layout
-  from hydra0_jax.flow import camera as camera_lib
-  from hydra0_jax.flow import egomotion, kinematic, surface
-
-  preset, model, emb, specs, plan, result = sim.preset, sim.model, sim.emb, sim.specs, sim.plan, sim.result
-  xpos, xmat, success, name, task, seed, index = sim.xpos, sim.xmat, sim.success, sim.name, sim.task, sim.seed, sim.index
-  shadows = preset.shadows if shadows is None else bool(shadows)
-  deformable = task in deformables.TASKS
-  mocap = (result["mocap_pos"], result["mocap_quat"]) if model.nmocap else (None, None)
-  cameras = list(EXTERNAL_CAMERAS[:preset.external_cameras])
-  if preset.wrist and emb.has_wrist_camera:
-    cameras.append(emb_lib.WRIST_CAMERA)
-  query = egomotion.query_grid(preset.height, preset.width, preset.grid, preset.grid)
-  frame0 = mujoco.MjData(model)
-  frame0.qpos[:] = result["qpos"][0]
-  if model.nmocap:
-    frame0.mocap_pos[:], frame0.mocap_quat[:] = mocap[0][0], mocap[1][0]
-  mujoco.mj_forward(model, frame0)
-  categories = {s.name: int(OBJECT) for s in specs}
-  effector_bodies = emb_lib.end_effector_bodies(model, emb)  # the gripper EPE's bodies (paper §4 "Metrics")
-  streams = {}
-  renderer = mujoco.Renderer(model, preset.height, preset.width)
-  try:
-    for cam in cameras:
-      rgb, depth, seg = render_camera(renderer, model, result["qpos"], *mocap, cam, shadows=shadows)
-      points = surface.points_from_depth(model, frame0, cam, preset.width, preset.height, query, depth[0], seg[0],
-                                         roots=list(emb.roots), body_category=categories)
-      # Per track: on an end-effector body (flex tracks fill padding slots below: category object, False).
-      end_effector = (np.asarray(points.category) == EMBODIMENT) & np.isin(np.asarray(points.body_id),
-                                                                            effector_bodies)
-      flow = kinematic.recorded_flow(model, result["qpos"], points, cam, preset.width, preset.height,
-                                     backend="cpu", depth="render", mocap_pos=mocap[0], mocap_quat=mocap[1],
-                                     depth_buffer=depth)
-      K = camera_lib.intrinsics_from_mujoco(model, cam, preset.width, preset.height)
-      T_CW = camera_lib.extrinsics_sequence(model, cam, result["qpos"], *mocap)
-      if model.nflex:
-        flex_map = flex_tracks.render_flex_map(renderer, model, frame0, cam)
-        flex_points = flex_tracks.flex_points_from_depth(model, frame0, cam, preset.width, preset.height, query,
-                                                         depth[0], flex_map)
-        flow = flex_tracks.add_flex_tracks(flow, flex_points, xpos, xmat, K, T_CW, depth)
-      moving = cam == emb_lib.WRIST_CAMERA
-      streams[cam] = layout.CameraData(K=K, T_CW=T_CW if moving else T_CW[0], flow=flow, query_points=query,
-                                       video=rgb, query_grid=(preset.grid, preset.grid), depth=depth,
-                                       segmentation=seg, end_effector=end_effector)
-  finally:
-    renderer.close()
-  states = layout.States(qpos=result["qpos"], joint_targets=result["ctrl"], ee_pose=result["ee_pose"],
-                         gripper=result["gripper"], ee_names=tuple(e.site for e in emb.effectors))
-  extra = {"preset": preset.name, "generator": "hydra0_jax.data.synth", "shadows": shadows, "index": int(index),
-           "seed_pair": [int(seed), int(index)], "skill": round(plan.skill, 4), "direction": plan.direction,
-           "objects": [dataclasses.asdict(s) for s in specs], "target_object": specs[plan.target].name,
-           "goal": plan.goal.tolist(), "held_out": emb.held_out,
-           "segmentation": "MuJoCo geom ids, -1 background"}
-  if deformable:  # the grasped rope point / cloth vertex, and the far end / opposite corner (-1: none)
-    extra.update(grasp_point=plan.point, other_point=plan.other,
-                 segmentation="MuJoCo geom ids, -1 background or a flex (cloth) surface")
-  if model.nmocap:  # mocap poses are not in qpos; kept so the tracks can be recomputed from the states
-    extra["mocap_pos"] = np.round(result["mocap_pos"], 6).tolist()
-    extra["mocap_quat"] = np.round(result["mocap_quat"], 6).tolist()
-  return layout.Episode(episode_id=episode_id(index), embodiment_id=name, task_id=task, caption=plan.caption,
-                        fps=FPS, states=states, cameras=streams, success=bool(success), seed=int(seed),
-                        extra=extra)
 
 
 # -------------------------------------------------------------------------------------- the corpus

@@ -30,6 +30,8 @@ def get_config():
   # still frame, and 24.0 against 24.9 on val (docs/results.md, 2026-12-22). More episodes are the next lever.
   c.data.generate_episodes = 1000
   c.data.generate_workers = 8
+  # No wrist camera (the runs read the external ones, below): a third less rendering, the same external streams.
+  c.data.generate_wrist = False
   c.data.window = 81
   # The static filter over *all* tracks (the paper's) rejects nearly every fixed-camera window of the
   # built-in corpus (a static scene; the robot covers < 10% of the image); the frozen-gripper filter keeps
@@ -45,7 +47,9 @@ def get_config():
   c.data.batch_size = 32
   c.data.num_threads = 8
   c.data.prefetch = 8
-  c.data.cache_gb = 8.0  # the whole small corpus' decoded windows (~5 GB for 160 episodes) stay in memory
+  # The decoded training windows stay in memory (~10 MB each: ~16 GB for the 1600 of 1000 episodes), so later
+  # epochs skip the video decode, which 8 threads could not do at the step's rate.
+  c.data.cache_gb = 20.0
   c.model.backbone = "custom"
   c.model.dim, c.model.ffn_dim, c.model.num_heads, c.model.num_layers = 384, 1536, 6, 8
   c.model.text_dim, c.model.text_len = 128, 32

@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The world-model comparison on one GPU machine: action flow against the native-action baseline, from nothing.
 #   1. generate the built-in `small` corpus (python -m hydra0_jax.data.synth, all CPU cores; skipped when
-#      runs/data/small already holds EPISODES episodes, e.g. on the second call of a chained session);
+#      runs/data/small already holds EPISODES episodes, e.g. on the second call of a chained session); without
+#      the wrist camera as the small configs (data.generate_wrist), unless SYNTH_ARGS says otherwise;
 #   2. train every RUNS entry (CONFIG:SEED) *concurrently* on the one GPU, each with an equal share of its
 #      memory and the CPU threads, the same step budget and wall-clock limit (equal compute per run);
 #      a run whose workdir holds a checkpoint resumes from it (chained calls on one warm machine);
@@ -13,7 +14,7 @@
 #      estimate of the change, which scores higher PSNR than a multi-step sample (docs/results.md).
 # Summaries, metrics, per-window scores, sample videos and logs go to $RESULTS.
 # Usage: RESULTS=DIR [EPISODES=1000] [STEPS=100000] [MINUTES=6] [RUNS="small_flow:0 small_native:0"]
-#        [EVAL_STEPS=1,30] [EVAL_WINDOWS=64 [EVAL_NUM_STEPS=1] [EVAL_BATCH=16]]
+#        [SYNTH_ARGS=--no-wrist] [EVAL_STEPS=1,30] [EVAL_WINDOWS=64 [EVAL_NUM_STEPS=1] [EVAL_BATCH=16]]
 #        bash launch/gpu_world_model.sh [--config.key=value ...]   (overrides apply to every run)
 set -euo pipefail
 : "${RESULTS:?set RESULTS to the folder for the summaries, metrics and videos}"
@@ -37,7 +38,7 @@ have=$(ls runs/data/small/episodes 2>/dev/null | wc -l || true)
 if [ "$have" -lt "$EPISODES" ]; then
   # The generator's workers run MuJoCo and JAX on the CPU: on the GPU each would preallocate 75% of it.
   JAX_PLATFORMS=cpu python3 -m hydra0_jax.data.synth --out runs/data/small --preset small --episodes "$EPISODES" \
-    --workers "$WORKERS" > "$RESULTS/generate.log" 2>&1 || { tail -n 30 "$RESULTS/generate.log"; exit 1; }
+    --workers "$WORKERS" ${SYNTH_ARGS---no-wrist} > "$RESULTS/generate.log" 2>&1 || { tail -n 30 "$RESULTS/generate.log"; exit 1; }
   tail -n 1 "$RESULTS/generate.log"
 fi
 echo "generation: $(( $(date +%s) - start )) s" | tee -a "$RESULTS/generate.log"

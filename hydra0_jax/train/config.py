@@ -54,6 +54,7 @@ def base_config() -> ml_collections.ConfigDict:
   c.data.generate_preset = "tiny"  # generate the built-in corpus at roots[0] if missing ("" : never)
   c.data.generate_episodes = 32
   c.data.generate_workers = 2
+  c.data.generate_wrist = True  # render the wrist camera of the generated corpus (False: external cameras only)
   c.data.window = 17  # frames per window (81 for the paper's windows)
   c.data.fps = 16.0
   c.data.filters = ("static", "frozen_gripper", "caption")  # data/windows.py FILTERS that decide `keep`

@@ -60,7 +60,8 @@ def ensure_corpus(c, *, log=print) -> None:
         log(f"generating the built-in '{d.generate_preset}' corpus at {roots[0]}: {d.generate_episodes} "
             f"episodes ({have} there)")
         written = generate.generate(roots[0], d.generate_preset, int(d.generate_episodes), seed=int(c.seed),
-                                    workers=int(d.generate_workers), progress=bool(c.train.progress))
+                                    workers=int(d.generate_workers), wrist=bool(d.generate_wrist),
+                                    progress=bool(c.train.progress))
     for i, root in enumerate(roots):
       if not os.path.exists(os.path.join(root, "manifest.json")):
         raise ValueError(f"data.roots[{i}]: {root}: expected a dataset directory with manifest.json, found "

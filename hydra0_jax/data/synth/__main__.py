@@ -30,10 +30,14 @@ def main(argv=None) -> int:
   parser.add_argument("--task", choices=generate.task_lib.TASKS, default=None)
   parser.add_argument("--shadows", action=argparse.BooleanOptionalAction, default=None,
                       help="shadow maps in the RGB pass (default: the preset's; slow under CPU rendering)")
+  parser.add_argument("--wrist", action=argparse.BooleanOptionalAction, default=None,
+                      help="render the wrist camera (default: the preset's); --no-wrist for corpora trained on the "
+                      "external cameras only (a third less rendering)")
   args = parser.parse_args(argv)
   start = time.perf_counter()
   written = generate.generate(args.out, args.preset, args.episodes, seed=args.seed, workers=args.workers,
-                              embodiments=args.embodiments, task=args.task, shadows=args.shadows)
+                              embodiments=args.embodiments, task=args.task, shadows=args.shadows,
+                              wrist=args.wrist)
   elapsed = time.perf_counter() - start
   frames = len(written) * generate.get_preset(args.preset).num_frames
   print(f"wrote {len(written)} episodes ({args.episodes - len(written)} already there) in {elapsed:.1f} s"

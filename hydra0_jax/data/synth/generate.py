@@ -264,13 +264,14 @@ def simulate_episode(preset: Preset | str, seed: int, index: int, *, embodiment:
 
 
 def make_episode(preset: Preset | str, seed: int, index: int, *, embodiment: str | None = None,
-                 task: str | None = None, shadows: bool | None = None, skill: float | None = None, policy=None):
+                 task: str | None = None, shadows: bool | None = None, skill: float | None = None, policy=None,
+                 wrist: bool | None = None):
   """Simulates, renders and tracks episode `index` of seed `seed`; returns a `layout.Episode`.
-  shadows: None takes the preset's; skill, policy: as for `simulate_episode`."""
+  shadows, wrist: None takes the preset's (render.render_episode); skill, policy: as for `simulate_episode`."""
   from hydra0_jax.data.synth.render import render_episode  # noqa: PLC0415 (render.py imports this module)
 
   sim = simulate_episode(preset, seed, index, embodiment=embodiment, task=task, skill=skill, policy=policy)
-  return render_episode(sim, shadows=shadows)
+  return render_episode(sim, shadows=shadows, wrist=wrist)
 
 
 # -------------------------------------------------------------------------------------- the corpus
@@ -304,11 +305,11 @@ def manifest_for(preset: Preset, seed: int, plan: dict[int, str]):
 
 
 def _work(args) -> str:
-  root, preset, seed, index, embodiment, task, shadows = args
+  root, preset, seed, index, embodiment, task, shadows, wrist = args
   from hydra0_jax.data import layout
 
-  layout.write_episode(root, make_episode(preset, seed, index, embodiment=embodiment, task=task, shadows=shadows),
-                       lossless=get_preset(preset).lossless)
+  episode = make_episode(preset, seed, index, embodiment=embodiment, task=task, shadows=shadows, wrist=wrist)
+  layout.write_episode(root, episode, lossless=get_preset(preset).lossless)
   return episode_id(index)
 
 
@@ -321,7 +322,7 @@ def _init_worker(user_mjcfs: dict | None = None):
 
 def generate(root, preset: str, episodes: int, *, seed: int = 0, workers: int = 1,
              embodiments: Sequence[str] | None = None, task: str | None = None, shadows: bool | None = None,
-             progress: bool = True) -> list[str]:
+             wrist: bool | None = None, progress: bool = True) -> list[str]:
   """Writes episodes 0..episodes-1 under `root` (skipping finished ones) and the manifest; returns the
   ids written by this call. `embodiments` restricts the mix (episode i then uses embodiments[i % len])."""
   from hydra0_jax.data import layout
@@ -338,7 +339,8 @@ def generate(root, preset: str, episodes: int, *, seed: int = 0, workers: int = 
   plan = {i: fixed[i] or choose(episode_rng(seed, i), None, None)[0] for i in range(episodes)}
   layout.write_manifest(root, manifest_for(preset_obj, seed, plan))
   done = set(layout.list_episodes(root))
-  todo = [(os.fspath(root), preset, seed, i, fixed[i], task, shadows) for i in range(episodes) if episode_id(i) not in done]
+  todo = [(os.fspath(root), preset, seed, i, fixed[i], task, shadows, wrist) for i in range(episodes)
+          if episode_id(i) not in done]
   written = []
   from tqdm import tqdm
 

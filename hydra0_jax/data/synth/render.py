@@ -42,8 +42,11 @@ def render_camera(renderer, model, qpos, mocap_pos, mocap_quat, camera: str, *, 
   return np.stack(rgb), np.stack(depth), np.stack(seg)
 
 
-def render_episode(sim: Simulated, *, shadows: bool | None = None):
-  """Renders and tracks a simulated episode into a `layout.Episode` (every camera of the preset)."""
+def render_episode(sim: Simulated, *, shadows: bool | None = None, wrist: bool | None = None):
+  """Renders and tracks a simulated episode into a `layout.Episode` (every camera of the preset).
+  shadows / wrist: None takes the preset's; wrist=False skips the wrist camera (a third of a small
+  episode's rendering, for corpora trained on the external cameras only). The simulation and the external
+  streams do not depend on either."""
   import mujoco
 
   from hydra0_jax.data import layout
@@ -56,7 +59,7 @@ def render_episode(sim: Simulated, *, shadows: bool | None = None):
   deformable = task in deformables.TASKS
   mocap = (result["mocap_pos"], result["mocap_quat"]) if model.nmocap else (None, None)
   cameras = list(EXTERNAL_CAMERAS[:preset.external_cameras])
-  if preset.wrist and emb.has_wrist_camera:
+  if (preset.wrist if wrist is None else bool(wrist)) and emb.has_wrist_camera:
     cameras.append(emb_lib.WRIST_CAMERA)
   query = egomotion.query_grid(preset.height, preset.width, preset.grid, preset.grid)
   frame0 = mujoco.MjData(model)

@@ -175,6 +175,11 @@ def base_config() -> ml_collections.ConfigDict:
   c.eval = ml_collections.ConfigDict()
   c.eval.num_windows = 4  # held-out windows per split sampled for PSNR / SSIM / EPE
   c.eval.train_windows = 0  # also this many training windows (split "train"; train/evaluate.py: memorisation)
+  # The flow the evaluated windows are conditioned on: "embodiment" (the robot's own, as at deployment), or the
+  # ablations "none" (does the model use the flow at all?), "object", "all"; eval.flow_tracks > 0 draws exactly
+  # that many tracks (clipped to the pool) instead of the training ranges (train/evaluate.py).
+  c.eval.flow_mode = "embodiment"
+  c.eval.flow_tracks = 0
   c.eval.panel_windows = 8  # of which the first this many go into the sample panel video
   c.eval.num_steps = 20
   c.eval.shift = 5.0

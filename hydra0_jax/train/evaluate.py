@@ -9,8 +9,9 @@ training split of the training embodiments: windows the model was trained on, so
 and "val" shows memorisation (a small corpus learnt by heart scores far above the still frame on "train"
 and below it on "val"). `data.eval_keep_only` restricts the sets to windows that pass the filters. Each
 window is conditioned as at deployment: the robot's own action flow (flow mode "embodiment": the robot is
-the only thing whose
-motion a command determines), or the native actions for the baseline. The rollout (rollout.py) starts
+the only thing whose motion a command determines; 1-128 of its tracks as in training, or exactly
+`eval.flow_tracks`), or the native actions for the baseline. `eval.flow_mode = "none"` evaluates the
+same windows without any flow: a model that scores as well without it has not learnt to use the flow. The rollout (rollout.py) starts
 from the window's first frame; frames 1.. are scored:
 
 - PSNR and SSIM (eval/metrics.py) of the generated against the ground-truth frames, and of the first
@@ -56,6 +57,7 @@ from hydra0_jax.data import layout, pipeline, windows
 from hydra0_jax.data.video_io import write_mp4
 from hydra0_jax.eval import lpips as lpips_lib
 from hydra0_jax.eval import metrics, panels, tracking
+from hydra0_jax.files import is_int
 from hydra0_jax.flow import sampling
 from hydra0_jax.train import config as config_lib
 from hydra0_jax.train import step as step_lib
@@ -191,11 +193,25 @@ def load_windows(entries, pcfg, *, with_flows: bool) -> tuple[list, list]:
   return samples, flows
 
 
+def eval_sampling(c) -> sampling.SamplingConfig:
+  """The track sampling of evaluation: one flow mode (`eval.flow_mode`, default the robot's own flow) with
+  probability 1; `eval.flow_tracks` > 0 fixes the count of its tracks (else the training ranges)."""
+  mode, count = str(c.eval.flow_mode), c.eval.flow_tracks
+  if mode not in sampling.MODE_NAMES:
+    raise ValueError(f"eval.flow_mode: expected one of {sampling.MODE_NAMES}, got {mode!r}")
+  if not is_int(count) or count < 0:
+    raise ValueError(f"eval.flow_tracks: expected an integer >= 0 (0: the training ranges), got {count!r}")
+  probs = tuple(float(name == mode) for name in sampling.MODE_NAMES)
+  if not count:
+    return sampling.SamplingConfig(probs=probs)
+  return sampling.SamplingConfig(probs=probs, part_range=(int(count), int(count)), all_range=(int(count), int(count)))
+
+
 def eval_pipeline_config(c, job):
   """The pipeline settings of evaluation: one window at a time in index order, with its video, conditioned
-  on the robot's own flow only."""
+  as `eval_sampling` says (the robot's own flow only, by default)."""
   pcfg = config_lib.make_pipeline_config(c, job.codec, job.model, batch_size=1, shuffle=False)
-  return dataclasses.replace(pcfg, include_video=True, sampling=sampling.SamplingConfig(probs=EMBODIMENT_ONLY))
+  return dataclasses.replace(pcfg, include_video=True, sampling=eval_sampling(c))
 
 
 class Evaluator:
@@ -324,7 +340,7 @@ def _flow_epe(split: str, generated: np.ndarray, gt: np.ndarray, flows) -> dict:
 
 def main(argv=None) -> int:
   """`python -m hydra0_jax.train.evaluate RUN [--num-steps 1,4,30] [--windows N] [--train-windows N] [--epe]
-  [--json PATH]`: the trainer's held-out evaluation of a run (or a shipped weights folder) at other sampler
+  [--flow-mode none|embodiment|object|all] [--flow-tracks N] [--data-root DIR] [--json PATH]`: the trainer's held-out evaluation of a run (or a shipped weights folder) at other sampler
   settings, one line of JSON per setting (the sampler-steps ablation of docs/results.md)."""
   import argparse  # noqa: PLC0415
   import json  # noqa: PLC0415
@@ -333,6 +349,7 @@ def main(argv=None) -> int:
   from flax import nnx  # noqa: PLC0415
 
   from hydra0_jax.files import split_csv, write_json  # noqa: PLC0415
+  from hydra0_jax.train import data as data_lib  # noqa: PLC0415
   from hydra0_jax.train import inference  # noqa: PLC0415 (inference imports this module)
 
   parser = argparse.ArgumentParser(prog="python -m hydra0_jax.train.evaluate", description=main.__doc__.split("\n")[0])
@@ -344,6 +361,14 @@ def main(argv=None) -> int:
                       help="also this many training windows (split 'train': memorisation against 'val'; default: "
                            "the run's eval.train_windows)")
   parser.add_argument("--epe", action="store_true", help="also the gripper / robot / object EPE (tracker on CPU)")
+  parser.add_argument("--flow-mode", default="", choices=("",) + sampling.MODE_NAMES,
+                      help="condition on this flow mode instead of the run's eval.flow_mode (default the robot's own); "
+                           "'none' shows what the model scores without the flow")
+  parser.add_argument("--flow-tracks", type=int, default=None,
+                      help="exactly this many tracks of that mode (default: the run's eval.flow_tracks; 0: the training "
+                           "ranges)")
+  parser.add_argument("--data-root", default="",
+                      help="read the windows from this corpus instead of the run's data.roots (e.g. a re-rendered copy)")
   parser.add_argument("--out", default="", help="folder for the sample panels (default: <run>/eval)")
   parser.add_argument("--json", default="", help="write every setting's metrics here (a JSON list)")
   args = parser.parse_args(argv)
@@ -361,10 +386,18 @@ def main(argv=None) -> int:
       c.eval.num_windows = int(args.windows)
     if args.train_windows is not None:
       c.eval.train_windows = int(args.train_windows)
+    if args.flow_mode:
+      c.eval.flow_mode = args.flow_mode
+    if args.flow_tracks is not None:
+      c.eval.flow_tracks = int(args.flow_tracks)
+    if args.data_root:
+      c.data.roots, c.data.weights, c.data.generate_preset = (args.data_root,), (1.0,), ""
+      data_lib.ensure_corpus(c)  # its window index, built with the run's window settings if missing
     job = dataclasses.replace(loaded.job, config=c.lock())
     out = os.path.join(args.out or os.path.join(loaded.config.workdir, "eval"), f"steps{n}")
     results = Evaluator(job, out).run({"params": loaded.params, "ema": None}, nnx.State({}), loaded.step, final=True)
-    record = {"run": os.path.abspath(args.run), "step": loaded.step, "num_steps": n, **results}
+    record = {"run": os.path.abspath(args.run), "step": loaded.step, "num_steps": n,
+              "flow_mode": str(c.eval.flow_mode), "flow_tracks": int(c.eval.flow_tracks), **results}
     records.append(record)
     print(json.dumps({k: v for k, v in record.items() if not k.endswith(("_windows", "window_ids"))}), flush=True)
   if args.json:

@@ -64,3 +64,45 @@ def test_split_limits_add_train_only_when_asked(indexed):
     evaluate.split_limits(c)
   with pytest.raises(ValueError, match="split: expected one of"):
     evaluate.eval_windows(c, "test", 1)
+
+
+def test_eval_sampling_fixes_the_flow_mode_and_count():
+  import jax
+  import numpy as np
+
+  from hydra0_jax.flow import sampling
+  from hydra0_jax.flow.tracks import EMBODIMENT, OBJECT, PADDING, SCENE
+
+  c = config_lib.base_config()
+  category = np.array([EMBODIMENT] * 40 + [OBJECT] * 30 + [SCENE] * 50 + [PADDING] * 8)
+  robot, objects = category == EMBODIMENT, category == OBJECT
+
+  def draw(seed):
+    cfg = evaluate.eval_sampling(c)
+    mode, selected = sampling.sample_tracks(jax.random.key(seed), category, probs=cfg.probs,
+                                            part_range=cfg.part_range, all_range=cfg.all_range)
+    return sampling.MODE_NAMES[int(mode)], np.asarray(selected)
+
+  # Default: the robot's own flow, a count from the training range, never another kind of track.
+  counts = set()
+  for seed in range(6):
+    mode, selected = draw(seed)
+    assert mode == "embodiment" and selected.any() and not selected[~robot].any()
+    counts.add(int(selected.sum()))
+  assert len(counts) > 1  # 1-128 clipped to the 40 robot tracks: varies over windows
+  c.eval.flow_tracks = 25
+  assert {int(draw(s)[1].sum()) for s in range(4)} == {25}
+  c.eval.flow_tracks = 1000  # clipped to the pool
+  assert int(draw(0)[1].sum()) == int(robot.sum())
+  c.eval.flow_mode, c.eval.flow_tracks = "none", 0
+  mode, selected = draw(1)
+  assert mode == "none" and not selected.any()
+  c.eval.flow_mode, c.eval.flow_tracks = "object", 7
+  mode, selected = draw(2)
+  assert mode == "object" and int(selected.sum()) == 7 and not selected[~objects].any()
+  c.eval.flow_mode = "robot"
+  with pytest.raises(ValueError, match="eval.flow_mode: expected one of"):
+    evaluate.eval_sampling(c)
+  c.eval.flow_mode, c.eval.flow_tracks = "all", -1
+  with pytest.raises(ValueError, match="eval.flow_tracks"):
+    evaluate.eval_sampling(c)

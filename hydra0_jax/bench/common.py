@@ -15,6 +15,17 @@ from typing import Any, Callable
 import jax
 
 
+# Dense bf16 tensor-core peaks of the datasheets (FLOP/s, without sparsity): the MFU denominator of the issues'
+# targets. The H200 has the H100 SXM's compute (and more, faster memory).
+DATASHEET_BF16 = {"H100": 989e12, "H200": 989e12}
+
+
+def datasheet_peak() -> float | None:
+  """The datasheet dense bf16 FLOP/s of this accelerator (None: a CPU or a card not listed)."""
+  name = card()
+  return next((peak for key, peak in DATASHEET_BF16.items() if key in name), None)
+
+
 def card() -> str:
   """The accelerator's name, e.g. 'NVIDIA H100 80GB HBM3', or 'cpu (N cores)'."""
   d = jax.devices()[0]

@@ -13,7 +13,9 @@ streamed chunk by chunk through the decoder's feature cache (`vae.decode_start` 
 `--vae` config with random weights; its latent width must be the DiT's, e.g. wan2.2-vae for TI2V-5B): the
 chunks are decoded after the rollout inside the same program, the same work as decoding each as it comes.
 One JSON line per mode (bench/common): median_s, latent and video frames per second, chunk_s (the chunked
-rows), peak_device_bytes (null on CPU), compiled_bytes.
+rows), the DiT's analytic FLOPs per clip (`sample_flops`: the visible keys only) and their rate, MFU against the
+datasheet bf16 peak (null on CPU), peak_device_bytes (null on CPU), compiled_bytes. `--warmup 1 --iters 1`
+gives a first figure of the slow rows (the 50-step teachers at TI2V-5B) within one short call.
 """
 
 from __future__ import annotations
@@ -25,7 +27,8 @@ import jax
 import jax.numpy as jnp
 
 from hydra0_jax import rollout
-from hydra0_jax.bench.common import emit, executable_bytes, peak_device_bytes, time_fn
+from hydra0_jax.bench.common import datasheet_peak, emit, executable_bytes, peak_device_bytes, time_fn
+from hydra0_jax.bench.dit import dit_flops
 from hydra0_jax.files import split_csv
 from hydra0_jax.models import configs, vae, world
 
@@ -47,6 +50,7 @@ def _parse(argv):
   parser.add_argument("--vae", default="wan2.2-vae", help="the VAE of the student_vae mode (models/vae.py CONFIGS)")
   parser.add_argument("--dtype", default=None, help="compute dtype (default: the config's; float32 on CPU)")
   parser.add_argument("--iters", type=int, default=5)
+  parser.add_argument("--warmup", type=int, default=3, help="untimed calls before the timed ones (the protocol: 3)")
   parser.add_argument("--set", action="append", default=[], metavar="FIELD=INT",
                       help="override an integer DiTConfig field, e.g. --set num_layers=8 (repeatable)")
   args = parser.parse_args(argv)
@@ -65,6 +69,22 @@ def _parse(argv):
       raise SystemExit(f"bench rollout: --set expected FIELD=INT with FIELD a DiTConfig field, got {item!r}")
     overrides[name] = int(value)
   return args, modes, overrides
+
+
+def sample_flops(cfg, frames: int, h: int, w: int, steps: int, *, chunk_frames: int | None = None,
+                 max_frames: int | None = None) -> float:
+  """Analytic model FLOPs of one clip's DiT calls (bench.dit.dit_flops; the VAE not counted).
+
+  Bidirectional (`chunk_frames` None): `steps` calls over the whole window. Causal: per chunk c, `steps`
+  denoising calls and one recache of its `chunk_frames` frames, attending to the keys they see: the clean
+  history (min(c * chunk_frames, max_frames) frames: sink + recent window) and the chunk itself. Masked-out
+  cache slots that a dense kernel still computes are not counted (they are not the model's work)."""
+  if chunk_frames is None:
+    return steps * dit_flops(cfg, frames, h, w)
+  cap = max_frames or max(frames, 2 * chunk_frames)
+  return float(sum((steps + 1) * dit_flops(cfg, chunk_frames, h, w,
+                                           key_frames=min(c * chunk_frames, cap) + chunk_frames)
+                   for c in range(frames // chunk_frames)))
 
 
 def _decoder(args, cfg, dtype):
@@ -116,15 +136,20 @@ def run(argv) -> list[dict]:
       return jnp.concatenate(pieces, axis=1)
 
     compiled = jax.jit(sample).lower(params, vparams, first, batch, context, keys[3]).compile()
-    timing = time_fn(lambda: compiled(params, vparams, first, batch, context, keys[3]), warmup=3, iters=args.iters)
+    timing = time_fn(lambda: compiled(params, vparams, first, batch, context, keys[3]), warmup=args.warmup,
+                     iters=args.iters)
     config = dict(model=args.config, overrides=overrides, mode=mode, latents=[b, k, h, w, c], steps=steps,
                   sampler=sampler, dtype=dtype,
                   tokens=k * (h // cfg.patch[1]) * (w // cfg.patch[2]), **causal)
     if causal:
       config["vae"] = args.vae if vcfg is not None else None
     per_chunk = {"chunk_s": timing["median_s"] / (k // args.chunk_frames)} if causal else {}
+    flops = sample_flops(cfg, k, h, w, steps, **causal)
+    peak = datasheet_peak()
     records.append(emit("rollout.sample_latents", config, timing, latent_frames_per_s=b * k / timing["median_s"],
                         video_frames_per_s=b * (1 + 4 * (k - 1)) / timing["median_s"], **per_chunk,
+                        dit_flops=flops, dit_flops_per_s=flops / timing["median_s"],
+                        mfu_datasheet=None if peak is None else flops / timing["median_s"] / peak,
                         peak_device_bytes=peak_device_bytes(), compiled_bytes=executable_bytes(compiled)))
   return records
 

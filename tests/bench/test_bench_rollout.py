@@ -25,6 +25,7 @@ def test_tiny_run_emits_every_mode():
     assert r["video_frames_per_s"] == pytest.approx(13 / r["median_s"])
   assert records[1]["config"]["chunk_frames"] == 2 and records[0]["config"]["overrides"]["num_layers"] == 1
   assert records[1]["chunk_s"] == pytest.approx(records[1]["median_s"] / 2)
+  assert all(r["dit_flops"] > 0 and r["mfu_datasheet"] is None for r in records)  # no datasheet peak on a CPU
   assert [r["config"]["steps"] for r in records] == [2, 2] and [r["config"]["vae"] for r in records] == [
       None, "tiny-wan2.1-vae"]
   with pytest.raises(SystemExit, match=r"--modes expected a comma list of \('bidirectional', 'causal', 'student', "
@@ -32,6 +33,25 @@ def test_tiny_run_emits_every_mode():
     bench_rollout.run(TINY + ["--modes", "teacher"])
   with pytest.raises(SystemExit, match=r"--vae tiny-wan2.1-vae has 16 latent channels, expected the DiT's in_channels = 4"):
     bench_rollout.run(TINY + ["--modes", "student_vae", "--vae", "tiny-wan2.1-vae"])
+
+
+def test_sample_flops_count_every_call_and_the_visible_keys():
+  import dataclasses
+
+  from hydra0_jax.bench.dit import dit_flops
+  from hydra0_jax.models import configs
+
+  cfg = dataclasses.replace(configs.CONFIGS["tiny"], num_layers=2)
+  # Bidirectional: one full-window call per step.
+  assert bench_rollout.sample_flops(cfg, 6, 4, 4, 3) == pytest.approx(3 * dit_flops(cfg, 6, 4, 4))
+  # Causal, 3 chunks of 2, a cap of 2 history frames: (steps + 1) calls per chunk, history 0, 2, 2 (capped).
+  want = sum(4 * dit_flops(cfg, 2, 4, 4, key_frames=hist + 2) for hist in (0, 2, 2))
+  assert bench_rollout.sample_flops(cfg, 6, 4, 4, 3, chunk_frames=2, max_frames=2) == pytest.approx(want)
+  # One chunk attending to itself only is the bidirectional call over that chunk, plus the recache.
+  assert bench_rollout.sample_flops(cfg, 2, 4, 4, 3, chunk_frames=2, max_frames=8) == pytest.approx(
+      4 * dit_flops(cfg, 2, 4, 4))
+  # Longer attention costs more: the key count enters the FLOPs.
+  assert dit_flops(cfg, 2, 4, 4, key_frames=6) > dit_flops(cfg, 2, 4, 4, key_frames=2)
 
 
 def test_bad_arguments_are_named():

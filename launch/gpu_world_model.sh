@@ -14,7 +14,7 @@
 #      estimate of the change, which scores higher PSNR than a multi-step sample (docs/results.md).
 # Summaries, metrics, per-window scores, sample videos and logs go to $RESULTS.
 # Usage: RESULTS=DIR [EPISODES=1000] [STEPS=100000] [MINUTES=6] [RUNS="small_flow:0 small_native:0"]
-#        [SYNTH_ARGS=--no-wrist] [EVAL_STEPS=1,30] [EVAL_WINDOWS=64 [EVAL_NUM_STEPS=1] [EVAL_BATCH=16]]
+#        [SYNTH_ARGS=--no-wrist] [EVAL_STEPS=1,30] [EVAL_FLOW_MODES=none] [EVAL_WINDOWS=64 [EVAL_NUM_STEPS=1] [EVAL_BATCH=16]]
 #        bash launch/gpu_world_model.sh [--config.key=value ...]   (overrides apply to every run)
 set -euo pipefail
 : "${RESULTS:?set RESULTS to the folder for the summaries, metrics and videos}"
@@ -69,6 +69,19 @@ if [ -n "${EVAL_STEPS:-}" ]; then
     name="${entry%%:*}_s${entry##*:}"
     python3 -m hydra0_jax.train.evaluate "runs/$name" --num-steps "$EVAL_STEPS" --epe \
       --json "$RESULTS/$name.eval.json" > "$RESULTS/$name.eval.log" 2>&1 || status=$?
+  done
+fi
+# 5b. with EVAL_FLOW_MODES (e.g. "none"), each action-flow run evaluated again under those flow modes (16 windows a
+#     split unless EVAL_WINDOWS, one sampler step; $RESULTS/<run>.flow_<mode>.json): a model that scores as well
+#     without the flow ("none") has not learnt to use it (docs/results.md, 2026-12-22).
+if [ -n "${EVAL_FLOW_MODES:-}" ]; then
+  for entry in "${runs[@]}"; do
+    name="${entry%%:*}_s${entry##*:}"
+    [ "${entry%%:*}" = small_native ] && continue
+    for mode in ${EVAL_FLOW_MODES//,/ }; do
+      python3 -m hydra0_jax.train.evaluate "runs/$name" --num-steps 1 --windows "${EVAL_WINDOWS:-16}" --epe \
+        --flow-mode "$mode" --json "$RESULTS/$name.flow_$mode.json" > "$RESULTS/$name.flow_$mode.log" 2>&1 || status=$?
+    done
   done
 fi
 # 6. with EVAL_WINDOWS (e.g. 64), every run through the evaluation entry point (python -m hydra0_jax.eval: the

@@ -47,7 +47,7 @@ def get_config():
   c.data.batch_size = 32
   c.data.num_threads = 8
   c.data.prefetch = 8
-  # The decoded training windows stay in memory (~10 MB each: ~16 GB for the 1600 of 1000 episodes), so later
+  # The decoded training windows stay in memory (~10 MB each: ~12 GB for the ~1200 of 1000 episodes), so later
   # epochs skip the video decode, which 8 threads could not do at the step's rate.
   c.data.cache_gb = 20.0
   c.model.backbone = "custom"

@@ -11,8 +11,8 @@ and below it on "val"). `data.eval_keep_only` restricts the sets to windows that
 window is conditioned as at deployment: the robot's own action flow (flow mode "embodiment": the robot is
 the only thing whose motion a command determines; 1-128 of its tracks as in training, or exactly
 `eval.flow_tracks`), or the native actions for the baseline. `eval.flow_mode = "none"` evaluates the
-same windows without any flow: a model that scores as well without it has not learnt to use the flow. The rollout (rollout.py) starts
-from the window's first frame; frames 1.. are scored:
+same windows without any flow: a model that scores as well without it has not learnt to use the flow.
+The rollout (rollout.py) starts from the window's first frame; frames 1.. are scored:
 
 - PSNR and SSIM (eval/metrics.py) of the generated against the ground-truth frames, and of the first
   frame held still (`*_still`: the reference a world model has to beat);
@@ -340,8 +340,9 @@ def _flow_epe(split: str, generated: np.ndarray, gt: np.ndarray, flows) -> dict:
 
 def main(argv=None) -> int:
   """`python -m hydra0_jax.train.evaluate RUN [--num-steps 1,4,30] [--windows N] [--train-windows N] [--epe]
-  [--flow-mode none|embodiment|object|all] [--flow-tracks N] [--data-root DIR] [--json PATH]`: the trainer's held-out evaluation of a run (or a shipped weights folder) at other sampler
-  settings, one line of JSON per setting (the sampler-steps ablation of docs/results.md)."""
+  [--flow-mode none|embodiment|object|all] [--flow-tracks N] [--data-root DIR] [--json PATH]`: the trainer's
+  held-out evaluation of a run (or a shipped weights folder) at other sampler settings, one line of JSON per
+  setting (the sampler-steps ablation of docs/results.md)."""
   import argparse  # noqa: PLC0415
   import json  # noqa: PLC0415
   import sys  # noqa: PLC0415
@@ -362,11 +363,11 @@ def main(argv=None) -> int:
                            "the run's eval.train_windows)")
   parser.add_argument("--epe", action="store_true", help="also the gripper / robot / object EPE (tracker on CPU)")
   parser.add_argument("--flow-mode", default="", choices=("",) + sampling.MODE_NAMES,
-                      help="condition on this flow mode instead of the run's eval.flow_mode (default the robot's own); "
-                           "'none' shows what the model scores without the flow")
+                      help="condition on this flow mode instead of the run's eval.flow_mode (default the robot's "
+                           "own); 'none' shows what the model scores without the flow")
   parser.add_argument("--flow-tracks", type=int, default=None,
-                      help="exactly this many tracks of that mode (default: the run's eval.flow_tracks; 0: the training "
-                           "ranges)")
+                      help="exactly this many tracks of that mode (default: the run's eval.flow_tracks; 0: the "
+                           "training ranges)")
   parser.add_argument("--data-root", default="",
                       help="read the windows from this corpus instead of the run's data.roots (e.g. a re-rendered copy)")
   parser.add_argument("--out", default="", help="folder for the sample panels (default: <run>/eval)")

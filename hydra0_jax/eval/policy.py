@@ -258,8 +258,8 @@ def generate_rollouts(root: str, out: str, loaded, rollouts: Sequence[Rollout], 
     todo.append((r, cam, info, *where[(r.episode_id, cam)]))
   settings = config_lib.make_sample_settings(c, **({"num_steps": int(num_steps)} if num_steps else {}))
   pcfg = config_lib.make_pipeline_config(c, job.codec, job.model, batch_size=1, shuffle=False)
-  pcfg = dataclasses.replace(pcfg, codec=None, include_video=True, sampling=sampling.SamplingConfig(
-      probs=inference.EMBODIMENT_ONLY, part_range=(inference.DEFAULT_TRACKS, inference.DEFAULT_TRACKS)))
+  pcfg = dataclasses.replace(pcfg, codec=None, include_video=True, sampling=sampling.single_mode(
+      "embodiment", inference.DEFAULT_TRACKS))
   dataset = pipeline.DatasetSpec(root=root, split=None, keep_only=False, index="policy_eval_index")
   name = os.path.basename(os.path.normpath(root))
   fn = rollout_lib.make_rollout(job.model, job.codec, settings)

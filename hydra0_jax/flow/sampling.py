@@ -210,3 +210,19 @@ def _check_key(key) -> None:
   if dtype is None or not jnp.issubdtype(dtype, jax.dtypes.prng_key) or jnp.shape(key) != ():
     raise ValueError(f"key: expected a single typed key from jax.random.key, got shape {jnp.shape(key)} "
                      f"dtype {dtype}")
+
+
+def single_mode(mode: str, count: int = 0, *, names: tuple[str, str] = ("mode", "count")) -> SamplingConfig:
+  """Sampling that always draws flow mode `mode` ("none", "embodiment", "object", "all"); `count` > 0 draws
+  exactly that many of its tracks (clipped to the pool), 0 the default ranges. Evaluation, generation and
+  policy evaluation condition this way (e.g. the robot's own flow only, as at deployment). `names`: the two
+  arguments' names in the errors (e.g. the config fields they come from)."""
+  if mode not in MODE_NAMES:
+    raise ValueError(f"{names[0]}: expected one of {MODE_NAMES}, got {mode!r}")
+  if not is_int(count) or count < 0:
+    raise ValueError(f"{names[1]}: expected an integer >= 0 (0: the default ranges), got {count!r}")
+  probs = tuple(float(name == mode) for name in MODE_NAMES)
+  if not count:
+    return SamplingConfig(probs=probs)
+  fixed = (int(count), int(count))
+  return SamplingConfig(probs=probs, part_range=fixed, all_range=fixed)

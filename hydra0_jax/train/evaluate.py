@@ -57,12 +57,10 @@ from hydra0_jax.data import layout, pipeline, windows
 from hydra0_jax.data.video_io import write_mp4
 from hydra0_jax.eval import lpips as lpips_lib
 from hydra0_jax.eval import metrics, panels, tracking
-from hydra0_jax.files import is_int
 from hydra0_jax.flow import sampling
 from hydra0_jax.train import config as config_lib
 from hydra0_jax.train import step as step_lib
 
-EMBODIMENT_ONLY = (0.0, 1.0, 0.0, 0.0)  # flow-mode probabilities: the robot's flow only
 
 
 def _replicated(mesh, tree):
@@ -194,17 +192,9 @@ def load_windows(entries, pcfg, *, with_flows: bool) -> tuple[list, list]:
 
 
 def eval_sampling(c) -> sampling.SamplingConfig:
-  """The track sampling of evaluation: one flow mode (`eval.flow_mode`, default the robot's own flow) with
-  probability 1; `eval.flow_tracks` > 0 fixes the count of its tracks (else the training ranges)."""
-  mode, count = str(c.eval.flow_mode), c.eval.flow_tracks
-  if mode not in sampling.MODE_NAMES:
-    raise ValueError(f"eval.flow_mode: expected one of {sampling.MODE_NAMES}, got {mode!r}")
-  if not is_int(count) or count < 0:
-    raise ValueError(f"eval.flow_tracks: expected an integer >= 0 (0: the training ranges), got {count!r}")
-  probs = tuple(float(name == mode) for name in sampling.MODE_NAMES)
-  if not count:
-    return sampling.SamplingConfig(probs=probs)
-  return sampling.SamplingConfig(probs=probs, part_range=(int(count), int(count)), all_range=(int(count), int(count)))
+  """The track sampling of evaluation: `eval.flow_mode` (default the robot's own flow) always, with
+  `eval.flow_tracks` of its tracks (0: the training ranges)."""
+  return sampling.single_mode(str(c.eval.flow_mode), c.eval.flow_tracks, names=("eval.flow_mode", "eval.flow_tracks"))
 
 
 def eval_pipeline_config(c, job):

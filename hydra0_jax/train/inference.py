@@ -47,7 +47,6 @@ from hydra0_jax.files import is_int
 from hydra0_jax.flow import sampling
 from hydra0_jax.models import world
 from hydra0_jax.train import config as config_lib
-from hydra0_jax.train.evaluate import EMBODIMENT_ONLY
 from hydra0_jax.train import loop
 from hydra0_jax.train import step as step_lib
 from hydra0_jax.train import weights
@@ -314,8 +313,8 @@ def episode_batch(loaded: Loaded, spec: EpisodeSpec, *, num_tracks: int = DEFAUL
                      f"{num_tracks!r}")
   line, record = find_window(spec)
   pcfg = config_lib.make_pipeline_config(c, job.codec, job.model, batch_size=1, shuffle=False)
-  pcfg = dataclasses.replace(pcfg, codec=None, include_video=True, sampling=sampling.SamplingConfig(
-      probs=EMBODIMENT_ONLY, part_range=(num_tracks, num_tracks)))
+  pcfg = dataclasses.replace(pcfg, codec=None, include_video=True, sampling=sampling.single_mode(
+      "embodiment", num_tracks))
   dataset = pipeline.DatasetSpec(root=spec.root, split=None, keep_only=False)
   name = os.path.basename(os.path.normpath(spec.root))
   sample = pipeline.load_sample(dataset, name, 0, line, record, 0, pcfg)

@@ -62,7 +62,9 @@ def get_config():
   c.model.codec, c.model.codec_stride, c.model.codec_channels = "dct", 8, 48
   c.model.condition = "side_input"
   c.model.target, c.model.prediction = "change", "sample"
-  c.model.prior = "warp"  # the network adds to the flow-warped first frame (configs/small_flow_plain.py: not)
+  # The network adds to the first frame moved along the flow in pixels (flow/warp.py; configs/small_flow_plain.py:
+  # nothing). The latent-space warp ("warp") does not move DCT latents right (docs/results.md, 2026-12-22).
+  c.model.prior = "pixel_warp"
   c.model.trainable = (".*",)
   # The x-loss (every noise level weighted alike; objective.py) as in configs/demo.py: the one-step evaluation
   # reads the network's estimate at the highest noise level, which the v-loss's 1 / sigma^2 weights underweight.

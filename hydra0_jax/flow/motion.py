@@ -160,11 +160,10 @@ def _presence(visible):
   return visible[:1] & visible  # [K, N]
 
 
-@functools.partial(jax.jit, static_argnames=("beta", "top_k"))
-def _propagate_dense(first_latent, tracks_norm, visible, beta: float, top_k: int):
-  h, w, channels = first_latent.shape
+@functools.partial(jax.jit, static_argnames=("grid", "beta", "top_k"))
+def _splat_dense(values, tracks_norm, visible, grid: tuple[int, int], beta: float, top_k: int):
+  h, w = grid
   short = min(h, w)
-  features = sample_source_features(first_latent, tracks_norm[0])  # [N, C]
   centre_x = _cell_centre(jnp.arange(w), w, short)  # [w]
   centre_y = _cell_centre(jnp.arange(h), h, short)  # [h]
   dx2 = (centre_x[None, :, None] - tracks_norm[:, None, :, 0]) ** 2  # [K, w, N]
@@ -172,18 +171,18 @@ def _propagate_dense(first_latent, tracks_norm, visible, beta: float, top_k: int
   dist2 = dy2[:, :, None, :] + dx2[:, None, :, :]  # [K, h, w, N]
   weight = jnp.where(_presence(visible)[:, None, None, :], jnp.exp(-beta * dist2), 0.0)
   kept_weight, kept_index = jax.lax.top_k(weight, top_k)  # [K, h, w, top_k]; ties -> lower index
-  propagated = jnp.sum(kept_weight[..., None] * features[kept_index], axis=-2)
-  return propagated, jnp.clip(jnp.sum(kept_weight, axis=-1), 0.0, 1.0)
+  kept_values = jax.vmap(lambda v, i: v[i])(values, kept_index)  # [K, h, w, top_k, V]
+  return jnp.sum(kept_weight[..., None] * kept_values, axis=-2), jnp.sum(kept_weight, axis=-1)
 
 
-@functools.partial(jax.jit, static_argnames=("beta", "top_k"))
-def _propagate_scatter(first_latent, tracks_norm, visible, beta: float, top_k: int):
-  h, w, channels = first_latent.shape
+@functools.partial(jax.jit, static_argnames=("grid", "beta", "top_k"))
+def _splat_scatter(values, tracks_norm, visible, grid: tuple[int, int], beta: float, top_k: int):
+  h, w = grid
   num_latent, num_tracks, _ = tracks_norm.shape
+  channels = values.shape[-1]
   short = min(h, w)
   radius = splat_window_radius(beta, short)  # the window's offsets are `_window_offsets`
   num_cells = num_latent * h * w  # flat cell id (k, i, j) -> (k h + i) w + j; num_cells means "drop"
-  features = sample_source_features(first_latent, tracks_norm[0])  # [N, C]
 
   # The cell containing each pooled point (cell j spans continuous index [j, j + 1)), clipped so that
   # far-away points keep a window that is still entirely off the grid and the int cast cannot overflow.
@@ -224,16 +223,39 @@ def _propagate_scatter(first_latent, tracks_norm, visible, beta: float, top_k: i
       won = is_best & (track == best_track.at[target].get(mode="fill", fill_value=-1))
       weight_bits = jnp.where(won, 0, weight_bits)
 
-  # Cells with fewer than top_k entries keep weight 0 and track id N, which reads a zero feature row.
-  padded_features = jnp.concatenate([features, jnp.zeros((1, channels), jnp.float32)], axis=0)
+  # Cells with fewer than top_k entries keep weight 0 and track id N, which reads a zero value row.
+  padded = jnp.concatenate([values, jnp.zeros((num_latent, 1, channels), jnp.float32)], axis=1).reshape(-1, channels)
+  cell_frame = jnp.arange(num_cells, dtype=jnp.int32) // (h * w)  # the frame k of each flat cell
   propagated = jnp.zeros((num_cells, channels), jnp.float32)
-  presence_sum = jnp.zeros(num_cells, jnp.float32)
+  weight_sum = jnp.zeros(num_cells, jnp.float32)
   for bits, track_id in zip(kept_bits, kept_track):
     kept_weight = jax.lax.bitcast_convert_type(bits, jnp.float32)
-    propagated = propagated + kept_weight[:, None] * padded_features[track_id]
-    presence_sum = presence_sum + kept_weight
-  return (propagated.reshape(num_latent, h, w, channels),
-          jnp.clip(presence_sum, 0.0, 1.0).reshape(num_latent, h, w))
+    propagated = propagated + kept_weight[:, None] * padded[cell_frame * (num_tracks + 1) + track_id]
+    weight_sum = weight_sum + kept_weight
+  return propagated.reshape(num_latent, h, w, channels), weight_sum.reshape(num_latent, h, w)
+
+
+def splat(values, tracks_norm, visible, grid: tuple[int, int], *, beta: float = 220.0, top_k: int = 2,
+          impl: str = "scatter"):
+  """The top-k Gaussian splat of per-frame track values onto an h x w grid of cells (the weights of Eq.
+  raw_gaussian_weight): (sum_{kept n} w_{n,k}(p) values[k, n] `[K, h, w, V]`, sum_{kept n} w_{n,k}(p) `[K, h, w]`,
+  unclipped), float32. values `[K, N, V]`; tracks_norm `[K, N, 2]` normalised, visible `[K, N]`; grid, beta, top_k
+  static. `propagate` splats the first frame's features (the same for every k); `flow.warp` the tracks'
+  displacements. Single sample; batch with jax.vmap."""
+  values, tracks_norm, visible = jnp.asarray(values), jnp.asarray(tracks_norm), jnp.asarray(visible)
+  if values.ndim != 3 or values.shape[:2] != tracks_norm.shape[:2]:
+    raise ValueError(f"values: expected [K, N, V] with [K, N] = {_shape(tracks_norm)[:2]} (tracks_norm), got "
+                     f"{_shape(values)}")
+  h, w = (int(x) for x in grid)
+  _check_propagate_inputs(jnp.zeros((h, w, 1), jnp.float32), tracks_norm, visible, beta, top_k, impl)
+  num_latent, num_tracks, _ = tracks_norm.shape
+  if num_tracks == 0:
+    return jnp.zeros((num_latent, h, w, values.shape[-1]), jnp.float32), jnp.zeros((num_latent, h, w), jnp.float32)
+  args = (values.astype(jnp.float32), tracks_norm.astype(jnp.float32), visible.astype(bool))
+  if impl == "dense":
+    # lax.top_k needs k <= N; the extra slots would hold nothing anyway.
+    return _splat_dense(*args, grid=(h, w), beta=float(beta), top_k=min(int(top_k), num_tracks))
+  return _splat_scatter(*args, grid=(h, w), beta=float(beta), top_k=int(top_k))
 
 
 def _check_propagate_inputs(first_latent, tracks_norm, visible, beta, top_k, impl) -> None:
@@ -271,11 +293,10 @@ def propagate(first_latent, tracks_norm, visible, *, beta: float = 220.0, top_k:
   num_latent, num_tracks, _ = tracks_norm.shape
   if num_tracks == 0:
     return (jnp.zeros((num_latent, h, w, channels), jnp.float32), jnp.zeros((num_latent, h, w), jnp.float32))
-  args = (first_latent.astype(jnp.float32), tracks_norm.astype(jnp.float32), visible.astype(bool))
-  if impl == "dense":
-    # lax.top_k needs k <= N; the extra slots would hold nothing anyway.
-    return _propagate_dense(*args, beta=float(beta), top_k=min(int(top_k), num_tracks))
-  return _propagate_scatter(*args, beta=float(beta), top_k=int(top_k))
+  features = sample_source_features(first_latent.astype(jnp.float32), tracks_norm[0].astype(jnp.float32))  # [N, C]
+  features = jnp.broadcast_to(features[None], (num_latent, num_tracks, channels))  # h_n, the same at every k
+  propagated, weight = splat(features, tracks_norm, visible, (h, w), beta=beta, top_k=top_k, impl=impl)
+  return propagated, jnp.clip(weight, 0.0, 1.0)
 
 
 def motion_condition(first_latent, flow_tracks_px, flow_visible, *, width: int, height: int,

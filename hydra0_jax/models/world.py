@@ -45,12 +45,13 @@ import numpy as np
 from flax import nnx
 
 from hydra0_jax.flow import motion as motion_lib
+from hydra0_jax.flow import warp as warp_lib
 from hydra0_jax.models import action_heads, conditioning, configs, dit, lora
 
 CONDITIONS = ("none", "side_input", "side_concat", "i2v", "native_action")
 PREDICTIONS = ("velocity", "sample")  # what the network outputs: v = eps - Z_0 (Wan), or the clean sample
 TARGETS = ("latents", "change")  # what is diffused: the latents, or their change from the first latent frame
-PRIORS = ("none", "warp")  # what a sample-predicting network's output is added to
+PRIORS = ("none", "warp", "pixel_warp")  # what a sample-predicting network's output is added to
 
 
 @dataclasses.dataclass(frozen=True)
@@ -71,11 +72,15 @@ class WorldModel:
     initialised head, ("sample", "change") makes a fresh model predict the first frame held still, so a
     model trained from scratch only has to learn the motion (docs/architecture.md "Recipe for small models
     from scratch"). Pretrained Wan backbones keep the defaults.
-  prior: "none", or "warp" (with "change" and "sample", for the motion conditions): the network's predicted
-    change is added to the change the action flow itself implies (`flow.motion.warp_prior`: the first frame's features
-    carried along the tracks, relative to their splat at frame 0: appendix "Motion-Feature Aggregation"),
-    so a fresh model already moves what the flow moves and training learns the rest (disocclusion,
-    objects, appearance).
+  prior: "none", or a flow-implied change (with "change" and "sample", for the motion conditions) that the
+    network's predicted change is added to, so a fresh model already moves what the flow moves and training
+    learns the rest (disocclusion, objects, appearance): "warp" carries the first frame's latent features along
+    the tracks (`flow.motion.warp_prior`; right for latents that translate with the image), "pixel_warp" moves
+    the first frame's pixels along them and encodes the result with `warp_codec` (`flow.warp`; the built-in DCT
+    codec's latents do not translate with sub-block motion, so it needs this one). Not the paper's: a recipe
+    for small models trained from scratch.
+  warp_codec: the weight-free linear codec of "pixel_warp" (the training codec; a static, hashable value), else
+    None.
   heads: the world action model's action and state heads (paper §2.4, models/action_heads.py), or None;
     their parameters are trainable besides `trainable` and LoRA.
   expert: for a two-expert backbone (module docstring), the expert this model is ("high" or "low"), or None for
@@ -95,6 +100,7 @@ class WorldModel:
   prediction: str = "velocity"
   min_sigma: float = 0.05
   prior: str = "none"
+  warp_codec: object = None
   heads: action_heads.HeadsSpec | None = None
   expert: str | None = None
 
@@ -107,12 +113,19 @@ class WorldModel:
       raise ValueError(f"WorldModel.prediction: expected one of {PREDICTIONS}, got {self.prediction!r}")
     if self.prior not in PRIORS:
       raise ValueError(f"WorldModel.prior: expected one of {PRIORS}, got {self.prior!r}")
-    if self.prior == "warp" and (self.target, self.prediction) != ("change", "sample"):
-      raise ValueError(f"WorldModel.prior: 'warp' needs target='change' and prediction='sample', got target="
+    if self.prior != "none" and (self.target, self.prediction) != ("change", "sample"):
+      raise ValueError(f"WorldModel.prior: {self.prior!r} needs target='change' and prediction='sample', got target="
                        f"{self.target!r}, prediction={self.prediction!r}")
-    if self.prior == "warp" and self.condition not in ("side_input", "side_concat"):
-      raise ValueError(f"WorldModel.prior: 'warp' needs the action flow of condition 'side_input' or "
+    if self.prior != "none" and self.condition not in ("side_input", "side_concat"):
+      raise ValueError(f"WorldModel.prior: {self.prior!r} needs the action flow of condition 'side_input' or "
                        f"'side_concat', got {self.condition!r}")
+    if (self.prior == "pixel_warp") != (self.warp_codec is not None):
+      raise ValueError(f"WorldModel.warp_codec: expected a weight-free linear codec for prior 'pixel_warp' and None "
+                       f"otherwise, got {self.warp_codec!r} with prior {self.prior!r}")
+    if self.warp_codec is not None and (not getattr(self.warp_codec, "linear", False)
+                                        or jax.tree_util.tree_leaves(self.warp_codec)):
+      raise ValueError(f"WorldModel.warp_codec: expected a weight-free linear codec (DCT, pixel shuffle: it encodes "
+                       f"inside every condition), got {type(self.warp_codec).__name__}")
     if not 0.0 < float(self.min_sigma) <= 1.0:
       raise ValueError(f"WorldModel.min_sigma: expected a value in (0, 1], got {self.min_sigma!r}")
     object.__setattr__(self, "trainable", tuple(self.trainable))
@@ -305,7 +318,7 @@ def velocity(model: WorldModel, params: nnx.State, noisy, timesteps, context, co
                  cond, **dit_kwargs)
   if model.prediction == "velocity":
     return out
-  prior = _need(cond, "prior", "warp prior") if model.prior == "warp" else None
+  prior = _need(cond, "prior", f"{model.prior} prior") if model.prior != "none" else None
 
   def to_v(sample):
     return _sample_to_velocity(model, sample if prior is None else sample + prior, noisy, timesteps)
@@ -377,6 +390,10 @@ def conditions(model: WorldModel, x0, batch: Mapping[str, jax.Array]) -> dict[st
     cond["motion"] = motion(model, x0[:, 0], batch["latent_tracks"], batch["latent_visible"])
   if model.prior == "warp":
     cond["prior"] = motion_lib.warp_prior(cond["motion"], x0[:, 0])
+  elif model.prior == "pixel_warp":
+    cond["prior"] = warp_lib.pixel_warp_prior(model.warp_codec, x0[:, 0], batch["latent_tracks"],
+                                              batch["latent_visible"], beta=model.beta, top_k=model.top_k,
+                                              impl=model.splat_impl)
   if model.condition == "i2v":
     pristine = batch.get("pristine")
     if pristine is None:

@@ -103,7 +103,9 @@ def base_config() -> ml_collections.ConfigDict:
   # predicts the first frame held still and learns only the motion).
   c.model.target = "latents"  # latents | change
   c.model.prediction = "velocity"  # velocity | sample
-  c.model.prior = "none"  # none | warp (change + sample + action flow: the network adds to the flow-warped frame)
+  # none | warp | pixel_warp (change + sample + action flow: the network adds to the flow-warped first frame; warp
+  # in latents, pixel_warp in pixels through the codec, which must be weight-free: dct or pixel_shuffle)
+  c.model.prior = "none"
   c.model.codec = "dct"  # dct (lossy, Wan-like rate) | pixel_shuffle (lossless) | wan2.1-vae | wan2.2-vae
   c.model.codec_path = ""  # wan2.x-vae: a diffusers AutoencoderKLWan dir, an official .safetensors or a converted dir
   c.model.codec_stride = 4
@@ -276,7 +278,17 @@ def make_world_model(c: ml_collections.ConfigDict) -> world.WorldModel:
                           lora_spec=spec, trainable=tuple(m.trainable), action_dim=int(m.action_dim),
                           beta=float(m.beta), top_k=int(m.top_k), splat_impl=m.splat_impl,
                           target=str(m.target), prediction=str(m.prediction), prior=str(m.prior), heads=heads,
-                          expert=str(m.expert) or None)
+                          warp_codec=_warp_codec(c), expert=str(m.expert) or None)
+
+
+def _warp_codec(c: ml_collections.ConfigDict):
+  """The codec of prior "pixel_warp" (the training codec, weight-free), else None."""
+  if c.model.prior != "pixel_warp":
+    return None
+  if c.model.codec not in ("dct", "pixel_shuffle"):
+    raise ValueError(f"model.prior: 'pixel_warp' encodes the warped frames inside every step: expected model.codec "
+                     f"'dct' or 'pixel_shuffle', got {c.model.codec!r} (prior 'warp' works in latents)")
+  return make_codec(c)
 
 
 def make_text_encoder(c: ml_collections.ConfigDict, model: world.WorldModel):

@@ -48,8 +48,15 @@ $(ROBOSUITE_SUBSET): $(BIN)/.installed
 	rm -rf $(VENV)/robosuite-wheel
 	touch $@
 
+# The main job: train the CPU demo model from scratch, then show the shipped GPU-trained model (weights/small_flow)
+# on freshly generated `small` episodes of the held-out embodiment (README "Quick start").
+DEMO_METRICS := HYDRA0_METRIC_ASSETS=$${HYDRA0_METRIC_ASSETS:-$(VENV)/metric-assets}
 demo: install
-	HYDRA0_METRIC_ASSETS=$${HYDRA0_METRIC_ASSETS:-$(VENV)/metric-assets} $(BIN)/python -m hydra0_jax.train --config configs/demo.py
+	$(DEMO_METRICS) $(BIN)/python -m hydra0_jax.train --config configs/demo.py
+	$(BIN)/python -m hydra0_jax.data.synth --out runs/data/small_demo --preset small --episodes 16 --workers 2 --no-wrist
+	mkdir -p runs/demo_shipped
+	$(DEMO_METRICS) $(BIN)/python -m hydra0_jax.train.evaluate weights/small_flow --num-steps 1 --windows 6 \
+	  --train-windows 0 --epe --data-root runs/data/small_demo --out runs/demo_shipped --json runs/demo_shipped/metrics.json
 
 flow-demo: install
 	$(BIN)/python -m hydra0_jax.flow_demo --out runs/flow_demo

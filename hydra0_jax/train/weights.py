@@ -156,7 +156,8 @@ def _card(name: str, card: dict, info: dict, c: ml_collections.ConfigDict, comma
           ("corpus", f"data.generate_preset {d.generate_preset!r}, {d.generate_episodes} episodes; data.roots "
                      f"{', '.join(os.path.basename(os.path.normpath(r)) for r in d.roots)}; window {d.window}"),
           ("seed", str(c.seed)), ("model.condition", str(m.condition)),
-          ("model.target / prediction", f"{m.target} / {m.prediction}"), ("codec", codec), ("backbone", backbone),
+          ("model.target / prediction / prior", f"{m.target} / {m.prediction} / {m.prior}"),
+          ("codec", codec), ("backbone", backbone),
           ("model.trainable", ", ".join(f"`{t}`" for t in m.trainable) + lora)]
   lines += ["## Details", "", "| | |", "|---|---|"] + [f"| {k} | {v} |" for k, v in rows] + [""]
   lines += ["## Use", "", "```", f"python -m hydra0_jax.generate --checkpoint {info['out']} --episode ROOT:EPISODE "

@@ -226,3 +226,26 @@ def test_damaged_folders_are_errors_naming_the_file_and_tensor(shipped, tmp_path
   with pytest.raises(ValueError, match=r"index\.json: version: expected 1"):
     weights.load(version)
   assert not weights.is_weights_dir(damaged("format", lambda p, i: i.update(format="other")))
+
+
+def test_the_shipped_model_loads_and_rolls_out_on_cpu():
+  """weights/small_flow (the model the README and `make demo` use): within the size limits of the repository,
+  loads through `load_run` as the model its card names, and a one-step rollout keeps frame 0 and stays finite."""
+  folder = os.path.join(ROOT, "weights", "small_flow")
+  index = weights.read_index(folder)
+  sizes = [os.path.getsize(os.path.join(folder, f)) for f in index["files"]]
+  assert max(sizes) <= 16 * 2**20 and sum(sizes) <= 48 * 2**20 and sum(sizes) >= index["bytes"]
+  loaded = inference.load_run(folder, devices=1)
+  model = loaded.job.model
+  assert loaded.step == index["step"] and model.prior == "pixel_warp" and model.condition == "side_input"
+  assert sum(int(np.prod(np.shape(x))) for x in jax.tree.leaves(loaded.params)) == index["parameters"]
+  assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(loaded.params))
+  fn = rollout_lib.make_rollout(model, loaded.job.codec, config_lib.make_sample_settings(loaded.config, num_steps=1))
+  rng = np.random.default_rng(0)
+  frame = rng.integers(0, 256, (1, 128, 224, 3), dtype=np.uint8)
+  tracks = np.broadcast_to(rng.uniform([20, 20], [200, 100], (1, 1, 6, 2)), (1, 5, 6, 2)).astype(np.float32)
+  tracks = tracks + np.arange(5, dtype=np.float32)[None, :, None, None] * 2.0  # moving 2 px a frame
+  out = np.asarray(fn(loaded.params, key=jax.random.key(0), first_frame=frame, tracks_px=tracks,
+                      visible=np.ones((1, 5, 6), bool), context=loaded.job.text_encoder.encode(["move the arm"])))
+  assert out.shape == (1, 5, 128, 224, 3) and np.isfinite(out).all()
+  np.testing.assert_allclose(out[0, 0], frame[0] / 127.5 - 1.0, atol=1e-5)

@@ -31,9 +31,11 @@ def get_config():
   c.model.codec, c.model.codec_stride, c.model.codec_channels = "dct", 4, 16
   c.model.condition = "side_input"
   # The from-scratch recipe (docs/architecture.md, docs/results.md): the network predicts each frame's change
-  # from the first frame, added to the change the action flow implies; a fresh model samples the flow-warped
-  # first frame. The x-loss (every noise level weighted alike) measured best of the 600-step variants.
-  c.model.target, c.model.prediction, c.model.prior = "change", "sample", "warp"
+  # from the first frame, added to the change the action flow implies (the first frame's pixels moved along
+  # the tracks, then encoded: "pixel_warp"); a fresh model samples that warped first frame. The x-loss (every
+  # noise level weighted alike) measured best of the 600-step variants. With "pixel_warp" instead of the
+  # latent "warp" the 600-step model beats the still frame on both splits (docs/results.md, 2026-12-22).
+  c.model.target, c.model.prediction, c.model.prior = "change", "sample", "pixel_warp"
   c.objective.loss_space = "sample"
   c.model.trainable = (".*",)
   c.optim.learning_rate = 3e-4

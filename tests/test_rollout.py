@@ -8,12 +8,16 @@ from __future__ import annotations
 import dataclasses
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from test_generate import trained_run  # noqa: F401 (the shared fixture: one trained run per session)
 
 from hydra0_jax import rollout as rollout_lib
 from hydra0_jax.data import windows
+from hydra0_jax.flow import warp as warp_lib
+from hydra0_jax.flow.motion import pool_to_latent
+from hydra0_jax.flow.tracks import to_normalized
 from hydra0_jax.models import codec as codec_lib
 from hydra0_jax.models import configs, world
 from hydra0_jax.train import inference
@@ -114,6 +118,28 @@ def test_a_fresh_warp_prior_model_samples_the_flow_warped_first_frame(setup):
   np.testing.assert_allclose(latents[:, 1:], warped[:, 1:], atol=1e-4)
   np.testing.assert_allclose(latents[:, 0], first, atol=1e-6)
   assert np.abs(warped[:, 1:] - first[:, None]).max() > 0.1  # the flow moves something in this window
+
+
+def test_a_fresh_pixel_warp_model_samples_the_encoded_pixel_warp(setup):
+  # prior "pixel_warp": the sampled latents of a fresh model are Z_0 + encode(warped frames) - Z_0, the warp
+  # taken from flow.warp's own pieces on the rollout's pooled tracks (tests/flow/test_warp.py checks those
+  # against numpy); it runs end to end through rollout.latent_condition and the sampler.
+  loaded, inputs, _, _ = setup
+  codec = loaded.job.codec
+  model = dataclasses.replace(loaded.job.model, target="change", prediction="sample", prior="pixel_warp",
+                              warp_codec=codec)
+  fresh = world.init_params(model, jax.random.key(5))
+  settings = dataclasses.replace(SETTINGS, grid="wan_exact")
+  first = np.asarray(codec.encode(inputs["first_frame"][:, None].astype(np.float32) / 127.5 - 1.0))[:, 0]
+  cond = rollout_lib.latent_condition(model, first, inputs["tracks_px"], inputs["visible"], width=64, height=64,
+                                      num_frames=5)
+  latents = np.asarray(rollout_lib.sample_latents(model, settings, fresh, first, cond, inputs["context"],
+                                                  jax.random.key(8), num_frames=5), np.float64)
+  tracks = to_normalized(jnp.asarray(inputs["tracks_px"], jnp.float32), 64, 64)
+  pooled = jax.vmap(lambda x, v: pool_to_latent(x, v, model.temporal_stride))(tracks, jnp.asarray(inputs["visible"]))
+  prior = warp_lib.pixel_warp_prior(codec, first, *pooled, beta=model.beta, top_k=model.top_k)
+  np.testing.assert_allclose(latents, first[:, None] + np.asarray(prior, np.float64), atol=1e-4)
+  assert np.abs(np.asarray(prior)[:, 1:]).max() > 0.1  # the flow moves something in this window
 
 
 def test_change_decode_adds_the_decoded_change_to_the_observed_first_frame():

@@ -7,7 +7,7 @@ carries each track's latent feature vector to its new cell; that is only right f
 translate with the image. The built-in DCT codec's do not: a block's coefficients beyond its mean change
 completely when its content moves by a fraction of the 8-pixel block, so on the built-in `small` corpus the
 latent warp left the error of the robot's windows where it was (0.998 of holding the first frame still, in
-latent MSE over every cell), while this module's warp brought it to 0.64 (docs/results.md, 2026-12-22).
+latent MSE over every cell), while this module's warp brought it to 0.65 (docs/results.md, 2026-12-22).
 
 The warp here moves *pixels*: the tracks' displacements since frame 0 are splatted onto the latent grid with
 the motion condition's own weights (`motion.splat`: Gaussian, top-k, presence m_{n,0} m_{n,k}), their weighted

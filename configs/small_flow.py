@@ -11,9 +11,10 @@ patch, 2352 tokens per window).
 The from-scratch recipe (docs/results.md): the model diffuses the change of each latent frame
 from the first one and its network predicts the clean change (model.target = "change", model.prediction =
 "sample"), so a fresh model predicts the first frame held still and training only has to learn motion;
-the decoded change is added to the observed first frame (rollout.decode); with model.prior = "warp" the
-predicted change is added to the change the action flow implies (the first frame's features carried along
-the tracks), so a fresh model already moves the robot. 20.5 M parameters (384 wide,
+the decoded change is added to the observed first frame (rollout.decode); with model.prior = "pixel_warp" the
+predicted change is added to the change the action flow implies (the first frame's pixels moved along the
+tracks, then encoded: flow/warp.py), so a fresh model already moves the robot. The shipped weights/small_flow
+are this config's run at 2250 steps (docs/results.md, 2026-12-22). 20.5 M parameters (384 wide,
 8 blocks): the EMA weights fit the 48 MiB of bf16 safetensors that weights/ ships.
 """
 

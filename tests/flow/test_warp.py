@@ -371,10 +371,12 @@ def test_make_world_model_pixel_warp_needs_a_weight_free_codec():
 
   demo = importlib.import_module("configs.demo")  # the repository's configs/demo.py, a valid tiny setup
   c = demo.get_config().unlock()
-  assert config.make_world_model(c).warp_codec is None  # the demo's prior is "warp"
+  c.model.prior = "warp"  # the latent warp needs no codec
+  assert config.make_world_model(c).warp_codec is None
   c.model.prior = "pixel_warp"
   model = config.make_world_model(c)
-  assert isinstance(model.warp_codec, codec_lib.DCTCodec) and model.prior == "pixel_warp"
+  assert model.warp_codec == config.make_codec(c) and model.prior == "pixel_warp"  # the training codec
+  assert isinstance(model.warp_codec, codec_lib.DCTCodec)
   c.model.codec = "pixel_shuffle"
   assert isinstance(config.make_world_model(c).warp_codec, codec_lib.PixelShuffleCodec)
   c.model.codec = "wan2.1-vae"

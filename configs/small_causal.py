@@ -1,7 +1,8 @@
 """GPU experiment: the causal stage (paper §2.3) of configs/small_flow.py.
 
-Starts from the trained bidirectional run (`init_from = runs/small_flow`: its EMA parameters, a fresh
-optimizer) and trains the same model with block-causal teacher forcing: the clean window rides along as
+Starts from the trained bidirectional model (`init_from = weights/small_flow`, the shipped EMA weights of
+configs/small_flow.py; a run directory of your own works the same: its EMA parameters), with a fresh
+optimizer, and trains the same model with block-causal teacher forcing: the clean window rides along as
 a second stream, each chunk of 7 latent frames gets its own noise level and attends to the clean chunks
 before it (causal/teacher_forcing.py); attention is capped to 24 latent frames (sink chunk + window). Its
 evaluation, and `python -m hydra0_jax.generate` on it, sample chunk by chunk through the KV cache
@@ -16,7 +17,7 @@ from hydra0_jax.train.config import from_file
 def get_config():
   c = from_file(os.path.join(os.path.dirname(os.path.abspath(__file__)), "small_flow.py"))
   c.workdir = "runs/small_causal"
-  c.init_from = "runs/small_flow"
+  c.init_from = "weights/small_flow"
   c.objective.teacher_forcing = True
   c.objective.chunk_frames = 7
   c.objective.max_frames = 24

@@ -171,7 +171,10 @@ def _splat_dense(values, tracks_norm, visible, grid: tuple[int, int], beta: floa
   dist2 = dy2[:, :, None, :] + dx2[:, None, :, :]  # [K, h, w, N]
   weight = jnp.where(_presence(visible)[:, None, None, :], jnp.exp(-beta * dist2), 0.0)
   kept_weight, kept_index = jax.lax.top_k(weight, top_k)  # [K, h, w, top_k]; ties -> lower index
-  kept_values = jax.vmap(lambda v, i: v[i])(values, kept_index)  # [K, h, w, top_k, V]
+  if values.ndim == 2:  # [N, V]: the same value at every frame
+    kept_values = values[kept_index]  # [K, h, w, top_k, V]
+  else:
+    kept_values = jax.vmap(lambda v, i: v[i])(values, kept_index)
   return jnp.sum(kept_weight[..., None] * kept_values, axis=-2), jnp.sum(kept_weight, axis=-1)
 
 
@@ -224,13 +227,18 @@ def _splat_scatter(values, tracks_norm, visible, grid: tuple[int, int], beta: fl
       weight_bits = jnp.where(won, 0, weight_bits)
 
   # Cells with fewer than top_k entries keep weight 0 and track id N, which reads a zero value row.
-  padded = jnp.concatenate([values, jnp.zeros((num_latent, 1, channels), jnp.float32)], axis=1).reshape(-1, channels)
-  cell_frame = jnp.arange(num_cells, dtype=jnp.int32) // (h * w)  # the frame k of each flat cell
+  if values.ndim == 2:  # [N, V]: the same value at every frame
+    padded = jnp.concatenate([values, jnp.zeros((1, channels), jnp.float32)], axis=0)
+    row = lambda track_id: track_id  # noqa: E731
+  else:  # [K, N, V]: row k (N + 1) + n of the flattened, padded values
+    padded = jnp.concatenate([values, jnp.zeros((num_latent, 1, channels), jnp.float32)], axis=1).reshape(-1, channels)
+    cell_frame = jnp.arange(num_cells, dtype=jnp.int32) // (h * w)  # the frame k of each flat cell
+    row = lambda track_id: cell_frame * (num_tracks + 1) + track_id  # noqa: E731
   propagated = jnp.zeros((num_cells, channels), jnp.float32)
   weight_sum = jnp.zeros(num_cells, jnp.float32)
   for bits, track_id in zip(kept_bits, kept_track):
     kept_weight = jax.lax.bitcast_convert_type(bits, jnp.float32)
-    propagated = propagated + kept_weight[:, None] * padded[cell_frame * (num_tracks + 1) + track_id]
+    propagated = propagated + kept_weight[:, None] * padded[row(track_id)]
     weight_sum = weight_sum + kept_weight
   return propagated.reshape(num_latent, h, w, channels), weight_sum.reshape(num_latent, h, w)
 
@@ -239,13 +247,14 @@ def splat(values, tracks_norm, visible, grid: tuple[int, int], *, beta: float = 
           impl: str = "scatter"):
   """The top-k Gaussian splat of per-frame track values onto an h x w grid of cells (the weights of Eq.
   raw_gaussian_weight): (sum_{kept n} w_{n,k}(p) values[k, n] `[K, h, w, V]`, sum_{kept n} w_{n,k}(p) `[K, h, w]`,
-  unclipped), float32. values `[K, N, V]`; tracks_norm `[K, N, 2]` normalised, visible `[K, N]`; grid, beta, top_k
+  unclipped), float32. values `[K, N, V]`, or `[N, V]` for one value per track at every frame; tracks_norm `[K, N, 2]` normalised, visible `[K, N]`; grid, beta, top_k
   static. `propagate` splats the first frame's features (the same for every k); `flow.warp` the tracks'
   displacements. Single sample; batch with jax.vmap."""
   values, tracks_norm, visible = jnp.asarray(values), jnp.asarray(tracks_norm), jnp.asarray(visible)
-  if values.ndim != 3 or values.shape[:2] != tracks_norm.shape[:2]:
-    raise ValueError(f"values: expected [K, N, V] with [K, N] = {_shape(tracks_norm)[:2]} (tracks_norm), got "
-                     f"{_shape(values)}")
+  lead = tracks_norm.shape[:2] if values.ndim == 3 else tracks_norm.shape[1:2]
+  if values.ndim not in (2, 3) or values.shape[:-1] != lead:
+    raise ValueError(f"values: expected [K, N, V] or [N, V] with [K, N] = {_shape(tracks_norm)[:2]} (tracks_norm), "
+                     f"got {_shape(values)}")
   h, w = (int(x) for x in grid)
   _check_propagate_inputs(jnp.zeros((h, w, 1), jnp.float32), tracks_norm, visible, beta, top_k, impl)
   num_latent, num_tracks, _ = tracks_norm.shape
@@ -293,8 +302,7 @@ def propagate(first_latent, tracks_norm, visible, *, beta: float = 220.0, top_k:
   num_latent, num_tracks, _ = tracks_norm.shape
   if num_tracks == 0:
     return (jnp.zeros((num_latent, h, w, channels), jnp.float32), jnp.zeros((num_latent, h, w), jnp.float32))
-  features = sample_source_features(first_latent.astype(jnp.float32), tracks_norm[0].astype(jnp.float32))  # [N, C]
-  features = jnp.broadcast_to(features[None], (num_latent, num_tracks, channels))  # h_n, the same at every k
+  features = sample_source_features(first_latent.astype(jnp.float32), tracks_norm[0].astype(jnp.float32))  # h_n [N, C]
   propagated, weight = splat(features, tracks_norm, visible, (h, w), beta=beta, top_k=top_k, impl=impl)
   return propagated, jnp.clip(weight, 0.0, 1.0)
 

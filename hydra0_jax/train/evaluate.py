@@ -62,7 +62,6 @@ from hydra0_jax.train import config as config_lib
 from hydra0_jax.train import step as step_lib
 
 
-
 def _replicated(mesh, tree):
   sharding = NamedSharding(mesh, PartitionSpec())
   return jax.tree.map(lambda x: jax.make_array_from_process_local_data(sharding, np.asarray(x)), tree)

@@ -248,8 +248,9 @@ def splat(values, tracks_norm, visible, grid: tuple[int, int], *, beta: float = 
   """The top-k Gaussian splat of per-frame track values onto an h x w grid of cells (the weights of Eq.
   raw_gaussian_weight): (sum_{kept n} w_{n,k}(p) values[k, n] `[K, h, w, V]`, sum_{kept n} w_{n,k}(p) `[K, h, w]`,
   unclipped), float32. values `[K, N, V]`, or `[N, V]` for one value per track at every frame; tracks_norm
-  `[K, N, 2]` normalised, visible `[K, N]`; grid, beta, top_k static. `propagate` splats the first frame's features (the same for every k); `flow.warp` the tracks'
-  displacements. Single sample; batch with jax.vmap."""
+  `[K, N, 2]` normalised, visible `[K, N]`; grid, beta, top_k static. `propagate` splats the first frame's
+  features (`[N, C]`, the same for every k); `flow.warp` the tracks' displacements (`[K, N, 2]`). Single sample;
+  batch with jax.vmap."""
   values, tracks_norm, visible = jnp.asarray(values), jnp.asarray(tracks_norm), jnp.asarray(visible)
   lead = tracks_norm.shape[:2] if values.ndim == 3 else tracks_norm.shape[1:2]
   if values.ndim not in (2, 3) or values.shape[:-1] != lead:

@@ -187,6 +187,16 @@ def estimate_path(spec: JudgeSpec, tracks, visible, *, lift: float = 1.2 * task_
   return Verdict(success=None, path=path, carried=carried, tracked=held)
 
 
+def travel(verdict: Verdict) -> float | None:
+  """How far (m, in the table plane) the judged key point ends from where it started: the object's motion
+  that the judge read off the video, None when its path has no finite ends. Compared between a generated
+  video and the ground truth it measures whether a world model moved the object at all."""
+  path = np.asarray(verdict.path, np.float64)
+  if path.ndim != 2 or len(path) < 2 or not np.all(np.isfinite(path[[0, -1], :2])):
+    return None
+  return float(np.linalg.norm(path[-1, :2] - path[0, :2]))
+
+
 def predicate(spec: JudgeSpec, path) -> bool:
   """The task's success predicate on the key point's path [T, 3]."""
   if spec.task == "push":

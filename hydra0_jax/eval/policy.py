@@ -26,8 +26,11 @@ replayed against the reference success rates across policy-task pairs):
 4. **Report**: DIR/policy_eval.json (per policy-task pair the reference and generated successes with
    Wilson and Jeffreys 95% intervals; Pearson, Spearman, MAE in percentage points over the pairs; the
    policies' ranking by each and Kendall's tau-b; the judge's accuracy and confusion on ground truth and
-   the same agreement for it; undecided counts), DIR/rollouts.jsonl (one line per rollout) and the
-   scatter plot DIR/policy_eval.png. Without --checkpoint steps 1, 2 and the judge's part of 4 run.
+   the same agreement for it; undecided counts; `object_travel`: how far the judge saw the task object
+   move in the generated videos against their ground truth, medians and correlation, which tells a world
+   model that draws the robot's motion but not its consequences), DIR/rollouts.jsonl (one line per
+   rollout) and the scatter plot DIR/policy_eval.png. Without --checkpoint steps 1, 2 and the judge's
+   part of 4 run.
 
 The camera judged per rollout (`--camera auto`) is the fixed camera that sees the most of the task's
 target at frame 0; the world model generates that camera's stream.
@@ -282,8 +285,10 @@ def generate_rollouts(root: str, out: str, loaded, rollouts: Sequence[Rollout], 
       spec = judge_lib.JudgeSpec.from_json(info["judge"][cam], where=f"{r.episode_id}: judge[{cam}]")
       spec = dataclasses.replace(spec, ee=spec.ee[:generated.shape[1]])
       verdict = judge_lib.judge_video(spec, generated[k])
+      truth_verdict = judge_lib.judge_video(spec, truth[k])  # the same window, for the object's travel
       record = dict(episode_id=r.episode_id, policy=r.policy, task=r.task, camera=cam,
                     reference=bool(info["reference_success"]), generated=verdict.success,
+                    travel_generated=judge_lib.travel(verdict), travel_truth=judge_lib.travel(truth_verdict),
                     psnr=float(metrics.psnr(generated[k:k + 1, 1:], truth[k:k + 1, 1:], data_range=255.0).mean[0]),
                     step=int(loaded.step))
       if write_video:
@@ -353,9 +358,10 @@ def main(argv=None) -> int:
                                   num_steps=args.num_steps, progress=not args.no_progress,
                                   write_video=not args.no_video)
     for row, gen in zip(rows, generated):
-      row.update(generated=gen["generated"], psnr=gen["psnr"])
+      row.update(generated=gen["generated"], psnr=gen["psnr"], travel_generated=gen.get("travel_generated"),
+                 travel_truth=gen.get("travel_truth"))
     report.update(checkpoint=os.path.abspath(args.checkpoint), step=int(loaded.step),
-                  world_model=stats.summarise(rows, "generated"))
+                  world_model=stats.summarise(rows, "generated"), object_travel=stats.travel_summary(rows))
     stats.scatter_plot(os.path.join(out, "policy_eval.png"), report["world_model"]["pairs"],
                        title=f"open-loop policy evaluation ({os.path.basename(os.path.normpath(args.checkpoint))})")
   stats.scatter_plot(os.path.join(out, "judge_on_ground_truth.png"), report["judge_on_ground_truth"]["pairs"],
@@ -364,6 +370,8 @@ def main(argv=None) -> int:
   write_json(os.path.join(out, "policy_eval.json"), report)
   brief = {k: report[k]["agreement"] | {"accuracy": report[k]["accuracy"]}
            for k in ("judge_on_ground_truth", "world_model") if k in report}
+  if "object_travel" in report:
+    brief["object_travel"] = report["object_travel"]
   print(json.dumps(brief))
   return 0
 

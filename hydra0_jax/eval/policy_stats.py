@@ -139,6 +139,21 @@ def summarise(rows: Sequence[dict], key: str) -> dict:
                              undecided=len(rows) - len(decided)))
 
 
+def travel_summary(rows: Sequence[Mapping]) -> dict:
+  """The object's travel read by the judge (judge.travel, m) on the generated videos against the ground
+  truth of the same rollouts: medians, their ratio and the Pearson correlation over the rollouts where
+  both are known. A world model that draws the robot but not its consequences has a ratio far below 1."""
+  both = [(r["travel_generated"], r["travel_truth"]) for r in rows
+          if r.get("travel_generated") is not None and r.get("travel_truth") is not None]
+  if not both:
+    return dict(rollouts=0, median_generated_m=None, median_truth_m=None, ratio_of_medians=None, pearson=None)
+  gen, truth = (np.array(v, np.float64) for v in zip(*both))
+  median_truth = float(np.median(truth))
+  return dict(rollouts=len(both), median_generated_m=float(np.median(gen)), median_truth_m=median_truth,
+              ratio_of_medians=float(np.median(gen)) / median_truth if median_truth > 0 else None,
+              pearson=pearson(truth, gen))
+
+
 def scatter_plot(path: str, pairs: Sequence[Mapping], *, title: str = "Open-loop policy evaluation",
                  ylabel: str = "generated success rate (%)") -> str:
   """Reference (x) against generated (y) success rate per policy-task pair, one marker colour per policy,

@@ -70,6 +70,23 @@ def test_summary_counts_and_undecided():
   assert summary["accuracy"] == pytest.approx(3 / 5)
 
 
+def test_object_travel_of_paths_and_its_summary():
+  rng = np.random.default_rng(3)
+  path = np.cumsum(rng.normal(size=(9, 3)), axis=0)
+  verdict = judge_lib.Verdict(success=True, path=path, carried=np.zeros(9, bool), tracked=np.ones(9, int))
+  assert judge_lib.travel(verdict) == pytest.approx(np.hypot(*(path[-1, :2] - path[0, :2])))
+  lost = dataclasses.replace(verdict, path=np.where(np.arange(9)[:, None] == 8, np.nan, path))
+  assert judge_lib.travel(lost) is None
+  gen, truth = rng.uniform(0, 0.05, 12), rng.uniform(0.02, 0.1, 12)
+  rows = [dict(travel_generated=g, travel_truth=t) for g, t in zip(gen, truth)]
+  rows += [dict(travel_generated=None, travel_truth=0.3), dict(travel_generated=0.3)]  # unknown: left out
+  summary = stats.travel_summary(rows)
+  assert summary["rollouts"] == 12
+  assert summary["ratio_of_medians"] == pytest.approx(np.median(gen) / np.median(truth))
+  assert summary["pearson"] == pytest.approx(scipy.stats.pearsonr(truth, gen)[0])
+  assert stats.travel_summary([])["rollouts"] == 0
+
+
 # ----------------------------------------------------------------------------------------------- policies
 
 

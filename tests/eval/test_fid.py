@@ -228,7 +228,7 @@ def test_fid_math_on_random_weight_features(inception, features_of_images, monke
   a1, a2 = a1.astype(np.float64), a2.astype(np.float64)
   mean_diff = seen[0].astype(np.float64).mean(0) - seen[1].astype(np.float64).mean(0)
   want = mean_diff @ mean_diff + a1 @ a1 + a2 @ a2 - 2.0 * abs(a1 @ a2)
-  np.testing.assert_allclose(value, want, rtol=1e-9)
+  np.testing.assert_allclose(value, want, rtol=1e-8)  # the matrix square root's float64 error: 1.5e-9 seen
   with pytest.warns(frechet.FewSamplesWarning):
     np.testing.assert_allclose(value, frechet.frechet_distance_features(seen[0], seen[1]), rtol=1e-12)
     assert frechet.frechet_distance_features(seen[0], seen[0]) == pytest.approx(0.0, abs=1e-9)

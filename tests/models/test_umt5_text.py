@@ -99,7 +99,9 @@ def test_online_encoder_matches_the_wan_pipeline(files):
   ids, mask = encoder.tokenize(CAPTIONS)
   bare = umt5.zero_padded(text.umt5_encode(encoder.config, encoder.params, jnp.asarray(ids), jnp.asarray(mask)),
                           jnp.asarray(mask))
-  np.testing.assert_allclose(got, np.asarray(bare), rtol=0, atol=1e-6)
+  # Float32 of batch 2 (padded) against one batch of 5: XLA's CPU matmuls sum in an order that depends on the
+  # shapes and the machine, so the two differ by a few ulps of values up to ~3 (1.4e-6 seen on one CPU).
+  np.testing.assert_allclose(got, np.asarray(bare), rtol=0, atol=1e-5)
 
 
 def test_pipeline_directory_gives_encoder_and_tokenizer(files, tmp_path):

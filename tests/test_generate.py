@@ -267,11 +267,10 @@ def test_policy_evaluation_cli_generates_judges_and_resumes(trained_run, tmp_pat
     mine = [r for r in rows if r["policy"] == pair["policy"]]
     assert pair["reference_successes"] == sum(r["reference"] for r in mine)
     assert pair["generated_successes"] == sum(bool(r["generated"]) for r in mine)
-  travel = [(r["travel_generated"], r["travel_truth"]) for r in rows if None not in (r["travel_generated"],
-                                                                                     r["travel_truth"])]
-  assert report["object_travel"]["rollouts"] == len(travel)
-  if travel:
-    assert report["object_travel"]["median_truth_m"] == pytest.approx(np.median([t for _, t in travel]))
+  known = [r for r in rows if r["travel_generated"] is not None and r["travel_truth"] is not None]
+  assert report["object_travel"]["rollouts"] == len(known)
+  assert report["median_psnr"] == pytest.approx(np.median([r["psnr"] for r in rows]))
+  assert all(r["psnr_still"] > 0 for r in rows)  # the still-frame reference of the same windows
   assert (out / "policy_eval.png").stat().st_size > 0 and (out / "judge_on_ground_truth.png").stat().st_size > 0
   judged = sorted((out / "generated").glob("*.json"))
   assert len(judged) == 2 and len(list((out / "generated").glob("*.mp4"))) == 2

@@ -28,7 +28,8 @@ replayed against the reference success rates across policy-task pairs):
    policies' ranking by each and Kendall's tau-b; the judge's accuracy and confusion on ground truth and
    the same agreement for it; undecided counts; `object_travel`: how far the judge saw the task object
    move in the generated videos against their ground truth, medians and correlation, which tells a world
-   model that draws the robot's motion but not its consequences), DIR/rollouts.jsonl (one line per
+   model that draws the robot's motion but not its consequences; the median PSNR of the generated videos
+   and of the first frame held still over the same windows), DIR/rollouts.jsonl (one line per
    rollout) and the scatter plot DIR/policy_eval.png. Without --checkpoint steps 1, 2 and the judge's
    part of 4 run.
 
@@ -197,7 +198,8 @@ def judge_camera(record: dict, camera: str) -> str:
 
 
 def judge_ground_truth(root: str, rollouts: Sequence[Rollout], *, camera: str = "auto") -> list[dict]:
-  """The judge on every rollout's recorded video: [{episode_id, policy, task, camera, reference, judged}]."""
+  """The judge on every rollout's recorded video: [{episode_id, policy, task, camera, reference, judged,
+  travel_truth}] (travel_truth: `judge.travel`, m, the object's motion the judge read)."""
   out = []
   for r in rollouts:
     record = rollout_info(root, r.episode_id)
@@ -206,7 +208,8 @@ def judge_ground_truth(root: str, rollouts: Sequence[Rollout], *, camera: str = 
     spec = judge_lib.JudgeSpec.from_json(record["judge"][cam], where=f"{r.episode_id}: judge[{cam}]")
     verdict = judge_lib.judge_video(spec, episode.cameras[cam].video)
     out.append(dict(episode_id=r.episode_id, policy=r.policy, task=r.task, camera=cam,
-                    reference=bool(record["reference_success"]), judged=verdict.success))
+                    reference=bool(record["reference_success"]), judged=verdict.success,
+                    travel_truth=judge_lib.travel(verdict)))
   return out
 
 
@@ -285,11 +288,12 @@ def generate_rollouts(root: str, out: str, loaded, rollouts: Sequence[Rollout], 
       spec = judge_lib.JudgeSpec.from_json(info["judge"][cam], where=f"{r.episode_id}: judge[{cam}]")
       spec = dataclasses.replace(spec, ee=spec.ee[:generated.shape[1]])
       verdict = judge_lib.judge_video(spec, generated[k])
-      truth_verdict = judge_lib.judge_video(spec, truth[k])  # the same window, for the object's travel
+      still = np.broadcast_to(truth[k:k + 1, :1], truth[k:k + 1, 1:].shape)  # the first frame held
       record = dict(episode_id=r.episode_id, policy=r.policy, task=r.task, camera=cam,
                     reference=bool(info["reference_success"]), generated=verdict.success,
-                    travel_generated=judge_lib.travel(verdict), travel_truth=judge_lib.travel(truth_verdict),
+                    travel_generated=judge_lib.travel(verdict),
                     psnr=float(metrics.psnr(generated[k:k + 1, 1:], truth[k:k + 1, 1:], data_range=255.0).mean[0]),
+                    psnr_still=float(metrics.psnr(still, truth[k:k + 1, 1:], data_range=255.0).mean[0]),
                     step=int(loaded.step))
       if write_video:
         write_mp4(os.path.join(folder, f"{r.episode_id}.mp4"),
@@ -358,10 +362,13 @@ def main(argv=None) -> int:
                                   num_steps=args.num_steps, progress=not args.no_progress,
                                   write_video=not args.no_video)
     for row, gen in zip(rows, generated):
-      row.update(generated=gen["generated"], psnr=gen["psnr"], travel_generated=gen.get("travel_generated"),
-                 travel_truth=gen.get("travel_truth"))
+      row.update(generated=gen["generated"], psnr=gen["psnr"], psnr_still=gen.get("psnr_still"),
+                 travel_generated=gen.get("travel_generated"))
+    still = [r["psnr_still"] for r in rows if r["psnr_still"] is not None]
     report.update(checkpoint=os.path.abspath(args.checkpoint), step=int(loaded.step),
-                  world_model=stats.summarise(rows, "generated"), object_travel=stats.travel_summary(rows))
+                  world_model=stats.summarise(rows, "generated"), object_travel=stats.travel_summary(rows),
+                  median_psnr=float(np.median([r["psnr"] for r in rows])),
+                  median_psnr_still=float(np.median(still)) if still else None)
     stats.scatter_plot(os.path.join(out, "policy_eval.png"), report["world_model"]["pairs"],
                        title=f"open-loop policy evaluation ({os.path.basename(os.path.normpath(args.checkpoint))})")
   stats.scatter_plot(os.path.join(out, "judge_on_ground_truth.png"), report["judge_on_ground_truth"]["pairs"],
@@ -371,7 +378,7 @@ def main(argv=None) -> int:
   brief = {k: report[k]["agreement"] | {"accuracy": report[k]["accuracy"]}
            for k in ("judge_on_ground_truth", "world_model") if k in report}
   if "object_travel" in report:
-    brief["object_travel"] = report["object_travel"]
+    brief.update({k: report[k] for k in ("object_travel", "median_psnr", "median_psnr_still")})
   print(json.dumps(brief))
   return 0
 

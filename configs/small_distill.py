@@ -1,7 +1,8 @@
 """GPU experiment: the few-step student (paper §2.3 "Few-step distillation") of configs/small_causal.py.
 
 Self-forcing DMD2 (distill/dmd.py): the student, the frozen real score and the online critic all start
-from the causal run's EMA parameters (`init_from = runs/small_causal`) and stay causal; the student
+from the shipped causal model's EMA parameters (`init_from = weights/small_causal`; a causal run directory works
+the same) and stay causal; the student
 generates each 7-latent chunk with 4 re-noising steps through its KV cache, the critic is updated 5 times
 per generator update, guidance is 0 on both score branches. The student's evaluation (and `generate` on
 this run) samples with those 4 steps per chunk; the teacher's 30-step evaluation is the causal run's.
@@ -18,7 +19,7 @@ from hydra0_jax.train.config import from_file
 def get_config():
   c = from_file(os.path.join(os.path.dirname(os.path.abspath(__file__)), "small_causal.py"))
   c.workdir = "runs/small_distill"
-  c.init_from = "runs/small_causal"
+  c.init_from = "weights/small_causal"
   c.stage = "dmd"
   c.optim.learning_rate = 2e-5
   c.optim.b1, c.optim.b2 = 0.0, 0.999

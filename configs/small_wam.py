@@ -1,7 +1,8 @@
 """GPU experiment: the world action model (paper §2.4 "Inverse mode: world action model") of
 configs/small_causal.py.
 
-Starts from the causal run (`init_from = runs/small_causal`: its EMA parameters) and post-trains it as the
+Starts from the shipped causal model (`init_from = weights/small_causal`, configs/small_causal.py's EMA weights;
+a causal run directory of your own works the same) and post-trains it as the
 inverse model (train/wam.py): the condition is object flow only (flow mode "object", embodiment and scene
 tracks dropped), and two heads read the final DiT token embeddings of the clean latents (the teacher-forced
 clean stream) to predict, per latent frame, the 4 video frames' commanded joint targets (actions) and
@@ -19,7 +20,7 @@ from hydra0_jax.train.config import from_file
 def get_config():
   c = from_file(os.path.join(os.path.dirname(os.path.abspath(__file__)), "small_causal.py"))
   c.workdir = "runs/small_wam"
-  c.init_from = "runs/small_causal"
+  c.init_from = "weights/small_causal"
   c.stage = "wam"
   c.data.probs = (0.0, 0.0, 1.0, 0.0)  # object flow only (windows without object tracks fall back to none)
   c.model.lora_rank, c.model.lora_alpha, c.model.lora_targets = 32, 32.0, "self_attn"
@@ -34,4 +35,8 @@ def get_config():
   c.optim.total_steps = c.train.steps = 3000
   c.train.checkpoint_every = 500
   c.eval.num_windows = 16
+  # Evaluated under the condition it is trained for (object flow only), not the robot's own flow of the
+  # configs it derives from: the first GPU run (docs/results.md, 2026-12-24) scored its video under embodiment
+  # flow, which says nothing about the inverse model.
+  c.eval.flow_mode = "object"
   return c.lock()

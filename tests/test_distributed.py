@@ -25,7 +25,8 @@ from hydra0_jax import distributed
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 WORKER = "tests/distributed_worker.py"
-SCRIPTS = ("local.sh", "slurm_gpu.sbatch", "slurm_run.sh", "tpu_pod.sh")
+SCRIPTS = ("local.sh", "slurm_gpu.sbatch", "slurm_run.sh", "tpu_pod.sh", "gpu_world_model.sh", "gpu_demo_model.sh",
+           "gpu_causal_stages.sh", "offline_site.sh")
 
 
 def _free_port() -> int:

@@ -165,8 +165,14 @@ def fit_video(video, stored, size) -> np.ndarray:
                                  tuple(size))[0]
 
 
-def _goal_error(start, object_xyz) -> float:
-  return float(np.linalg.norm(object_xyz[-1, start.plan.target, :2] - np.asarray(start.plan.goal)[:2]))
+def _goal_error(start, object_xyz, frame: int = -1) -> float:
+  """The task object's xy distance to its goal at `frame` of `object_xyz [T, M, 3]` (m)."""
+  return float(np.linalg.norm(object_xyz[frame, start.plan.target, :2] - np.asarray(start.plan.goal)[:2]))
+
+
+def _travel(start, object_xyz) -> float:
+  """How far the task object ended from where it started, in xy (m): 0 when the robot never moved it."""
+  return float(np.linalg.norm(object_xyz[-1, start.plan.target, :2] - object_xyz[0, start.plan.target, :2]))
 
 
 def finish(prep: dict, actions, generated, *, preset, size, step: int, folder: str, write_video: bool) -> dict:
@@ -183,6 +189,8 @@ def finish(prep: dict, actions, generated, *, preset, size, step: int, folder: s
                 caption=prep["caption"], demo_success=prep["demo_success"], wam=executed["success"],
                 expert=prep["expert_success"], random=prep["random_success"],
                 wam_goal_error_m=_goal_error(start, executed["object_xyz"]),
+                start_goal_error_m=_goal_error(start, executed["object_xyz"], 0),
+                wam_object_travel_m=_travel(start, executed["object_xyz"]),
                 wam_ctrl_rmse_vs_expert=float(np.sqrt(np.mean(np.square(actions[:len(expert_ctrl), :nu]
                                                                          - expert_ctrl)))),
                 object_tracks=int((prep["category"] >= 0).sum()), step=int(step))
@@ -235,7 +243,7 @@ def run(loaded, pairs, out: str, *, seed: int, demo: str, robot: str, batch: int
     if workers > 1:
       import multiprocessing
 
-      pool = stack.enter_context(multiprocessing.get_context("spawn").Pool(workers, initializer=generate._init_worker))
+      pool = stack.enter_context(multiprocessing.get_context("spawn").Pool(workers, initializer=generate._init_pool_worker))
       prepared = pool.imap(_prepare_work, [(p, options) for p in todo])  # in order, ahead of the consumer
     else:
       prepared = map(_prepare_work, [(p, options) for p in todo])

@@ -171,7 +171,7 @@ def record(root: str, rollouts: Sequence[Rollout], *, preset, seed: int, shadows
   else:
     import multiprocessing
 
-    with multiprocessing.get_context("spawn").Pool(workers, initializer=generate._init_worker) as pool:
+    with multiprocessing.get_context("spawn").Pool(workers, initializer=generate._init_pool_worker) as pool:
       for done_id in pool.imap_unordered(_record_work, todo):
         written.append(done_id)
         bar.update(1)

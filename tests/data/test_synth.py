@@ -220,3 +220,21 @@ def test_hard_kill_mid_corpus_then_resume_gives_the_uninterrupted_corpus(tmp_pat
     for cam in stored.cameras:
       np.testing.assert_array_equal(np.asarray(stored.cameras[cam].flow.tracks),
                                     np.asarray(fresh.cameras[cam].flow.tracks))
+
+
+def _worker_platform(_):
+  import jax  # noqa: PLC0415
+
+  return jax.config.jax_platforms, jax.default_backend(), os.environ.get("JAX_PLATFORMS")
+
+
+def test_pool_workers_run_jax_on_the_cpu_whatever_the_parent_asks(monkeypatch):
+  # A parent on a GPU spawns its simulation workers with its own environment: before the fix each worker of
+  # `eval.inverse` tried to open the card ("Unable to initialize backend 'cuda'"). Here the parent asks for a
+  # platform this machine lacks; a worker that did not override it at initialisation would fail the same way.
+  import multiprocessing  # noqa: PLC0415
+
+  monkeypatch.setenv("JAX_PLATFORMS", "cuda")
+  with multiprocessing.get_context("spawn").Pool(1, initializer=gen._init_pool_worker) as pool:
+    platforms, backend, env = pool.map(_worker_platform, [0])[0]
+  assert (platforms, backend, env) == ("cpu", "cpu", "cpu")

@@ -148,6 +148,10 @@ def test_cli_end_to_end_on_a_tiny_wam_with_resume(tmp_path, monkeypatch, compile
   again = json.load(open(out / "episodes" / "push-e000.json"))
   assert again["wam"] == still["success"]
   np.testing.assert_allclose(again["wam_goal_error_m"], inverse._goal_error(start, still["object_xyz"]), atol=1e-4)
+  target, goal = start.plan.target, np.asarray(start.plan.goal, np.float64)[:2]
+  xy = np.asarray(still["object_xyz"], np.float64)[:, target, :2]
+  np.testing.assert_allclose(again["start_goal_error_m"], np.linalg.norm(xy[0] - goal), atol=1e-4)
+  np.testing.assert_allclose(again["wam_object_travel_m"], np.linalg.norm(xy[-1] - xy[0]), atol=1e-4)
   # The expert baseline is the scripted episode's own success.
   assert again["expert"] == scenes.simulate(PRESET, 11, records[0]["index"], "push", "arm7", "arm7").success
   report = json.load(open(out / "inverse.json"))

@@ -320,6 +320,18 @@ def _init_worker(user_mjcfs: dict | None = None):
   os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
 
+def _init_pool_worker(user_mjcfs: dict | None = None):
+  """The initializer of a spawned worker process (here, `eval.policy`, `eval.inverse`): it simulates and renders
+  on the CPU whatever the parent runs on. A parent holding a GPU must not have every worker open the card: a
+  spawned worker has imported jax (to unpickle this function) before this runs, and jax read JAX_PLATFORMS at
+  that import, so the platform is set in jax's config as well (no backend is initialised yet)."""
+  os.environ["JAX_PLATFORMS"] = "cpu"
+  import jax  # noqa: PLC0415
+
+  jax.config.update("jax_platforms", "cpu")
+  _init_worker(user_mjcfs)
+
+
 def generate(root, preset: str, episodes: int, *, seed: int = 0, workers: int = 1,
              embodiments: Sequence[str] | None = None, task: str | None = None, shadows: bool | None = None,
              wrist: bool | None = None, progress: bool = True) -> list[str]:
@@ -355,7 +367,7 @@ def generate(root, preset: str, episodes: int, *, seed: int = 0, workers: int = 
 
     # spawn, not fork: each worker gets a fresh EGL context and no inherited JAX threads.
     used_user_mjcfs = {n: a for n, a in real_robots.registered().items() if n in (embodiments or ())}
-    with multiprocessing.get_context("spawn").Pool(workers, initializer=_init_worker,
+    with multiprocessing.get_context("spawn").Pool(workers, initializer=_init_pool_worker,
                                                    initargs=(used_user_mjcfs,)) as pool:
       for done_id in pool.imap_unordered(_work, todo):
         written.append(done_id)

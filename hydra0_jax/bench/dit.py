@@ -44,6 +44,17 @@ def dit_flops(cfg: configs_lib.DiTConfig, frames: int, h: int, w: int, key_frame
   return float(cfg.num_layers * block + extras)
 
 
+def teacher_forcing_key_frames(frames: int, chunk_frames: int, max_frames: int | None = None) -> float:
+  """Mean key frames a query frame of the [clean ; noisy] teacher-forcing forward sees (visible keys only, the
+  MFU convention of the speed table): counted on `masks.TeacherForcingMask` at one token a frame, so the cap
+  and a partial last chunk count exactly as the training step's mask has them."""
+  from hydra0_jax.models import masks  # noqa: PLC0415
+
+  mask = masks.TeacherForcingMask(frames=int(frames), tokens_per_frame=1, chunk_frames=int(chunk_frames),
+                                  max_frames=int(max_frames) if max_frames else None).build()
+  return float(mask.sum()) / mask.shape[0]
+
+
 def matmul_rate(size: int = 8192, iters: int = 10) -> float:
   """Measured bf16 matmul FLOP/s of this device (the MFU denominator)."""
   key_a, key_b = jax.random.split(jax.random.key(0))

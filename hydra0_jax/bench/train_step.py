@@ -12,7 +12,8 @@ Reports per step: median seconds, tokens per second per device (DiT tokens: late
 model FLOPs and MFU against the card's measured bf16 matmul rate (bench.dit.matmul_rate), peak device
 memory, and the loss (the same on any mesh for a seed: compare runs of one config across meshes).
 
-Model FLOPs of a step: the DiT forward (bench.dit.dit_flops) times (2 + f): the forward, the backward
+Model FLOPs of a step: the DiT forward (bench.dit.dit_flops; a teacher-forced config's forward is over the two
+streams, 2K frames, each query counting only the keys its block-causal mask lets it see) times (2 + f): the forward, the backward
 through the activations (as many FLOPs as the forward; needed for any trainable parameter upstream), and
 the weight gradients of the fraction f of the matmul parameters that are trained (f ~ 0 for LoRA, 1 for
 full training). Remat's recomputed forward is not counted (the MFU convention).
@@ -28,7 +29,7 @@ import numpy as np
 
 from hydra0_jax import parallel
 from hydra0_jax.bench.common import emit, executable_bytes, peak_device_bytes, time_fn
-from hydra0_jax.bench.dit import dit_flops, matmul_rate
+from hydra0_jax.bench.dit import dit_flops, matmul_rate, teacher_forcing_key_frames
 from hydra0_jax.models import codec as codec_lib
 from hydra0_jax.models import world
 
@@ -137,7 +138,12 @@ def run(argv: list[str] | None = None) -> dict:
   k, h, w, _ = grid
   tokens = batch_size * k * (h // cfg.patch[1]) * (w // cfg.patch[2])
   fraction = _trained_matmul_fraction(holder["state"]["params"], frozen)
-  flops = batch_size * dit_flops(cfg, k, h, w) * (2.0 + fraction)
+  o = c.objective
+  if o.teacher_forcing:  # the causal stage: [clean ; noisy] streams (2K frames) under the block-causal mask
+    per_sample = dit_flops(cfg, 2 * k, h, w, key_frames=teacher_forcing_key_frames(k, o.chunk_frames, o.max_frames))
+  else:
+    per_sample = dit_flops(cfg, k, h, w)
+  flops = batch_size * per_sample * (2.0 + fraction)
   rate = None if jax.devices()[0].platform == "cpu" else matmul_rate()
   per_device = flops / timing["median_s"] / jax.device_count()
   config = dict(args=list(config_argv), preset=c.mesh.preset,

@@ -32,3 +32,19 @@ def test_stored_resolution_is_the_preset_size_or_named():
   c = train_step._load_config(["--config", "configs/demo.py", "--config.data.generate_preset="])
   with pytest.raises(SystemExit, match="data.resolution"):
     train_step.latent_grid(c)
+
+
+def test_teacher_forcing_keys_per_query_frame():
+  from hydra0_jax.bench.dit import dit_flops, teacher_forcing_key_frames
+  from hydra0_jax.models import configs
+
+  # No cap, K = n chunks of c: clean chunk i sees (i + 1) c clean frames, noisy chunk i sees i c clean frames
+  # and its own c: both (i + 1) c, so the mean over chunks is c (n + 1) / 2.
+  for n, c in ((1, 7), (3, 7), (4, 2)):
+    assert teacher_forcing_key_frames(n * c, c) == c * (n + 1) / 2
+  # Cap 14 = sink chunk + one chunk: every chunk after the first sees 14 frames, the first 7: 49 / 4.
+  assert teacher_forcing_key_frames(28, 7, 14) == (7 + 14 + 14 + 14) / 4
+  # The two streams' forward: twice the tokens of the one-stream window, each query with those keys.
+  cfg = configs.CONFIGS["tiny"]
+  one, two = dit_flops(cfg, 21, 8, 8), dit_flops(cfg, 42, 8, 8, key_frames=teacher_forcing_key_frames(21, 7))
+  assert 2 * one * (14 / 21) < two < 2 * one

@@ -1,7 +1,8 @@
 """`python -m hydra0_jax.bench train_step --config configs/NAME.py [--config.k=v ...] [--batch B] [--iters N]`.
 
-One sharded training step of a config on every visible device: the train state is built
-straight into its shardings for `mesh.*` / `mesh.preset` (parallel.py, as `python -m hydra0_jax.train`
+One sharded training step of a config on every visible device (stage "dmd": one distillation iteration,
+timed and measured for memory without a FLOP count; stage "wam" is refused: its targets are not
+synthesised): the train state is built straight into its shardings for `mesh.*` / `mesh.preset` (parallel.py, as `python -m hydra0_jax.train`
 does), the step is the loop's own jitted `train_step` with donation, and the batch is synthetic latents of
 the config's shape (the codec's latent grid for `data.window` frames at `data.resolution`, or the size of
 the `data.generate_preset` corpus when the resolution is the stored one; `data.max_tracks`
@@ -118,8 +119,17 @@ def run(argv: list[str] | None = None) -> dict:
   state, frozen = loop._fresh(job, jax.random.key(int(c.seed)))  # noqa: SLF001
   batch_size = int(args.batch) or jax.device_count()
   arrays = synthetic_batch(c, job.model, batch_size)
-  train_step = step_lib.make_train_step(job.model, config_lib.make_objective(c), job.tx, job.optim,
-                                        num_datasets=1, codec=None)
+  if loop._distilling(job):  # noqa: SLF001 (stage "dmd": the loop's distillation step, student + critic states)
+    from hydra0_jax.distill import dmd  # noqa: PLC0415
+
+    train_step = dmd.make_distill_step(job.model, config_lib.make_objective(c), config_lib.make_sample_settings(c),
+                                       config_lib.make_dmd(c), job.tx, job.critic_tx, job.optim, num_datasets=1,
+                                       codec=None)
+  elif loop._wam(job):  # noqa: SLF001
+    raise ValueError("stage 'wam': its step needs the action and state targets, which the synthetic batch lacks")
+  else:
+    train_step = step_lib.make_train_step(job.model, config_lib.make_objective(c), job.tx, job.optim,
+                                          num_datasets=1, codec=None)
   with parallel.use_rules(job.mesh, job.rules):
     jitted = jax.jit(train_step, in_shardings=(job.state_shardings, job.frozen_shardings, None),
                      out_shardings=(job.state_shardings, None), donate_argnums=(0,))
@@ -144,8 +154,12 @@ def run(argv: list[str] | None = None) -> dict:
   else:
     per_sample = dit_flops(cfg, k, h, w)
   flops = batch_size * per_sample * (2.0 + fraction)
+  if loop._distilling(job):  # noqa: SLF001
+    # A DMD iteration is a critic update or a generator update over a self-forcing rollout (several forwards
+    # per chunk, a random exit step): its FLOPs depend on the draw, so no model-FLOP figure (time and memory only).
+    flops = None
   rate = None if jax.devices()[0].platform == "cpu" else matmul_rate()
-  per_device = flops / timing["median_s"] / jax.device_count()
+  per_device = None if flops is None else flops / timing["median_s"] / jax.device_count()
   config = dict(args=list(config_argv), preset=c.mesh.preset,
                 mesh={a: int(s) for a, s in job.mesh.shape.items()}, devices=jax.device_count(), batch=batch_size,
                 latents=list(grid), backbone=c.model.backbone, condition=c.model.condition,
@@ -153,7 +167,7 @@ def run(argv: list[str] | None = None) -> dict:
   return emit("train.step", config, timing, tokens_per_step=tokens,
               tokens_per_s_per_device=tokens / timing["median_s"] / jax.device_count(),
               flops_per_step=flops, trained_matmul_fraction=fraction, flops_per_s_per_device=per_device,
-              matmul_rate=rate, mfu=None if rate is None else per_device / rate,
+              matmul_rate=rate, mfu=None if rate is None or per_device is None else per_device / rate,
               peak_device_bytes=peak_device_bytes(), compiled_temp_bytes=temp,
               trainable_params=world.count_params(holder["state"]["params"]), frozen_params=world.count_params(frozen),
               loss=float(jax.device_get(holder["loss"])))

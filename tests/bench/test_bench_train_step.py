@@ -3,6 +3,7 @@ sharded loop's equality with one device is tests/train/test_train.py's fsdp test
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from hydra0_jax.bench import train_step
@@ -48,3 +49,13 @@ def test_teacher_forcing_keys_per_query_frame():
   cfg = configs.CONFIGS["tiny"]
   one, two = dit_flops(cfg, 21, 8, 8), dit_flops(cfg, 42, 8, 8, key_frames=teacher_forcing_key_frames(21, 7))
   assert 2 * one * (14 / 21) < two < 2 * one
+
+
+def test_train_step_bench_times_a_distillation_iteration():
+  dmd = train_step.run(["--iters", "1", "--warmup", "1", *TINY, "--config.mesh.preset=dp", "--config.stage=dmd",
+                        "--config.objective.teacher_forcing=True", "--config.objective.chunk_frames=1",
+                        "--config.distill.num_steps=2", "--config.distill.critic_updates=2"])
+  assert dmd["median_s"] > 0 and dmd["compiled_temp_bytes"] > 0 and np.isfinite(dmd["loss"])
+  assert dmd["flops_per_step"] is None and dmd["mfu"] is None  # no model-FLOP figure for a DMD iteration
+  with pytest.raises(ValueError, match="stage 'wam'"):
+    train_step.run(["--iters", "1", *TINY, "--config.stage=wam"])

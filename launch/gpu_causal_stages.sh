@@ -8,22 +8,23 @@
 #            joint targets for ROBOT -> executed in MuJoCo, against the scripted expert and a random walk;
 #   distill  configs/small_distill.py from the causal run (self-forcing DMD2, 4 steps a chunk).
 # A stage whose run already holds a summary.json at its step target is skipped; a training stage stops on the
-# call's wall-clock budget (BUDGET_S from the script's start, minus RESERVE_S for its evaluation) and the next
+# call's wall-clock budget (BUDGET_S from the script's start, minus RESERVE_S for its evaluation and export;
+# train.stop_at, an absolute time, so the run's start-up is inside the budget) and the next
 # call resumes it from its last checkpoint (runs/<stage>/checkpoints), so the chain survives any number of
 # calls on one warm machine. The corpus is generated first unless runs/data/small holds EPISODES episodes.
 # SOURCE is the causal model the wam and distill stages start from: the causal stage's run, or the shipped
 # weights/small_causal to skip that stage (STAGES="wam inverse").
 # Exit status 0 with "pending: STAGE" on the last line when the budget ended before the stages did.
-# Usage: RESULTS=DIR [STAGES="causal wam inverse distill"] [BUDGET_S=560] [RESERVE_S=120] [EPISODES=1000]
+# Usage: RESULTS=DIR [STAGES="causal wam inverse distill"] [BUDGET_S=560] [RESERVE_S=180] [EPISODES=1000]
 #        [INIT=weights/small_flow] [SOURCE=runs/small_causal] [CAUSAL_STEPS=1500] [WAM_STEPS=1000] [DISTILL_STEPS=1000]
 #        [INVERSE_TASKS=push,pick_place] [INVERSE_EPISODES=20] [DEMO=handheld] [ROBOT=arm7]
 #        [EVAL_WINDOWS=64] [EVAL_NUM_STEPS=1] [WORKERS=nproc-1]
 #        bash launch/gpu_causal_stages.sh [--config.key=value ...]   (overrides apply to every training stage)
 set -euo pipefail
 : "${RESULTS:?set RESULTS to the folder for the summaries, metrics and logs}"
-STAGES=${STAGES:-"causal wam inverse distill"}
+STAGES=${STAGES-"causal wam inverse distill"}  # set but empty: only the corpus
 BUDGET_S=${BUDGET_S:-560}
-RESERVE_S=${RESERVE_S:-120}
+RESERVE_S=${RESERVE_S:-180}
 EPISODES=${EPISODES:-1000}
 INIT=${INIT:-weights/small_flow}
 SOURCE=${SOURCE:-runs/small_causal}
@@ -62,9 +63,10 @@ train() {
   local budget=$(( $(left) - RESERVE_S ))
   if [ "$budget" -lt 60 ]; then return 1; fi
   rm -f "runs/$stage/summary.json"
+  # train.stop_at: an absolute end, so the start-up before the loop (window index, restore, compile) counts too.
   python3 -m hydra0_jax.train --config "configs/$config.py" --config.workdir="runs/$stage" \
     --config.data.generate_episodes="$EPISODES" --config.train.steps="$steps" --config.optim.total_steps="$steps" \
-    --config.train.max_minutes="$(python3 -c "print(round($budget / 60, 2))")" --config.train.progress=False \
+    --config.train.stop_at="$(( $(date +%s) + budget ))" --config.train.progress=False \
     --config.eval.num_windows="$EVAL_WINDOWS" --config.eval.num_steps="$EVAL_NUM_STEPS" --config.eval.train_windows=0 \
     "$@" >> "$RESULTS/$stage.log" 2>&1 || { tail -n 30 "$RESULTS/$stage.log"; exit 1; }
   for f in summary.json metrics.jsonl; do [ -f "runs/$stage/$f" ] && cp "runs/$stage/$f" "$RESULTS/$stage.$f"; done

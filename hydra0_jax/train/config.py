@@ -170,6 +170,9 @@ def base_config() -> ml_collections.ConfigDict:
   c.train.sample_every = 500  # 0: only at the end
   c.train.progress = True
   c.train.max_minutes = 0.0  # stop (checkpoint + final eval) once this much time is spent, checked at log steps; 0: none
+  # The same stop at an absolute time (Unix seconds; 0: none), whichever of the two comes first: a job on a
+  # machine lent for a fixed time passes its end, whatever the start-up (index, restore, compile) costs.
+  c.train.stop_at = 0.0
   # XLA options ("KEY=VALUE") for the trainer's own jits (init, train step), e.g. "xla_backend_optimization_level=0":
   # the same numerics with much faster CPU compiles, for smoke runs and the tests' tiny models.
   c.train.compiler_options = ()

@@ -276,6 +276,14 @@ def _check_finite(history: list[dict], infos: list[dict], first_step: int) -> No
                           f"episodes (episode/camera#window): {', '.join(ids)}")
 
 
+def _deadline(c, now: float) -> float | None:
+  """When the loop stops on the clock (Unix seconds), or None: `train.max_minutes` after `now` (the loop's
+  start) or `train.stop_at`, whichever comes first (0 for either: not that limit)."""
+  deadlines = [now + 60.0 * float(c.train.max_minutes)] if c.train.max_minutes else []
+  deadlines += [float(c.train.stop_at)] if c.train.get("stop_at") else []
+  return min(deadlines) if deadlines else None
+
+
 def _past(deadline: float) -> bool:
   """Whether the wall-clock budget is spent, decided by process 0 for every process (hosts whose clocks
   disagreed would stop at different steps and leave the others waiting in a collective)."""
@@ -340,11 +348,12 @@ def run(c) -> dict:
   sampler = evaluate.Evaluator(job, workdir)
   ckpt = checkpoint.Checkpointer(checkpoint.checkpoint_dir(workdir), keep=int(c.train.keep_checkpoints),
                                  interval=int(c.train.checkpoint_every), async_save=bool(c.train.async_checkpoint))
-  deadline = time.time() + 60.0 * float(c.train.max_minutes) if c.train.max_minutes else None
+  deadline = _deadline(c, time.time())
   try:
     while step < total:
       if deadline is not None and step % int(c.train.log_every) == 0 and _past(deadline):
-        log.write(f"train.max_minutes = {c.train.max_minutes} reached at step {step}: stopping")
+        log.write(f"train.max_minutes = {c.train.max_minutes} / train.stop_at = {c.train.get('stop_at', 0)} "
+                  f"reached at step {step}: stopping")
         break
       arrays, info = data_lib.model_inputs(next(iterator), job.text_encoder)
       batch = parallel.global_batch_from_local(arrays, job.mesh, job.rules)

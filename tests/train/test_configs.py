@@ -35,3 +35,19 @@ def test_staged_configs_start_from_a_shipped_folder(name):
   c = from_file(os.path.join(ROOT, f"{name}.py"))
   folder = os.path.join(ROOT, "..", c.init_from)
   assert c.init_from.startswith("weights/") and os.path.isfile(os.path.join(folder, "index.json"))
+
+
+def test_the_loop_stops_at_the_first_of_its_two_clocks():
+  from hydra0_jax.train import loop
+  from hydra0_jax.train.config import base_config
+
+  c = base_config()
+  assert loop._deadline(c, 1000.0) is None  # neither set: no clock
+  c.train.max_minutes = 2.0
+  assert loop._deadline(c, 1000.0) == 1120.0
+  c.train.stop_at = 1100.0  # an absolute end before the relative one
+  assert loop._deadline(c, 1000.0) == 1100.0
+  c.train.stop_at = 5000.0
+  assert loop._deadline(c, 1000.0) == 1120.0
+  c.train.max_minutes = 0.0
+  assert loop._deadline(c, 1000.0) == 5000.0

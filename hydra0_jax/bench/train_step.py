@@ -132,7 +132,8 @@ def run(argv: list[str] | None = None) -> dict:
                                           num_datasets=1, codec=None)
   with parallel.use_rules(job.mesh, job.rules):
     jitted = jax.jit(train_step, in_shardings=(job.state_shardings, job.frozen_shardings, None),
-                     out_shardings=(job.state_shardings, None), donate_argnums=(0,))
+                     out_shardings=(job.state_shardings, None), donate_argnums=(0,),
+                     compiler_options=loop._compiler_options(c))  # noqa: SLF001 (as the loop compiles it)
     batch = parallel.global_batch_from_local(arrays, job.mesh, job.rules)
     compiled = jitted.lower(state, frozen, batch).compile()  # once: its memory analysis, then the steps
     temp = executable_bytes(compiled)

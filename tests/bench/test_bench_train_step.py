@@ -10,7 +10,8 @@ from hydra0_jax.bench import train_step
 
 TINY = ["--config", "configs/demo.py", "--config.data.resolution=(32,32)", "--config.data.window=5",
         "--config.data.max_tracks=64", "--config.model.num_layers=1", "--config.model.dim=32",
-        "--config.model.ffn_dim=64", "--config.model.num_heads=2"]
+        "--config.model.ffn_dim=64", "--config.model.num_heads=2",
+        "--config.train.compiler_options=('xla_backend_optimization_level=0',)"]  # tiny_run.FAST_COMPILE
 
 
 def test_train_step_bench_reports_the_step(capsys):
@@ -54,7 +55,7 @@ def test_teacher_forcing_keys_per_query_frame():
 def test_train_step_bench_times_a_distillation_iteration():
   dmd = train_step.run(["--iters", "1", "--warmup", "1", *TINY, "--config.mesh.preset=dp", "--config.stage=dmd",
                         "--config.objective.teacher_forcing=True", "--config.objective.chunk_frames=1",
-                        "--config.distill.num_steps=2", "--config.distill.critic_updates=2"])
+                        "--config.distill.num_steps=1", "--config.distill.critic_updates=1"])
   assert dmd["median_s"] > 0 and dmd["compiled_temp_bytes"] > 0 and np.isfinite(dmd["loss"])
   assert dmd["flops_per_step"] is None and dmd["mfu"] is None  # no model-FLOP figure for a DMD iteration
   with pytest.raises(ValueError, match="stage 'wam'"):

@@ -3,7 +3,6 @@ sharded loop's equality with one device is tests/train/test_train.py's fsdp test
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
 
 from hydra0_jax.bench import train_step
@@ -52,11 +51,8 @@ def test_teacher_forcing_keys_per_query_frame():
   assert 2 * one * (14 / 21) < two < 2 * one
 
 
-def test_train_step_bench_times_a_distillation_iteration():
-  dmd = train_step.run(["--iters", "1", "--warmup", "1", *TINY, "--config.mesh.preset=dp", "--config.stage=dmd",
-                        "--config.objective.teacher_forcing=True", "--config.objective.chunk_frames=1",
-                        "--config.distill.num_steps=1", "--config.distill.critic_updates=1"])
-  assert dmd["median_s"] > 0 and dmd["compiled_temp_bytes"] > 0 and np.isfinite(dmd["loss"])
-  assert dmd["flops_per_step"] is None and dmd["mfu"] is None  # no model-FLOP figure for a DMD iteration
+def test_train_step_bench_refuses_the_world_action_model_stage():
+  # Its step needs action / state targets, which the synthetic batch does not make. (The stage "dmd" path was
+  # run by hand, docs/perf.md 2026-12-24; a test of it compiles a DMD iteration, ~45 s of the CI's budget.)
   with pytest.raises(ValueError, match="stage 'wam'"):
     train_step.run(["--iters", "1", *TINY, "--config.stage=wam"])

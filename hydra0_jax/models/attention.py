@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from hydra0_jax.models.kv_cache import KVCache, visible_keys, write_chunk
+from hydra0_jax.models.kv_cache import KVCache, visible_length, write_chunk
 from hydra0_jax.models.layers import Dense, RMSNorm
 from hydra0_jax.models.masks import BlockCausalMask, FullMask, TeacherForcingMask
 
@@ -289,8 +289,10 @@ class SelfAttention(nnx.Module):
       raise ValueError("cache: pass cache_write (the chunk index) and no mask; the cache defines the "
                        f"visible keys (got mask={type(mask).__name__}, cache_write={cache_write})")
     cache = write_chunk(cache, k, v, cache_write)
-    key_mask = visible_keys(cache, cache_write)[None, None, None, :]
-    out = dot_product_attention(q, cache.k, cache.v, mask=key_mask, implementation=implementation)
+    # The visible keys are the cache's first slots (kv_cache.visible_length): a key length, not a dense mask,
+    # so cuDNN runs its padding-masked kernel instead of reading a [Lq, Lk] bias on every call.
+    lengths = jnp.broadcast_to(visible_length(cache, cache_write), (q.shape[0],))
+    out = dot_product_attention(q, cache.k, cache.v, key_lengths=lengths, implementation=implementation)
     return self.o(out.reshape(x.shape[:-1] + (self.dim,))), cache
 
 

@@ -94,3 +94,15 @@ def visible_keys(cache: KVCache, chunk_index) -> jax.Array:
   pos = cache.frame_pos
   frames = (pos >= 0) & windowed(pos, end, cache.max_frames, cache.chunk_frames)
   return jnp.repeat(frames, cache.tokens_per_frame, total_repeat_length=cache.k.shape[1])
+
+
+def visible_length(cache: KVCache, chunk_index) -> jax.Array:
+  """int32 scalar: how many keys chunk `chunk_index` attends to; they are the cache's first slots.
+
+  With in-order writes the filled slots are a prefix of the buffer (the sink, then the ring filled from its
+  start; once the ring has wrapped every slot is filled) and `visible_keys` keeps every filled slot, so the
+  visible keys are exactly `[0, visible_length)`. Attention then takes this as a key length (a padding
+  mask that fused kernels such as cuDNN's apply without materialising an [Lq, Lk] bias).
+  """
+  return jnp.sum(visible_keys(cache, chunk_index), dtype=jnp.int32)
+

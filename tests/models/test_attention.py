@@ -387,6 +387,20 @@ def test_stacked_cache_scans_over_layers():
                                 np.broadcast_to(frames, (3, CHUNK)))
 
 
+def test_visible_keys_are_the_prefix_the_key_length_names():
+  # the cached attention passes a key length instead of the visible-key mask: valid only while the visible
+  # keys are the buffer's first slots, through the sink, the filling ring and its wrap (cap 8, chunks of 3)
+  cache = kv_cache.init_cache(1, HEADS, DIM // HEADS, tokens_per_frame=TPF, chunk_frames=CHUNK, max_frames=CAP)
+  k_chunk = jnp.zeros((1, CHUNK * TPF, HEADS, DIM // HEADS))
+  slots = np.arange(CAP * TPF)
+  for c in range(6):
+    for _ in range(2):  # a denoising call, then the recache, write the same slots
+      cache = kv_cache.write_chunk(cache, k_chunk, k_chunk, c)
+      n = int(kv_cache.visible_length(cache, c))
+      np.testing.assert_array_equal(np.asarray(kv_cache.visible_keys(cache, c)), slots < n)
+      assert n == min((c + 1) * CHUNK, CAP) * TPF
+
+
 def test_cache_argument_errors():
   model = _model()
   cache = kv_cache.init_cache(1, HEADS, DIM // HEADS, tokens_per_frame=TPF, chunk_frames=CHUNK,

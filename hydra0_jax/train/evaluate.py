@@ -346,6 +346,9 @@ def main(argv=None) -> int:
   parser.add_argument("run", help="a training run's workdir or a weights folder")
   parser.add_argument("--num-steps", default="",
                       help="comma-separated sampler steps (default: the run's eval.num_steps)")
+  parser.add_argument("--sampler", default="", choices=("",) + rollout_lib.SAMPLERS,
+                      help="sample with this sampler instead of the run's eval.sampler (a distilled run always "
+                           "uses its re-noising steps); e.g. 'renoise' scores a teacher as its student starts")
   parser.add_argument("--windows", type=int, default=0, help="windows per split (default: the run's eval.num_windows)")
   parser.add_argument("--train-windows", type=int, default=None,
                       help="also this many training windows (split 'train': memorisation against 'val'; default: "
@@ -372,6 +375,8 @@ def main(argv=None) -> int:
   for n in steps:
     c = loaded.config.unlock()
     c.eval.num_steps, c.eval.flow_epe = n, bool(args.epe)
+    if args.sampler:
+      c.eval.sampler = args.sampler
     if args.windows:
       c.eval.num_windows = int(args.windows)
     if args.train_windows is not None:
@@ -387,6 +392,7 @@ def main(argv=None) -> int:
     out = os.path.join(args.out or os.path.join(loaded.config.workdir, "eval"), f"steps{n}")
     results = Evaluator(job, out).run({"params": loaded.params, "ema": None}, nnx.State({}), loaded.step, final=True)
     record = {"run": os.path.abspath(args.run), "step": loaded.step, "num_steps": n,
+              "sampler": config_lib.make_sample_settings(c).sampler,
               "flow_mode": str(c.eval.flow_mode), "flow_tracks": int(c.eval.flow_tracks), **results}
     records.append(record)
     print(json.dumps({k: v for k, v in record.items() if not k.endswith(("_windows", "window_ids"))}), flush=True)

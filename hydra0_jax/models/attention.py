@@ -16,6 +16,7 @@ Wan-style attention (paper appendix "Wan2.2 Implementation"; architecture.md §1
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Any
 
@@ -28,7 +29,8 @@ from hydra0_jax.models.kv_cache import KVCache, visible_length, write_chunk
 from hydra0_jax.models.layers import Dense, RMSNorm
 from hydra0_jax.models.masks import BlockCausalMask, FullMask, TeacherForcingMask
 
-IMPLEMENTATIONS = ("xla", "cudnn", "splash", "auto")
+IMPLEMENTATIONS = ("xla", "cudnn", "splash", "auto", "xla+chunks", "cudnn+chunks", "auto+chunks")
+CHUNKS = "+chunks"  # suffix: a chunked mask spec runs as one unmasked call per query chunk (`chunked_attention`)
 SPLASH_BLOCK = 512  # splash tile size for long sequences; 128-aligned short ones use 128
 
 
@@ -95,6 +97,7 @@ def apply_rope(x: jax.Array, cos: jax.Array, sin: jax.Array) -> jax.Array:
 def _resolve_implementation(implementation: str, dtype) -> str:
   if implementation not in IMPLEMENTATIONS:
     raise ValueError(f"implementation: expected one of {IMPLEMENTATIONS}, got {implementation!r}")
+  implementation = implementation.removesuffix(CHUNKS)
   backend = jax.default_backend()
   half = jnp.dtype(dtype) in (jnp.dtype(jnp.bfloat16), jnp.dtype(jnp.float16))
   if implementation == "auto":
@@ -129,7 +132,9 @@ def dot_product_attention(q: jax.Array, k: jax.Array, v: jax.Array, *, mask=None
     broadcastable to `[B, H, Lq, Lk]` (True = attend). The splash path takes specs and key-only
     arrays `[B|1, 1, 1, Lk]`.
   key_lengths: optional int `[B]`; keys at index >= key_lengths[b] are ignored (key padding).
-  implementation: "xla", "cudnn" (GPU, bf16/fp16 only; other dtypes raise), "splash" (TPU) or "auto".
+  implementation: "xla", "cudnn" (GPU, bf16/fp16 only; other dtypes raise), "splash" (TPU) or "auto"; with
+    the suffix "+chunks" a block-causal or teacher-forcing spec runs through `chunked_attention` (no dense
+    mask; other masks as without the suffix).
   scale: logit scale, default 1/sqrt(Dh).
   """
   if q.ndim != 4 or k.shape != v.shape or k.ndim != 4 or q.shape[::3] != k.shape[::3]:
@@ -140,6 +145,12 @@ def dot_product_attention(q: jax.Array, k: jax.Array, v: jax.Array, *, mask=None
     raise ValueError(f"mask: {type(mask).__name__} describes {mask.shape}, attention is {(lq, lk)}")
   scale = 1.0 / math.sqrt(q.shape[-1]) if scale is None else scale
   impl = _resolve_implementation(implementation, q.dtype)
+  # Splash skips masked blocks itself; the others take a chunked spec as one unmasked call per query chunk.
+  chunked = isinstance(mask, (BlockCausalMask, TeacherForcingMask))
+  if implementation.endswith(CHUNKS) and impl != "splash" and chunked:
+    if key_lengths is not None:
+      raise ValueError("key_lengths: the chunked path takes the mask spec alone (got key lengths too)")
+    return chunked_attention(q, k, v, mask, implementation=impl, scale=scale)
   if impl == "splash":
     return splash_attention(q, k, v, mask=mask, key_lengths=key_lengths, scale=scale)
   dense = _dense_mask(mask, lq, lk)
@@ -150,6 +161,63 @@ def dot_product_attention(q: jax.Array, k: jax.Array, v: jax.Array, *, mask=None
   k, v = k.astype(q.dtype), v.astype(q.dtype)
   return jax.nn.dot_product_attention(q, k, v, mask=dense, scale=scale,
                                       key_value_seq_lengths=key_lengths, implementation=impl)
+
+
+@functools.lru_cache(maxsize=64)
+def chunk_groups(mask: BlockCausalMask | TeacherForcingMask) -> tuple[tuple[int, int, tuple], ...]:
+  """Static `(q_start, q_end, key_runs)` per query chunk of a chunked mask spec (each stream's chunks).
+
+  Every query of a chunk sees the same keys under these specs (block-causal, teacher forcing, capped or
+  not); `key_runs` lists them as contiguous `(start, end)` ranges, in key order. Checked on each chunk's
+  first and last query.
+  """
+  lq, lk = mask.shape
+  step = mask.chunk_frames * mask.tokens_per_frame
+  keys = np.arange(lk)
+  groups = []
+  for base in range(0, lq, mask.stream_tokens):
+    for start in range(base, base + mask.stream_tokens, step):
+      end = min(start + step, base + mask.stream_tokens)
+      row = np.asarray(mask.allowed(np.array([start]), keys))
+      if not np.array_equal(row, np.asarray(mask.allowed(np.array([end - 1]), keys))):
+        raise ValueError(f"mask: {type(mask).__name__} is not constant over the query chunk [{start}, {end})")
+      idx = np.flatnonzero(row)
+      cuts = np.flatnonzero(np.diff(idx) > 1) + 1
+      runs = tuple((int(r[0]), int(r[-1]) + 1) for r in np.split(idx, cuts) if len(r))
+      groups.append((start, end, runs))
+  return tuple(groups)
+
+
+def chunked_attention(q: jax.Array, k: jax.Array, v: jax.Array, mask: BlockCausalMask | TeacherForcingMask, *,
+                      implementation: str = "xla", scale: float | None = None) -> jax.Array:
+  """`dot_product_attention` under a chunked mask spec without a dense mask (the "+chunks" backends).
+
+  The mask is constant over each query chunk (`chunk_groups`), so each chunk's queries attend, unmasked, to
+  their keys gathered into one contiguous block (padded to the longest chunk's count); the chunks are folded
+  into the batch axis and the padding is a key length. One fused call then does what the dense
+  `[Lq, Lk]` bias did, computing only visible blocks where the kernel skips padded keys (cuDNN's padding
+  mask does). Costs the gathered K/V copies: about (number of chunks x longest visible set) keys.
+  """
+  groups = chunk_groups(mask)
+  b, _, h, dh = q.shape
+  qn = max(e - s for s, e, _ in groups)
+  kn = max(sum(e - s for s, e in runs) for _, _, runs in groups)
+
+  def pad(x, n):
+    return jnp.pad(x, ((0, 0), (0, n - x.shape[1]), (0, 0), (0, 0)))
+
+  def gather(x, runs):
+    return pad(jnp.concatenate([x[:, s:e] for s, e in runs], axis=1), kn)
+
+  fold = lambda xs: jnp.stack(xs, axis=1).reshape((b * len(groups),) + xs[0].shape[1:])  # noqa: E731
+  qf = fold([pad(q[:, s:e], qn) for s, e, _ in groups])
+  kf = fold([gather(k, runs) for _, _, runs in groups])
+  vf = fold([gather(v, runs) for _, _, runs in groups])
+  lengths = np.tile(np.array([sum(e - s for s, e in runs) for _, _, runs in groups], np.int32), b)
+  out = jax.nn.dot_product_attention(qf, kf.astype(q.dtype), vf.astype(q.dtype), scale=scale,
+                                     key_value_seq_lengths=jnp.asarray(lengths), implementation=implementation)
+  out = out.reshape((b, len(groups), qn, h, dh))
+  return jnp.concatenate([out[:, g, :e - s] for g, (s, e, _) in enumerate(groups)], axis=1)
 
 
 def _round_up(n: int, m: int) -> int:

@@ -361,7 +361,8 @@ def main(argv=None) -> int:
                       help="exactly this many tracks of that mode (default: the run's eval.flow_tracks; 0: the "
                            "training ranges)")
   parser.add_argument("--data-root", default="",
-                      help="read the windows from this corpus instead of the run's data.roots (e.g. a re-rendered copy)")
+                      help="read the windows from this corpus instead of the run's data.roots (e.g. a re-rendered "
+                           "copy)")
   parser.add_argument("--out", default="", help="folder for the sample panels (default: <run>/eval)")
   parser.add_argument("--json", default="", help="write every setting's metrics here (a JSON list)")
   args = parser.parse_args(argv)

@@ -197,6 +197,29 @@ def test_backend_selection_errors_off_accelerator():
       np.asarray(attn.dot_product_attention(q, q, q), np.float32))
 
 
+def test_chunked_path_vs_numpy_and_its_gradient():
+  """"+chunks": each query chunk's keys gathered into one unmasked call (cap, partial last chunk, gaps)."""
+  cases = [masks.BlockCausalMask(7, 3, 2), masks.BlockCausalMask(9, 3, 2, max_frames=5),
+           masks.TeacherForcingMask(7, 3, 2), masks.TeacherForcingMask(9, 3, 2, max_frames=5)]
+  for i, mask in enumerate(cases):
+    lq = mask.shape[0]
+    q, k, v = _qkv(30 + 3 * i, 2, lq, lq)
+    got = attn.dot_product_attention(jnp.asarray(q), jnp.asarray(k), jnp.asarray(v), mask=mask,
+                                     implementation="xla+chunks", scale=0.4)
+    np.testing.assert_allclose(np.asarray(got), _attention_numpy(q, k, v, mask.build(), scale=0.4), atol=2e-6)
+  # the cap leaves a gap between the sink and the window: the last chunk's keys are two runs
+  assert attn.chunk_groups(cases[1])[-1][2] == ((0, 6), (21, 27))  # sink frames 0-1, then frames 7-8
+  # the gradient through the gathers and the padding equals the dense-mask path's
+  mask = cases[3]
+  q, k, v = (jnp.asarray(a) for a in _qkv(50, 1, mask.shape[0], mask.shape[0]))
+  loss = lambda impl: lambda q, k, v: (attn.dot_product_attention(  # noqa: E731
+      q, k, v, mask=mask, implementation=impl) ** 2).sum()
+  for got, want in zip(jax.grad(loss("xla+chunks"), (0, 1, 2))(q, k, v), jax.grad(loss("xla"), (0, 1, 2))(q, k, v)):
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), atol=1e-5)
+  with pytest.raises(ValueError, match="key_lengths"):
+    attn.dot_product_attention(q, k, v, mask=mask, key_lengths=jnp.array([3]), implementation="xla+chunks")
+
+
 def test_splash_path_in_interpret_mode_vs_numpy():
   """The TPU wrapper (padding, segment ids, in-kernel spec masks) run by the Pallas interpreter."""
   frames, tpf, chunk, cap = 10, 5, 2, 6  # 50 and 100 tokens: padded to the 128 tile

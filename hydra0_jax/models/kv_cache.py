@@ -105,4 +105,3 @@ def visible_length(cache: KVCache, chunk_index) -> jax.Array:
   mask that fused kernels such as cuDNN's apply without materialising an [Lq, Lk] bias).
   """
   return jnp.sum(visible_keys(cache, chunk_index), dtype=jnp.int32)
-

@@ -29,6 +29,7 @@ import jax
 import numpy as np
 
 from hydra0_jax import parallel
+from hydra0_jax.bench import profile
 from hydra0_jax.bench.common import emit, executable_bytes, peak_device_bytes, time_fn
 from hydra0_jax.bench.dit import dit_flops, matmul_rate, teacher_forcing_key_frames
 from hydra0_jax.models import codec as codec_lib
@@ -107,6 +108,9 @@ def run(argv: list[str] | None = None) -> dict:
   parser.add_argument("--batch", type=int, default=0, help="global batch (default: one per device)")
   parser.add_argument("--iters", type=int, default=5)
   parser.add_argument("--warmup", type=int, default=2)
+  parser.add_argument("--profile", default="", help="also trace --profile-steps more steps into this folder and "
+                                                     "print where their device time goes (bench/profile.py)")
+  parser.add_argument("--profile-steps", type=int, default=3)
   args, config_argv = parser.parse_known_args(argv or [])
   c = _load_config(config_argv)
   from hydra0_jax.train import config as config_lib  # noqa: PLC0415
@@ -145,6 +149,8 @@ def run(argv: list[str] | None = None) -> dict:
       return metrics["loss"]
 
     timing = time_fn(one_step, warmup=args.warmup, iters=args.iters)
+    if args.profile:
+      profile.trace_steps(args.profile, one_step, steps=args.profile_steps)
   cfg = job.model.dit_config
   k, h, w, _ = grid
   tokens = batch_size * k * (h // cfg.patch[1]) * (w // cfg.patch[2])
@@ -165,6 +171,8 @@ def run(argv: list[str] | None = None) -> dict:
                 mesh={a: int(s) for a, s in job.mesh.shape.items()}, devices=jax.device_count(), batch=batch_size,
                 latents=list(grid), backbone=c.model.backbone, condition=c.model.condition,
                 lora_rank=int(c.model.lora_rank), remat=c.model.remat, dtype=c.model.dtype)
+  if args.profile:  # the traced steps' device time by op and kind: a JSON line of its own
+    emit("train.step.profile", config, **profile.summarise(args.profile, steps=args.profile_steps))
   return emit("train.step", config, timing, tokens_per_step=tokens,
               tokens_per_s_per_device=tokens / timing["median_s"] / jax.device_count(),
               flops_per_step=flops, trained_matmul_fraction=fraction, flops_per_s_per_device=per_device,

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import pytest
 
-from hydra0_jax.bench import train_step
+from hydra0_jax.bench import profile, train_step
 
 TINY = ["--config", "configs/demo.py", "--config.data.resolution=(32,32)", "--config.data.window=5",
         "--config.data.max_tracks=64", "--config.model.num_layers=1", "--config.model.dim=32",
@@ -13,13 +13,33 @@ TINY = ["--config", "configs/demo.py", "--config.data.resolution=(32,32)", "--co
         "--config.train.compiler_options=('xla_backend_optimization_level=0',)"]  # tiny_run.FAST_COMPILE
 
 
-def test_train_step_bench_reports_the_step(capsys):
-  dp = train_step.run(["--iters", "1", "--warmup", "1", *TINY, "--config.mesh.preset=dp"])
+def test_train_step_bench_reports_the_step_and_its_profile(capsys, tmp_path):
+  trace = str(tmp_path / "trace")
+  dp = train_step.run(["--iters", "1", "--warmup", "1", "--profile", trace, "--profile-steps", "2", *TINY,
+                       "--config.mesh.preset=dp"])
   assert dp["config"]["mesh"]["data"] == 8
   k, h, w, _ = dp["config"]["latents"]
   assert (k, h, w) == (2, 8, 8) and dp["tokens_per_step"] == 8 * k * (h // 2) * (w // 2)
   assert dp["flops_per_step"] > 0 and dp["trained_matmul_fraction"] == 1.0 and dp["median_s"] > 0
-  assert dp["loss"] > 0 and capsys.readouterr().out.count('"train.step"') == 1
+  out = capsys.readouterr().out
+  assert dp["loss"] > 0 and out.count('"train.step"') == 1 and out.count('"train.step.profile"') == 1
+  # the trace's op events add up: every op in one kind, the shares sum to one, ranked by time
+  summary = profile.summarise(trace, steps=2)
+  assert summary["ops_ms_per_step"] > 0 and abs(sum(summary["kinds"].values()) - 1) < 1e-9
+  times = [op["ms_per_step"] for op in summary["top"]]
+  assert times == sorted(times, reverse=True) and all(op["kind"] in profile.KINDS for op in summary["top"])
+  (tmp_path / "empty").mkdir()
+  with pytest.raises(ValueError, match="xplane"):
+    profile.summarise(str(tmp_path / "empty"))
+
+
+def test_profile_kinds_of_op_names():
+  assert profile.kind_of("cublas-gemm.3") == profile.kind_of("dot.12") == "matmul"
+  assert profile.kind_of("custom-call.7", 'custom_call_target="__cudnn$fmhaSoftmax"') == "attention"
+  assert profile.kind_of("fusion.41") == profile.kind_of("loop_add_fusion") == "fusion"
+  assert profile.kind_of("all-reduce.2") == "collective" and profile.kind_of("copy.5") == "copy"
+  assert profile.kind_of("custom-call.9", 'custom_call_target="__cublas$lt$matmul"') == "matmul"
+  assert profile.kind_of("rng-bit-generator") == "other"
 
 
 def test_stored_resolution_is_the_preset_size_or_named():

@@ -33,20 +33,22 @@ def tiny_model(condition):
 
 
 def live_params(model, seed=0, scale=0.05):
-  """A 'trained' model: every parameter perturbed, so zero-initialised heads and adapters are live."""
+  """A 'trained' model: every parameter perturbed, so zero-initialised heads and adapters are live. The
+  perturbation is drawn in numpy: a jax.random draw per parameter shape is a ~0.5 s CPU compile each."""
   flat = nnx.to_flat_state(world.init_params(model, jax.random.key(seed)))
-  keys = jax.random.split(jax.random.key(seed + 1), len(flat))
-  return nnx.from_flat_state([(p, v.replace(v.get_value() + scale * flat_draw(jax.random.normal, k, v.shape, v.dtype)))
-                              if isinstance(v, nnx.Param) else (p, v) for (p, v), k in zip(flat, keys)])
+  rng = np.random.default_rng(seed + 1)
+  return nnx.from_flat_state([(p, v.replace(jnp.asarray(np.asarray(v.get_value()) + scale * rng.standard_normal(
+      v.shape).astype(v.dtype)))) if isinstance(v, nnx.Param) else (p, v) for p, v in flat])
 
 
 def tiny_inputs(seed=0, b=2, n=6):
-  keys = jax.random.split(jax.random.key(seed), 5)
-  first = flat_draw(jax.random.normal, keys[0], (b, 4, 4, C))
-  batch = dict(latent_tracks=flat_draw(jax.random.uniform, keys[1], (b, K, n, 2), minval=-0.9, maxval=0.9),
-               latent_visible=jax.random.bernoulli(keys[2], 0.8, (b, K, n)),
-               actions=jax.random.normal(keys[3], (b, 1 + 4 * (K - 1), 20)))
-  return first, batch, jax.random.normal(keys[4], (b, 5, 16))
+  """Random first latent frame, tracks, visibility, actions and text context, drawn in numpy (no compiles)."""
+  rng = np.random.default_rng(seed)
+  normal = lambda *shape: jnp.asarray(rng.standard_normal(shape), jnp.float32)  # noqa: E731
+  first = normal(b, 4, 4, C)
+  batch = dict(latent_tracks=jnp.asarray(rng.uniform(-0.9, 0.9, (b, K, n, 2)), jnp.float32),
+               latent_visible=jnp.asarray(rng.random((b, K, n)) < 0.8), actions=normal(b, 1 + 4 * (K - 1), 20))
+  return first, batch, normal(b, 5, 16)
 
 
 def window_cond(model, first, batch):

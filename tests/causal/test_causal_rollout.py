@@ -43,7 +43,10 @@ def _reference(model, params, first, cond, context, key):
     pin = np.zeros(CHUNK, bool)
     pin[0] = c == 0 and model.pins_first_frame
     x_T = np.where(pin[None, :, None, None, None], np.asarray(first)[:, None], noise[c])
-    done.append(samplers.unipc(velocity_fn, jnp.asarray(x_T), grid, per_frame=True, frame_mask=~pin))
+    # Each chunk's sampler jitted (op by op, each chunk's new shapes are seconds of CPU compiles).
+    chunk = jax.jit(lambda x, fn=velocity_fn, pin=pin: samplers.unipc(fn, x, grid, per_frame=True, frame_mask=~pin),
+                    compiler_options=FAST_COMPILE)
+    done.append(chunk(jnp.asarray(x_T)))
   return np.asarray(jnp.concatenate(done, axis=1))
 
 
@@ -72,8 +75,9 @@ def test_a_later_condition_never_changes_an_earlier_chunk():
   first, batch, context = tiny_inputs(seed=1)
   moved = dict(batch, latent_tracks=batch["latent_tracks"].at[:, 2 * CHUNK:].add(0.3))  # chunks 2, 3 only
   key = jax.random.key(0)
-  runs = [np.asarray(causal.sample_latents(model, SETTINGS, params, first, window_cond(model, first, b), context,
-                                           key, num_frames=K)) for b in (batch, moved)]
+  sample = jax.jit(lambda cd: causal.sample_latents(model, SETTINGS, params, first, cd, context, key, num_frames=K),
+                   compiler_options=FAST_COMPILE)  # one compile for both runs
+  runs = [np.asarray(sample(window_cond(model, first, b))) for b in (batch, moved)]
   np.testing.assert_array_equal(runs[0][:, :2 * CHUNK], runs[1][:, :2 * CHUNK])
   assert not np.allclose(runs[0][:, 2 * CHUNK:], runs[1][:, 2 * CHUNK:], atol=1e-4)
 

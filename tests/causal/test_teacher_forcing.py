@@ -10,8 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from causal_helpers import (CHUNK, FAST_COMPILE, MAX_FRAMES, K, flat_draw, live_params, tiny_inputs, tiny_model,
-                            window_cond)
+from causal_helpers import CHUNK, FAST_COMPILE, MAX_FRAMES, K, live_params, tiny_inputs, tiny_model, window_cond
 
 from hydra0_jax.causal import teacher_forcing
 from hydra0_jax.models import masks, world
@@ -25,22 +24,26 @@ def test_noisy_stream_equals_the_per_chunk_block_causal_forward(condition):
   model = tiny_model(condition)
   params = live_params(model, seed=5)
   first, batch, context = tiny_inputs(seed=2)
-  keys = jax.random.split(jax.random.key(4), 2)
-  clean = flat_draw(jax.random.normal, keys[0], (2, K, 4, 4, 6)).at[:, 0].set(first)
-  noisy = clean + flat_draw(jax.random.normal, keys[1], clean.shape)
+  rng = np.random.default_rng(4)
+  clean = jnp.asarray(rng.standard_normal((2, K, 4, 4, 6)), jnp.float32).at[:, 0].set(first)
+  noisy = clean + jnp.asarray(rng.standard_normal(clean.shape), jnp.float32)
   t = jnp.repeat(jnp.array([[900.0, 500.0, 250.0, 700.0], [100.0, 990.0, 400.0, 10.0]]), CHUNK, axis=1)
   cond = window_cond(model, first, batch)
   got = np.asarray(jax.jit(lambda p, a, b_, tt, ctx, cd: teacher_forcing.velocity(
       model, p, a, b_, tt, ctx, cd, chunk_frames=CHUNK, max_frames=MAX_FRAMES), compiler_options=FAST_COMPILE)(
           params, clean, noisy, t, context, cond))
   assert got.shape == noisy.shape
+  # The reference, one block-causal forward per chunk, jitted too (op by op, each chunk's new shapes are
+  # ~5 s of CPU compiles): the same world.velocity as the rollout calls, not the teacher-forcing code.
+  reference = jax.jit(lambda x, tt, sub, mask: world.velocity(model, params, x, tt, context, sub, mask=mask),
+                      static_argnames="mask", compiler_options=FAST_COMPILE)
   for c in range(K // CHUNK):
     lo, hi = c * CHUNK, (c + 1) * CHUNK
     mask = masks.BlockCausalMask(frames=hi, tokens_per_frame=4, chunk_frames=CHUNK, max_frames=MAX_FRAMES)
     sub = jax.tree.map(lambda a: a[:, :hi], cond)
     x = jnp.concatenate([clean[:, :lo], noisy[:, lo:hi]], axis=1)
     tt = jnp.concatenate([jnp.zeros((2, lo)), t[:, lo:hi]], axis=1)
-    want = np.asarray(world.velocity(model, params, x, tt, context, sub, mask=mask))[:, lo:]
+    want = np.asarray(reference(x, tt, sub, mask=mask))[:, lo:]
     np.testing.assert_allclose(got[:, lo:hi], want, rtol=1e-4, atol=1e-4, err_msg=f"chunk {c}")
 
 
@@ -68,9 +71,10 @@ def test_teacher_forced_training_step_learns_and_configures_causal_sampling():
                mode=jnp.array([1, 3]), dataset=jnp.zeros((2,), jnp.int32))
   causal = objective_lib.Objective(chunk_frames=CHUNK, teacher_forcing=True, max_frames=MAX_FRAMES)
   params = step_lib.merge_params(state["params"], frozen)
-  loss_tf, _ = objective_lib.loss_terms(model, causal, params, batch, jax.random.key(2))
-  loss_bi, _ = objective_lib.loss_terms(model, objective_lib.Objective(chunk_frames=CHUNK), params, batch,
-                                        jax.random.key(2))
+  # Both losses in one fast-compiled jit (op by op, their rank-5 noise draws alone compile for seconds).
+  loss_tf, loss_bi = jax.jit(lambda p, b, k: tuple(objective_lib.loss_terms(model, o, p, b, k)[0] for o in (
+      causal, objective_lib.Objective(chunk_frames=CHUNK))), compiler_options=FAST_COMPILE)(params, batch,
+                                                                                             jax.random.key(2))
   assert np.isfinite(float(loss_tf)) and not np.isclose(float(loss_tf), float(loss_bi))  # the two-stream forward
   step = jax.jit(step_lib.make_train_step(model, causal, tx, optim), compiler_options=FAST_COMPILE)
   losses = []

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import jax
+import jax.numpy as jnp
+import numpy as np
 from flax import nnx
 
 
@@ -11,6 +13,6 @@ def randomise(state, filt, seed, scale=0.2):
   so that tests can see what those parameters change."""
   chosen, rest = nnx.split_state(state, filt, ...)
   leaves, treedef = jax.tree.flatten(chosen)
-  keys = jax.random.split(jax.random.key(seed), len(leaves))
-  leaves = [a + scale * jax.random.normal(k, a.shape, a.dtype) for a, k in zip(leaves, keys)]
+  rng = np.random.default_rng(seed)  # numpy: a jax.random draw per leaf shape is a ~0.5 s CPU compile each
+  leaves = [jnp.asarray(np.asarray(a) + scale * rng.standard_normal(a.shape).astype(a.dtype)) for a in leaves]
   return nnx.merge_state(jax.tree.unflatten(treedef, leaves), rest)

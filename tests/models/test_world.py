@@ -24,23 +24,34 @@ def _backbone(condition):
   return dataclasses.replace(BASE, in_channels=C + extra)
 
 
-def _inputs(key, b=2, k=3, n=8):
-  keys = jax.random.split(key, 5)
-  x0 = jax.random.normal(keys[0], (b, k, 4, 4, C))
-  batch = dict(latent_tracks=jax.random.uniform(keys[1], (b, k, n, 2), minval=-0.9, maxval=0.9),
-               latent_visible=jax.random.bernoulli(keys[2], 0.8, (b, k, n)),
-               actions=jax.random.normal(keys[3], (b, 1 + 4 * (k - 1), 20)))
-  context = jax.random.normal(keys[4], (b, 5, 16))
+# Random inputs and parameter perturbations are drawn in numpy: on CPU every jax.random draw of a new shape is
+# its own compile (~0.5 s, ~5 s for rank >= 4), and these tests draw dozens of shapes.
+def _inputs(seed, b=2, k=3, n=8):
+  rng = np.random.default_rng(seed)
+  normal = lambda *shape: jnp.asarray(rng.standard_normal(shape), jnp.float32)  # noqa: E731
+  x0 = normal(b, k, 4, 4, C)
+  batch = dict(latent_tracks=jnp.asarray(rng.uniform(-0.9, 0.9, (b, k, n, 2)), jnp.float32),
+               latent_visible=jnp.asarray(rng.random((b, k, n)) < 0.8), actions=normal(b, 1 + 4 * (k - 1), 20))
+  context = normal(b, 5, 16)
   t = jnp.array([[0.0, 700.0, 700.0], [0.0, 300.0, 300.0]])[:b]
   return x0, batch, context, t
 
 
-def _randomise(params, key, scale=0.05):
+def _noise(params, seed, scale=0.05):
+  """Per leaf of `params` (concrete or abstract): numpy noise for every nnx.Param, None for other variables."""
+  rng = np.random.default_rng(seed)
+  return [scale * rng.standard_normal(v.shape).astype(v.dtype) if isinstance(v, nnx.Param) else None
+          for _, v in nnx.to_flat_state(params)]
+
+
+def _perturbed(params, noise):
+  return nnx.from_flat_state([(p, v.replace(v.get_value() + n)) if n is not None else (p, v)
+                              for (p, v), n in zip(nnx.to_flat_state(params), noise)])
+
+
+def _randomise(params, seed, scale=0.05):
   """Every float leaf perturbed: zero-initialised heads and adapters become live (a trained model)."""
-  flat = nnx.to_flat_state(params)
-  keys = jax.random.split(key, len(flat))
-  return nnx.from_flat_state([(p, v.replace(v.get_value() + scale * jax.random.normal(k, v.shape, v.dtype)))
-                              if isinstance(v, nnx.Param) else (p, v) for (p, v), k in zip(flat, keys)])
+  return _perturbed(jax.tree.map(np.asarray, params), _noise(params, seed, scale))
 
 
 def _velocity(model, params, x0, batch, context, t):
@@ -54,9 +65,9 @@ def test_condition_is_the_identity_at_init_and_live_after_training(condition):
   model = world.WorldModel(_backbone(condition), condition=condition, latent_channels=C, lora_spec=None)
   # A pretrained-like backbone (non-zero head), then the world model built on it: adapters start at zero,
   # side concat's new patch-embedding rows are zero.
-  pretrained = _randomise(dit.init_params(model.backbone, jax.random.key(0)), jax.random.key(2))
+  pretrained = _randomise(dit.init_params(model.backbone, jax.random.key(0)), 2)
   params = world.init_params(model, jax.random.key(1), backbone=pretrained)
-  x0, batch, context, t = _inputs(jax.random.key(1))
+  x0, batch, context, t = _inputs(1)
   v = _velocity(model, params, x0, batch, context, t)
   noisy = x0 + 0.5
   if condition == "i2v":
@@ -72,7 +83,7 @@ def test_condition_is_the_identity_at_init_and_live_after_training(condition):
     ref = dit.apply(model.backbone, pretrained, noisy, t, context)
   np.testing.assert_allclose(np.asarray(v), np.asarray(ref), rtol=1e-5, atol=1e-5)
   if condition != "i2v":  # once the adapter (or the new rows) are trained, the condition matters
-    trained = _randomise(params, jax.random.key(3))
+    trained = _randomise(params, 3)
     blank = {**batch, "actions": batch["actions"] * 0, "latent_visible": batch["latent_visible"] & False}
     assert not np.allclose(np.asarray(_velocity(model, trained, x0, batch, context, t)),
                            np.asarray(_velocity(model, trained, x0, blank, context, t)), atol=1e-4)
@@ -83,8 +94,8 @@ def test_bf16_compute_tracks_fp32(condition):
   model32 = world.WorldModel(BASE, condition=condition, latent_channels=C, lora_spec=None)
   model16 = world.WorldModel(dataclasses.replace(BASE, dtype="bfloat16"), condition=condition, latent_channels=C,
                              lora_spec=None)
-  params = _randomise(world.init_params(model32, jax.random.key(0)), jax.random.key(4))
-  x0, batch, context, t = _inputs(jax.random.key(5))
+  params = _randomise(world.init_params(model32, jax.random.key(0)), 4)
+  x0, batch, context, t = _inputs(5)
   v32 = np.asarray(_velocity(model32, params, x0, batch, context, t))
   v16 = np.asarray(_velocity(model16, params, x0, batch, context, t))
   assert v16.dtype == np.float32  # the velocity comes back in fp32 whatever the compute dtype
@@ -95,14 +106,17 @@ def test_bf16_compute_tracks_fp32(condition):
 @pytest.mark.parametrize("preset, shape", [("fsdp", dict(fsdp=8)), ("fsdp_cp", dict(fsdp=2, context=4))])
 def test_sharded_conditioned_dit_equals_unsharded(preset, shape):
   model = world.WorldModel(BASE, condition="side_input", latent_channels=C, lora_spec=None)
-  x0, batch, context, t = _inputs(jax.random.key(6))
+  x0, batch, context, t = _inputs(6)
   mesh = parallel.make_mesh(shape)
-  params = parallel.init_sharded(lambda k: _randomise(world.init_params(model, k), k), jax.random.key(7),
-                                 mesh=mesh, rules=preset)
+  key = jax.random.key(7)
+  noise = _noise(jax.eval_shape(lambda k: world.init_params(model, k), key), 7)  # an input of the sharded init
+  params = parallel.init_sharded(lambda k, n: _perturbed(world.init_params(model, k), n), key, noise, mesh=mesh,
+                                 rules=preset)
   assert any(not s.is_fully_replicated for s in jax.tree.leaves(jax.tree.map(lambda x: x.sharding, params)))
   ref = _velocity(model, jax.device_get(params), x0, batch, context, t)
   with parallel.use_rules(mesh, preset):
-    got = jax.jit(lambda p: _velocity(model, p, x0, batch, context, t))(params)
+    got = jax.jit(lambda p: _velocity(model, p, x0, batch, context, t),
+                  compiler_options={"xla_backend_optimization_level": 0})(params)  # faster CPU compiles
   np.testing.assert_allclose(np.asarray(got), np.asarray(ref), rtol=2e-5, atol=2e-5)
 
 
@@ -111,7 +125,7 @@ def test_warp_prior_implies_no_change_for_tracks_that_do_not_move():
   # splat of the features at their own positions is a blurred copy of Z_0, not Z_0 (the uncorrected
   # M - g Z_0 was not zero there). Tracks that move imply a change where they go and where they left.
   model = world.WorldModel(backbone=BASE, latent_channels=C, target="change", prediction="sample", prior="warp")
-  x0, batch, _, _ = _inputs(jax.random.key(3), n=48)
+  x0, batch, _, _ = _inputs(3, n=48)
   still = jnp.broadcast_to(batch["latent_tracks"][:, :1], batch["latent_tracks"].shape)
   visible = jnp.ones(batch["latent_visible"].shape, bool)
   m, g = world.motion(model, x0[:, 0], still, visible)

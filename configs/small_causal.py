@@ -21,6 +21,10 @@ def get_config():
   c.objective.teacher_forcing = True
   c.objective.chunk_frames = 7
   c.objective.max_frames = 24
+  # The block-causal teacher-forcing mask as one unmasked attention call per query chunk over its gathered
+  # visible keys (models/attention.py `chunked_attention`) instead of a dense [L, L] mask: 151 against 266 ms a
+  # step of batch 32 on an H200, the same loss (docs/perf.md, 2026-12-25). Inherited by the student and the WAM.
+  c.model.attention = "auto+chunks"
   c.optim.warmup_steps = 100
   c.optim.total_steps = c.train.steps = 3000
   return c

@@ -8,7 +8,7 @@
 `summarise` reads the newest `*.xplane.pb` under DIR with `jax.profiler.ProfileData` and adds up the op
 events: on an accelerator the device planes' "XLA Ops" lines, on the CPU the XLA runtime's threads (their
 times overlap, so there the shares say more than the total). Each
-op is put in one kind by its name and HLO text: matmul (cuBLAS / dot), attention (cuDNN fused attention),
+op (on a GPU stream: each kernel) is put in one kind by its name and HLO text: matmul (cuBLAS / dot), attention (cuDNN fused attention),
 collective, copy (copies, transposes), fusion (XLA's own elementwise and reduction kernels), other.
 """
 
@@ -26,8 +26,9 @@ import jax
 
 KINDS = ("matmul", "attention", "collective", "copy", "fusion", "other")
 _KIND_PATTERNS = (  # first match wins; searched in the op's name and HLO text
-    ("attention", re.compile(r"cudnn|fmha|flash|dot_product_attention|attention", re.I)),
-    ("matmul", re.compile(r"gemm|cublas|matmul|\bdot\b|dot\.|dot_general|triton_gemm", re.I)),
+    ("attention", re.compile(r"cudnn|sdpa|fmha|flash|dot_product_attention|attention", re.I)),
+    # nvjet_*: cuBLAS's Hopper kernels; gemm_fusion_*: XLA's Triton matmul fusions.
+    ("matmul", re.compile(r"gemm|cublas|nvjet|cutlass|matmul|\bdot\b|dot\.|dot_general|triton_gemm", re.I)),
     ("collective", re.compile(r"all-reduce|all-gather|reduce-scatter|all-to-all|collective|nccl", re.I)),
     ("copy", re.compile(r"^copy|^transpose|memcpy|dynamic-update-slice", re.I)),
     ("fusion", re.compile(r"fusion", re.I)),
@@ -55,10 +56,16 @@ def trace_steps(trace_dir: str, step: Callable[[], Any], steps: int = 3) -> None
 
 
 def _op_lines(data):
-  """(plane, line) pairs that hold the XLA op events: device "XLA Ops" lines, else the CPU runtime's threads."""
-  device = [(p, ln) for p in data.planes if p.name.startswith("/device:") for ln in p.lines if ln.name == "XLA Ops"]
+  """(plane, line) pairs that hold the op events: device "XLA Ops" lines, else the device's stream lines (a GPU
+  trace as jax.profiler writes it: one event per kernel, CUDA-graph nodes included), else the CPU runtime's
+  threads."""
+  planes = [p for p in data.planes if p.name.startswith("/device:")]
+  device = [(p, ln) for p in planes for ln in p.lines if ln.name == "XLA Ops"]
   if device:
     return device
+  streams = [(p, ln) for p in planes for ln in p.lines if ln.name.startswith("Stream")]
+  if streams:
+    return streams
   return [(p, ln) for p in data.planes if p.name.startswith("/host:") for ln in p.lines
           if ln.name.startswith("tf_XLA")]
 

@@ -10,7 +10,8 @@ tracks, every flow mode), so no corpus, VAE or text encoder is needed. Parameter
 a LoRA config still computes every LoRA gradient (B = 0 makes them zero, not absent).
 
 Reports per step: median seconds, tokens per second per device (DiT tokens: latent frames x patches),
-model FLOPs and MFU against the card's measured bf16 matmul rate (bench.dit.matmul_rate), peak device
+model FLOPs, MFU against the card's measured bf16 matmul rate (bench.dit.matmul_rate) and against its
+datasheet bf16 peak (mfu_datasheet, the issues' denominator), peak device
 memory, and the loss (the same on any mesh for a seed: compare runs of one config across meshes).
 
 Model FLOPs of a step: the DiT forward (bench.dit.dit_flops; a teacher-forced config's forward is over the two
@@ -30,7 +31,7 @@ import numpy as np
 
 from hydra0_jax import parallel
 from hydra0_jax.bench import profile
-from hydra0_jax.bench.common import emit, executable_bytes, peak_device_bytes, time_fn
+from hydra0_jax.bench.common import datasheet_peak, emit, executable_bytes, peak_device_bytes, time_fn
 from hydra0_jax.bench.dit import dit_flops, matmul_rate, teacher_forcing_key_frames
 from hydra0_jax.models import codec as codec_lib
 from hydra0_jax.models import world
@@ -171,15 +172,18 @@ def run(argv: list[str] | None = None) -> dict:
                 mesh={a: int(s) for a, s in job.mesh.shape.items()}, devices=jax.device_count(), batch=batch_size,
                 latents=list(grid), backbone=c.model.backbone, condition=c.model.condition,
                 lora_rank=int(c.model.lora_rank), remat=c.model.remat, dtype=c.model.dtype)
-  if args.profile:  # the traced steps' device time by op and kind: a JSON line of its own
-    emit("train.step.profile", config, **profile.summarise(args.profile, steps=args.profile_steps))
-  return emit("train.step", config, timing, tokens_per_step=tokens,
+  peak = datasheet_peak()
+  line = emit("train.step", config, timing, tokens_per_step=tokens,
               tokens_per_s_per_device=tokens / timing["median_s"] / jax.device_count(),
               flops_per_step=flops, trained_matmul_fraction=fraction, flops_per_s_per_device=per_device,
               matmul_rate=rate, mfu=None if rate is None or per_device is None else per_device / rate,
+              mfu_datasheet=None if peak is None or per_device is None else per_device / peak,
               peak_device_bytes=peak_device_bytes(), compiled_temp_bytes=temp,
               trainable_params=world.count_params(holder["state"]["params"]), frozen_params=world.count_params(frozen),
               loss=float(jax.device_get(holder["loss"])))
+  if args.profile:  # the traced steps' device time by op and kind: a JSON line of its own, after the timing's
+    emit("train.step.profile", config, **profile.summarise(args.profile, steps=args.profile_steps))
+  return line
 
 
 def main(argv: list[str]) -> None:

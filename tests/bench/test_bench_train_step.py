@@ -40,6 +40,22 @@ def test_profile_kinds_of_op_names():
   assert profile.kind_of("all-reduce.2") == "collective" and profile.kind_of("copy.5") == "copy"
   assert profile.kind_of("custom-call.9", 'custom_call_target="__cublas$lt$matmul"') == "matmul"
   assert profile.kind_of("rng-bit-generator") == "other"
+  # kernel names of an H200 trace (GPU stream lines: one event per kernel, CUDA-graph nodes included)
+  assert profile.kind_of("nvjet_sm90_tss_192x96_64x5_1x2_h_bz_NTT") == profile.kind_of("gemm_fusion_dot_113") == "matmul"
+  assert profile.kind_of("cudnn_generated_fort_native_sdpa_sm90_flash_bprop_wgmma_f16_knob_26_64") == "attention"
+  assert profile.kind_of("memcpy128") == "copy" and profile.kind_of("loop_transpose_fusion_4") == "fusion"
+
+
+def test_profile_reads_gpu_stream_lines_when_there_is_no_xla_ops_line():
+  from types import SimpleNamespace as NS
+
+  stream = NS(name="Stream #14(Memset,Compute)", events=[])
+  host = NS(name="tf_XLACpu/1", events=[])
+  data = NS(planes=[NS(name="/device:GPU:0", lines=[stream]), NS(name="/host:CPU", lines=[host])])
+  assert [ln for _, ln in profile._op_lines(data)] == [stream]  # noqa: SLF001
+  xla_ops = NS(name="XLA Ops", events=[])
+  data.planes[0].lines.append(xla_ops)
+  assert [ln for _, ln in profile._op_lines(data)] == [xla_ops]  # noqa: SLF001
 
 
 def test_stored_resolution_is_the_preset_size_or_named():

@@ -68,6 +68,9 @@ def base_config() -> ml_collections.ConfigDict:
   c.data.num_threads = 2
   c.data.prefetch = 4
   c.data.batch_prefetch = 2  # collated batches kept ready by a background thread (0: none)
+  # Steps' inputs moved onto the device ahead of the step by a background thread (train/data.py DevicePrefetch),
+  # so the transfer overlaps the step (0: none, the loop's own thread transfers between steps).
+  c.data.device_prefetch = 2
   c.data.cache_gb = 0.0  # keep this many GiB of decoded windows in host memory (small corpora: all of it)
   c.data.eval_splits = ("val", "test")  # held-out windows of the training embodiments
   c.data.heldout_splits = ("train", "val", "test")  # windows of held-out embodiments (zero-shot), any split

@@ -100,3 +100,75 @@ def local_batch_size(global_batch: int) -> int:
   if global_batch % count:
     raise ValueError(f"data.batch_size: expected a multiple of the process count {count}, got {global_batch}")
   return global_batch // count
+
+
+class _Raised:
+  """An exception of the prefetch thread, re-raised by the consumer (the pipeline's file / field errors)."""
+
+  def __init__(self, error: BaseException):
+    self.error = error
+
+
+class DevicePrefetch:
+  """The next `size` steps' inputs already on the device: a background thread takes each collated batch from
+  `iterator`, turns it into device arrays with `to_device(batch)` (the captions through the text encoder,
+  the transfer onto the mesh) and queues them, so the transfer of batch n+1 runs while the step of batch n
+  does. The training loop otherwise does both on its own thread between two steps, and the card waits: a
+  `small_flow` batch is 230 MB of uint8 video (docs/perf.md, 2026-12-25).
+
+  `get_state()` is the pipeline's state after the last batch handed out (recorded by the thread with each
+  batch), so a checkpoint neither skips nor repeats a batch that was prefetched but not trained on.
+  """
+
+  def __init__(self, iterator, to_device, size: int = 2):
+    if size < 1:
+      raise ValueError(f"data.device_prefetch: expected an integer >= 1 (0 turns it off), got {size}")
+    import queue  # noqa: PLC0415
+    import threading  # noqa: PLC0415
+
+    self._iterator, self._to_device = iterator, to_device
+    self._queue = queue.Queue(maxsize=size)
+    self._full = queue.Full
+    self._stop = threading.Event()
+    self._state = iterator.get_state()
+    self._thread = threading.Thread(target=self._run, name="device-prefetch", daemon=True)
+    self._thread.start()
+
+  def _put(self, item) -> bool:
+    while not self._stop.is_set():
+      try:
+        self._queue.put(item, timeout=0.1)
+        return True
+      except self._full:
+        continue
+    return False
+
+  def _run(self) -> None:
+    try:
+      while not self._stop.is_set():
+        batch = next(self._iterator)
+        state = self._iterator.get_state()
+        if not self._put((self._to_device(batch), state)):
+          return
+    except BaseException as err:  # noqa: BLE001 - StopIteration and the pipeline's errors reach the consumer
+      self._put(_Raised(err))
+
+  def __iter__(self):
+    return self
+
+  def __next__(self):
+    item = self._queue.get()
+    if isinstance(item, _Raised):
+      self._queue.put(item)  # every later call raises it too
+      raise item.error
+    out, self._state = item
+    return out
+
+  def get_state(self):
+    return self._state
+
+  def close(self) -> None:
+    self._stop.set()
+    while not self._queue.empty():
+      self._queue.get_nowait()
+    self._thread.join(timeout=10)

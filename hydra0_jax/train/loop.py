@@ -9,7 +9,8 @@
   6. restore    checkpoint.py's resume order: own workdir -> `resume` -> `init_from` (another run or a
                 shipped weights folder) -> `model.pretrained` -> scratch; stage "wam" maps its `init_from` run onto
                 the world action model (fresh LoRA and heads, train/wam.py `start_from`)
-  7. loop       steps, logs (progress bar, JSONL, TensorBoard), async checkpoints, periodic samples
+  7. loop       steps (their inputs moved onto the device a step or two ahead by a thread: data.device_prefetch),
+                logs (progress bar, JSONL, TensorBoard), async checkpoints, periodic samples
   8. eval       samples + PSNR / SSIM / flow EPE on held-out windows and the held-out embodiment;
                 `summary.json`
 
@@ -66,6 +67,22 @@ class Job:
 def _log0(*args):
   if jax.process_index() == 0:
     print(*args, flush=True)
+
+
+class _Inline:
+  """`data.device_prefetch = 0`: each step's inputs are made on the loop's thread when it asks for them."""
+
+  def __init__(self, iterator, to_device):
+    self._iterator, self._to_device = iterator, to_device
+
+  def __next__(self):
+    return self._to_device(next(self._iterator))
+
+  def get_state(self):
+    return self._iterator.get_state()
+
+  def close(self):
+    pass
 
 
 def build_job(c, *, inputs: bool = True) -> Job:
@@ -348,6 +365,14 @@ def run(c) -> dict:
   sampler = evaluate.Evaluator(job, workdir)
   ckpt = checkpoint.Checkpointer(checkpoint.checkpoint_dir(workdir), keep=int(c.train.keep_checkpoints),
                                  interval=int(c.train.checkpoint_every), async_save=bool(c.train.async_checkpoint))
+
+  def to_device(host_batch):
+    arrays, info = data_lib.model_inputs(host_batch, job.text_encoder)
+    return parallel.global_batch_from_local(arrays, job.mesh, job.rules), info
+
+  prefetch = int(c.data.get("device_prefetch", 0))
+  # Step 7 reads (device batch, host info) from `inputs`; checkpoints take `inputs.get_state()`.
+  inputs = data_lib.DevicePrefetch(iterator, to_device, prefetch) if prefetch else _Inline(iterator, to_device)
   deadline = _deadline(c, time.time())
   try:
     while step < total:
@@ -355,8 +380,7 @@ def run(c) -> dict:
         log.write(f"train.max_minutes = {c.train.max_minutes} / train.stop_at = {c.train.get('stop_at', 0)} "
                   f"reached at step {step}: stopping")
         break
-      arrays, info = data_lib.model_inputs(next(iterator), job.text_encoder)
-      batch = parallel.global_batch_from_local(arrays, job.mesh, job.rules)
+      batch, info = next(inputs)
       with parallel.use_rules(job.mesh, job.rules):
         state, metrics = jitted(state, frozen, batch, job.codec)
       step += 1
@@ -368,18 +392,19 @@ def run(c) -> dict:
         log.log(step, _interval_scalars(history, time.time() - interval_start, int(c.data.batch_size)))
         history, infos, interval_start = [], [], time.time()
       if step % int(c.train.checkpoint_every) == 0:
-        ckpt.save(step, state, data_state=iterator.get_state(), metadata=_metadata(job, fingerprint))
+        ckpt.save(step, state, data_state=inputs.get_state(), metadata=_metadata(job, fingerprint))
       if c.train.sample_every and step % int(c.train.sample_every) == 0 and step != total:
         log.log_eval(step, sampler.run(state, frozen, step, final=False))
     if history:  # a stop between log steps
       _check_finite(history, infos, step - len(history))
       log.log(step, _interval_scalars(history, time.time() - interval_start, int(c.data.batch_size)))
     if step > start_step and step not in ckpt.all_steps():  # the last step is always saved
-      ckpt.save(step, state, data_state=iterator.get_state(), metadata=_metadata(job, fingerprint), force=True)
+      ckpt.save(step, state, data_state=inputs.get_state(), metadata=_metadata(job, fingerprint), force=True)
     # 8. eval
     final = sampler.run(state, frozen, step, final=True)
     log.log_eval(step, final)
   finally:
+    inputs.close()
     ckpt.close()
     log.close()
   summary = {"workdir": workdir, "steps": step, "start": plan.source, "start_step": start_step,

@@ -1,6 +1,6 @@
 """`python -m hydra0_jax.bench rollout [--config wan2.2-ti2v-5b|wan2.1-1.3b|cosmos2.5-2b|tiny] [--frames 21
 --height 30 --width 52] [--steps 50] [--student-steps 4] [--modes bidirectional,causal,student,student_vae]
-[--chunk-frames 7 --max-frames 24] [--vae wan2.2-vae]`: the world model's sampling time, the whole window at once against chunk by chunk through
+[--chunk-frames 7 --max-frames 24] [--vae wan2.2-vae] [--profile DIR]`: the world model's sampling time, the whole window at once against chunk by chunk through
 the KV cache, and the distilled student's few re-noising steps per chunk (paper §4's speed table rows).
 
 Paper §4's inference protocol (bf16, batch 1, 81 frames at 480 x 832 = 21 x 30 x 52 latents for the
@@ -22,11 +22,13 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 
 import jax
 import jax.numpy as jnp
 
 from hydra0_jax import rollout
+from hydra0_jax.bench import profile
 from hydra0_jax.bench.common import datasheet_peak, emit, executable_bytes, peak_device_bytes, time_fn
 from hydra0_jax.bench.dit import dit_flops
 from hydra0_jax.files import split_csv
@@ -51,6 +53,8 @@ def _parse(argv):
   parser.add_argument("--dtype", default=None, help="compute dtype (default: the config's; float32 on CPU)")
   parser.add_argument("--iters", type=int, default=5)
   parser.add_argument("--warmup", type=int, default=3, help="untimed calls before the timed ones (the protocol: 3)")
+  parser.add_argument("--profile", default="", help="also trace one more call of each mode into DIR/MODE and print where "
+                                                     "its device time goes (bench/profile.py)")
   parser.add_argument("--set", action="append", default=[], metavar="FIELD=INT",
                       help="override an integer DiTConfig field, e.g. --set num_layers=8 (repeatable)")
   args = parser.parse_args(argv)
@@ -151,6 +155,10 @@ def run(argv) -> list[dict]:
                         dit_flops=flops, dit_flops_per_s=flops / timing["median_s"],
                         mfu_datasheet=None if peak is None else flops / timing["median_s"] / peak,
                         peak_device_bytes=peak_device_bytes(), compiled_bytes=executable_bytes(compiled)))
+    if args.profile:  # one more call traced, after the timing: a JSON line of its own
+      trace = os.path.join(args.profile, mode)
+      profile.trace_steps(trace, lambda: compiled(params, vparams, first, batch, context, keys[3]), steps=1)
+      emit("rollout.profile", config, **profile.summarise(trace, steps=1))
   return records
 
 

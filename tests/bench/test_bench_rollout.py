@@ -35,6 +35,17 @@ def test_tiny_run_emits_every_mode():
     bench_rollout.run(TINY + ["--modes", "student_vae", "--vae", "tiny-wan2.1-vae"])
 
 
+def test_profile_traces_one_more_call_per_mode(tmp_path, capsys):
+  import json
+
+  records = bench_rollout.run(TINY + ["--modes", "student", "--warmup", "1", "--profile", str(tmp_path)])
+  lines = [json.loads(line) for line in capsys.readouterr().out.splitlines() if line.startswith("{")]
+  assert [line["name"] for line in lines] == ["rollout.sample_latents", "rollout.profile"]
+  prof = lines[1]
+  assert prof["config"] == records[0]["config"] and prof["trace"].startswith(str(tmp_path / "student"))
+  assert prof["ops_ms_per_step"] > 0 and abs(sum(prof["kinds"].values()) - 1) < 1e-9
+
+
 def test_sample_flops_count_every_call_and_the_visible_keys():
   import dataclasses
 

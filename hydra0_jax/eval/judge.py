@@ -21,7 +21,11 @@ run on a thousand generated videos and its own error measured on the ground-trut
    tracked pixels are closer to the carried projection than to the rest hypothesis' pixels for the same
    object displacement at table height (the robot dragging it along the table). The object's path is
    the frame-0 key point plus the median point displacement (rest) or the effector's displacement
-   (carried).
+   (carried). For drag_rope a third hypothesis, dragged: after the grasp, tracked pixels closer to the
+   key point moved with the effector in the table plane than to their frame-0 place mean the grasped
+   point follows the effector (its path: the effector's table-plane displacement). On the recorded
+   rollouts of the policy evaluation it lifted the judge's agreement with the reference from Pearson
+   0.85 to 0.93 (docs/results.md, 2026-12-25).
 3. The path goes through the task's predicate (data/synth/tasks.py, deformables.py): push and pick and
    place on the object centre, drag_rope on the grasped rope point.
 
@@ -172,16 +176,24 @@ def estimate_path(spec: JudgeSpec, tracks, visible, *, lift: float = 1.2 * task_
     on_table = ray_plane(spec.K, spec.T_CW, tracks[t, ok], X[ok, 2])
     shift = np.median(on_table - X[ok], axis=0)
     rest = spec.key0 + np.array([shift[0], shift[1], 0.0])
-    if t > grasp and spec.ee[t, 2] - spec.ee[grasp, 2] >= lift:
+    lifted = t > grasp and spec.ee[t, 2] - spec.ee[grasp, 2] >= lift
+    if lifted or (t > grasp and spec.task == "drag_rope"):
       move = spec.ee[t] - spec.ee[grasp]
       carry_px = project(spec.K, spec.T_CW, spec.ee[t] + offsets[ok])
       drag_px = project(spec.K, spec.T_CW, X[ok] + np.array([move[0], move[1], 0.0]))
       err_carry = np.median(np.linalg.norm(tracks[t, ok] - carry_px, axis=1))
       err_drag = np.median(np.linalg.norm(tracks[t, ok] - drag_px, axis=1))
       err_rest = np.median(np.linalg.norm(tracks[t, ok] - tracks[0, ok], axis=1))
-      if err_carry < min(err_drag, err_rest):
+      if lifted and err_carry < min(err_drag, err_rest):
         carried[t] = True
         path[t] = spec.key0 + move
+        continue
+      if spec.task == "drag_rope" and err_drag < err_rest:
+        # The grasped rope point is dragged: it follows the effector in the table plane. The drag lifts
+        # the effector 1-4 cm, under `lift`, so the carried test above rarely applies; and the few pixels
+        # of a thin rope track short of the point (the blob lags), so the effector's move is its path.
+        carried[t] = True
+        path[t] = spec.key0 + np.array([move[0], move[1], 0.0])
         continue
     path[t] = rest
   return Verdict(success=None, path=path, carried=carried, tracked=held)

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import scipy.stats
 
+from hydra0_jax.data.synth import deformables
 from hydra0_jax.data.synth import generate
 from hydra0_jax.data.synth import tasks as task_lib
 from hydra0_jax.eval import judge as judge_lib
@@ -215,6 +216,34 @@ def test_the_judge_recovers_a_known_path_from_exact_tracks(carry):
   assert not verdict.carried[~resting & ~lifted].any()
   truth = task_lib.pick_place_success(centre, spec.goal, spec.half_height)
   assert verdict.success == truth == carry  # a slide to the goal is not a pick and place
+
+
+@pytest.mark.parametrize("release", [None, 20])
+def test_the_judge_follows_a_dragged_rope_point_and_stops_where_it_is_let_go(release):
+  # drag_rope: the grasped rope point is pulled 10 cm along the table with the effector 1.5 cm up (under the
+  # carried test's lift), or let go at frame `release` (30% of the way) while the effector goes on.
+  num, radius = 49, 0.01
+  t = np.arange(num)
+  key0 = np.array([0.45, -0.05, radius])
+  ee = np.repeat(key0[None], num, 0)
+  phase = np.clip((t - 14) / 22, 0, 1)
+  ee[:, 1] += 0.1 * phase
+  ee[14:, 2] += 0.015
+  moved = key0 + np.stack([0 * phase, 0.1 * phase, 0 * phase], -1)  # the grasped point, dragged
+  if release is not None:
+    moved[release:] = moved[release]
+  rng = np.random.default_rng(5)
+  offsets = np.concatenate([rng.uniform(-0.015, 0.015, (6, 2)), np.zeros((6, 1))], -1)  # rope pixels near it
+  K, T_CW = _camera()
+  tracks = judge_lib.project(K, T_CW, moved[:, None] + offsets)
+  spec = judge_lib.JudgeSpec(task="drag_rope", goal=np.array([0.45, 0.05]), half_height=radius, key0=key0,
+                             query_uv=tracks[0], points=key0 + offsets, ee=ee, K=K, T_CW=T_CW, size=(160, 120))
+  verdict = judge_lib.judge_tracks(spec, tracks, np.ones(tracks.shape[:2], bool))
+  np.testing.assert_allclose(verdict.path[-1], moved[-1], atol=1e-6)
+  assert verdict.success == deformables.drag_rope_success(moved[:, None], 0, spec.goal) == (release is None)
+  if release is None:
+    assert verdict.carried[15:].all() and not verdict.carried[:15].any()
+    np.testing.assert_allclose(verdict.path, moved, atol=1e-6)
 
 
 def test_spec_json_round_trip_fit_and_errors():

@@ -10,6 +10,8 @@ JAX compilation cache, so the notebook reuses what the README's --command exampl
 
 from __future__ import annotations
 
+import dataclasses
+
 import json
 import os
 import shlex
@@ -279,3 +281,27 @@ def test_policy_evaluation_cli_generates_judges_and_resumes(trained_run, tmp_pat
   assert [p.stat().st_mtime_ns for p in judged] == stamps  # nothing regenerated
   with pytest.raises(ValueError, match="corpus seed 0"):
     policy_eval.main(args + ["--seed", "0"])
+  # --camera all: every fixed camera generated and judged, verdicts combined (rollouts of a two-camera preset
+  # at the tiny run's size; the tiny preset itself has one fixed camera)
+  from hydra0_jax.data.synth import generate as synth  # noqa: PLC0415
+  from hydra0_jax.train import inference  # noqa: PLC0415
+
+  two = dataclasses.replace(synth.get_preset("tiny"), name="tiny_two_cameras", external_cameras=2, wrist=False)
+  root, out2 = str(tmp_path / "two" / "episodes"), str(tmp_path / "two")
+  rollouts = policy_eval.plan_rollouts(["expert", "random"], ["push"], 1, ["arm7"])
+  policy_eval.record(root, rollouts, preset=two, seed=policy_eval.DEFAULT_SEED, progress=False)
+  truth = policy_eval.judge_ground_truth(root, rollouts, camera="all")
+  loaded = inference.load_run(trained_run["workdir"], devices=1)
+  generated = policy_eval.generate_rollouts(root, out2, loaded, rollouts, camera="all", batch=2,
+                                            num_steps=NUM_STEPS, progress=False, write_video=False)
+  for t, g in zip(truth, generated):
+    cams = sorted(policy_eval.rollout_info(root, t["episode_id"])["judge"])
+    assert len(cams) == 2 and t["camera"] == g["camera"] == "all"
+    assert sorted(t["cameras"]) == sorted(g["cameras"]) == cams
+    assert t["judged"] == policy_eval.combine(t["cameras"].values())
+    assert g["generated"] == policy_eval.combine(g["cameras"].values())
+    parts = [json.loads((tmp_path / "two" / "generated" / f"{t['episode_id']}.{cam}.json").read_text()) for cam in cams]
+    assert [p["generated"] for p in parts] == [g["cameras"][cam] for cam in cams]
+    assert g["psnr"] == pytest.approx(np.mean([p["psnr"] for p in parts]))
+  assert policy_eval.combine([None, False]) is False and policy_eval.combine([False, True, None]) is True
+  assert policy_eval.combine([None, None]) is None

@@ -3,7 +3,7 @@ mode", app. "Open-loop policy evaluation"; docs/architecture.md "Open-loop polic
 
   python -m hydra0_jax.eval.policy --out DIR [--checkpoint RUN] [--policies expert,noisy,...]
       [--tasks push,pick_place,drag_rope] [--rollouts 10] [--embodiments arm7] [--preset small]
-      [--seed 1000003] [--camera auto] [--batch 4] [--num-steps N] [--step N] [--workers 2] [--devices N]
+      [--seed 1000003] [--camera auto|all|NAME] [--batch 4] [--num-steps N] [--step N] [--workers 2] [--devices N]
 
 The protocol of the paper (RoboLab: 5 policies x 6 tasks x 10 rollouts; Pearson, Spearman and MAE of the
 replayed against the reference success rates across policy-task pairs):
@@ -34,7 +34,10 @@ replayed against the reference success rates across policy-task pairs):
    part of 4 run.
 
 The camera judged per rollout (`--camera auto`) is the fixed camera that sees the most of the task's
-target at frame 0; the world model generates that camera's stream.
+target at frame 0; the world model generates that camera's stream. `--camera all` generates and judges every
+fixed camera's stream and combines their verdicts (`combine`: success when any decided camera reads it); on
+the recorded rollouts of docs/results.md (2026-12-25) it lifts the judge's accuracy on ground truth from
+0.77 to 0.83 and cuts its MAE from 17 to 11 points, for as many generated videos as there are cameras.
 """
 
 from __future__ import annotations
@@ -193,8 +196,22 @@ def judge_camera(record: dict, camera: str) -> str:
   if camera == "auto":
     return record["best_camera"]
   if camera not in record["judge"]:
-    raise ValueError(f"--camera: expected 'auto' or one of {sorted(record['judge'])}, got {camera!r}")
+    raise ValueError(f"--camera: expected 'auto', 'all' or one of {sorted(record['judge'])}, got {camera!r}")
   return camera
+
+
+def judge_cameras(record: dict, camera: str) -> list[str]:
+  """The cameras judged for `--camera`: 'auto' the one that sees most of the target, 'all' every fixed one."""
+  return sorted(record["judge"]) if camera == "all" else [judge_camera(record, camera)]
+
+
+def combine(verdicts) -> bool | None:
+  """One verdict from several cameras' (`--camera all`): success when any decided camera reads it, failure
+  when every decided one reads failure, undecided when none decided. The judge's errors on ground truth are
+  mostly misses (the object lost behind the arm, a thin rope tracked short), so a view that sees the object
+  reach its goal outweighs one that does not (docs/results.md, 2026-12-25)."""
+  decided = [v for v in verdicts if v is not None]
+  return any(decided) if decided else None
 
 
 def judge_ground_truth(root: str, rollouts: Sequence[Rollout], *, camera: str = "auto") -> list[dict]:
@@ -203,14 +220,32 @@ def judge_ground_truth(root: str, rollouts: Sequence[Rollout], *, camera: str = 
   out = []
   for r in rollouts:
     record = rollout_info(root, r.episode_id)
-    cam = judge_camera(record, camera)
-    episode = layout.read_episode(root, r.episode_id, cameras=[cam], load_extras=False)
-    spec = judge_lib.JudgeSpec.from_json(record["judge"][cam], where=f"{r.episode_id}: judge[{cam}]")
-    verdict = judge_lib.judge_video(spec, episode.cameras[cam].video)
-    out.append(dict(episode_id=r.episode_id, policy=r.policy, task=r.task, camera=cam,
-                    reference=bool(record["reference_success"]), judged=verdict.success,
-                    travel_truth=judge_lib.travel(verdict)))
+    cams = judge_cameras(record, camera)
+    episode = layout.read_episode(root, r.episode_id, cameras=cams, load_extras=False)
+    verdicts = {}
+    for cam in cams:
+      spec = judge_lib.JudgeSpec.from_json(record["judge"][cam], where=f"{r.episode_id}: judge[{cam}]")
+      verdicts[cam] = judge_lib.judge_video(spec, episode.cameras[cam].video)
+    row = dict(episode_id=r.episode_id, policy=r.policy, task=r.task, camera=cams[0] if len(cams) == 1 else "all",
+               reference=bool(record["reference_success"]), judged=combine(v.success for v in verdicts.values()),
+               travel_truth=judge_lib.travel(verdicts[cams[0]]))
+    if len(cams) > 1:
+      row["cameras"] = {cam: v.success for cam, v in verdicts.items()}
+    out.append(row)
   return out
+
+
+def _combined_record(parts: list[dict]) -> dict:
+  """The rollout's record from its cameras' records (one camera: that record)."""
+  if len(parts) == 1:
+    return parts[0]
+  travel = [p["travel_generated"] for p in parts if p.get("travel_generated") is not None]
+  return dict(episode_id=parts[0]["episode_id"], policy=parts[0]["policy"], task=parts[0]["task"], camera="all",
+              reference=parts[0]["reference"], generated=combine(p["generated"] for p in parts),
+              cameras={p["camera"]: p["generated"] for p in parts},
+              travel_generated=parts[0].get("travel_generated") if travel else None,
+              psnr=float(np.mean([p["psnr"] for p in parts])),
+              psnr_still=float(np.mean([p["psnr_still"] for p in parts])), step=parts[0]["step"])
 
 
 # ------------------------------------------------------------------------------------------ generation
@@ -250,18 +285,21 @@ def generate_rollouts(root: str, out: str, loaded, rollouts: Sequence[Rollout], 
   for line, rec in enumerate(records):
     if rec["window_index"] == 0:
       where[(rec["episode_id"], rec["camera"])] = (line, rec)
-  todo, results = [], {}
+  # One record per (rollout, camera): <id>.json with one camera judged, <id>.<camera>.json with several (the
+  # rollout's record then combines them).
+  todo, parts, cameras = [], {}, {}
   for r in rollouts:
-    path = os.path.join(folder, f"{r.episode_id}.json")
-    if os.path.exists(path):
-      results[r.episode_id] = read_json(path)
-      continue
     info = rollout_info(root, r.episode_id)
-    cam = judge_camera(info, camera)
-    if (r.episode_id, cam) not in where:
-      raise ValueError(f"{root}: rollout {r.episode_id} camera {cam}: expected a {c.data.window}-frame window "
-                       f"(the run's data.window), got none: the rollouts are shorter than the model's window")
-    todo.append((r, cam, info, *where[(r.episode_id, cam)]))
+    cams = cameras[r.episode_id] = judge_cameras(info, camera)
+    for cam in cams:
+      path = os.path.join(folder, f"{r.episode_id}.json" if len(cams) == 1 else f"{r.episode_id}.{cam}.json")
+      if os.path.exists(path):
+        parts[(r.episode_id, cam)] = read_json(path)
+        continue
+      if (r.episode_id, cam) not in where:
+        raise ValueError(f"{root}: rollout {r.episode_id} camera {cam}: expected a {c.data.window}-frame window "
+                         f"(the run's data.window), got none: the rollouts are shorter than the model's window")
+      todo.append((r, cam, info, *where[(r.episode_id, cam)]))
   settings = config_lib.make_sample_settings(c, **({"num_steps": int(num_steps)} if num_steps else {}))
   pcfg = config_lib.make_pipeline_config(c, job.codec, job.model, batch_size=1, shuffle=False)
   pcfg = dataclasses.replace(pcfg, codec=None, include_video=True, sampling=sampling.single_mode(
@@ -270,8 +308,8 @@ def generate_rollouts(root: str, out: str, loaded, rollouts: Sequence[Rollout], 
   name = os.path.basename(os.path.normpath(root))
   fn = rollout_lib.make_rollout(job.model, job.codec, settings)
   key = jax.random.key(seed)
-  bar = tqdm(total=len(rollouts), initial=len(rollouts) - len(todo), desc="generate + judge", unit="rollout",
-             disable=not progress)
+  total = sum(len(v) for v in cameras.values())
+  bar = tqdm(total=total, initial=total - len(todo), desc="generate + judge", unit="video", disable=not progress)
   for start in range(0, len(todo), batch):
     group = todo[start:start + batch]
     samples = [pipeline.load_sample(dataset, name, 0, line, rec, 0, pcfg) for _, _, _, line, rec in group]
@@ -295,14 +333,15 @@ def generate_rollouts(root: str, out: str, loaded, rollouts: Sequence[Rollout], 
                     psnr=float(metrics.psnr(generated[k:k + 1, 1:], truth[k:k + 1, 1:], data_range=255.0).mean[0]),
                     psnr_still=float(metrics.psnr(still, truth[k:k + 1, 1:], data_range=255.0).mean[0]),
                     step=int(loaded.step))
+      name = r.episode_id if len(cameras[r.episode_id]) == 1 else f"{r.episode_id}.{cam}"
       if write_video:
-        write_mp4(os.path.join(folder, f"{r.episode_id}.mp4"),
-                  np.concatenate([generated[k], truth[k]], axis=2), float(c.data.fps))
-      write_json(os.path.join(folder, f"{r.episode_id}.json"), record)
-      results[r.episode_id] = record
+        write_mp4(os.path.join(folder, f"{name}.mp4"), np.concatenate([generated[k], truth[k]], axis=2),
+                  float(c.data.fps))
+      write_json(os.path.join(folder, f"{name}.json"), record)
+      parts[(r.episode_id, cam)] = record
       bar.update(1)
   bar.close()
-  return [results[r.episode_id] for r in rollouts]
+  return [_combined_record([parts[(r.episode_id, cam)] for cam in cameras[r.episode_id]]) for r in rollouts]
 
 
 # -------------------------------------------------------------------------------------------------- CLI
@@ -322,7 +361,8 @@ def main(argv=None) -> int:
   parser.add_argument("--preset", default=None,
                       help="corpus preset of the rollouts (default: the run's data.generate_preset, else 'small')")
   parser.add_argument("--seed", type=int, default=DEFAULT_SEED, help="scene seed (not the training corpus')")
-  parser.add_argument("--camera", default="auto")
+  parser.add_argument("--camera", default="auto", help="the judged camera: auto (the one that sees most of the "
+                                                        "target), all (every fixed camera, verdicts combined) or a name")
   parser.add_argument("--batch", type=int, default=4)
   parser.add_argument("--num-steps", type=int, default=None)
   parser.add_argument("--workers", type=int, default=1)
@@ -364,6 +404,8 @@ def main(argv=None) -> int:
     for row, gen in zip(rows, generated):
       row.update(generated=gen["generated"], psnr=gen["psnr"], psnr_still=gen.get("psnr_still"),
                  travel_generated=gen.get("travel_generated"))
+      if "cameras" in gen:
+        row["cameras_generated"] = gen["cameras"]
     still = [r["psnr_still"] for r in rows if r["psnr_still"] is not None]
     report.update(checkpoint=os.path.abspath(args.checkpoint), step=int(loaded.step),
                   world_model=stats.summarise(rows, "generated"), object_travel=stats.travel_summary(rows),

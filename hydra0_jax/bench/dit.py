@@ -1,10 +1,12 @@
-"""`python -m hydra0_jax.bench dit [--configs a,b] [--quick] [--no-torch] [--iters N]`: one DiT evaluation.
+"""`python -m hydra0_jax.bench dit [--configs a,b] [--quick] [--no-torch] [--torch-compile off|on|both] [--iters N]`:
+one DiT evaluation.
 
 The paper's speed protocol (architecture.md §5): bf16, batch 1, one denoising evaluation of `wan2.1-1.3b`
 (21 x 60 x 104 latents -> 21 x 30 x 52 tokens, 480 x 832 through the 8x VAE) and `wan2.2-ti2v-5b` (21 x 30 x 52 latents
 -> 21 x 15 x 26 tokens, the 16x VAE), bidirectional and one 7-latent chunk against a 14-latent KV cache;
 median time after warm-ups, analytic FLOPs, MFU against the card's measured bf16 matmul rate, and the
-same bidirectional shapes through diffusers' `WanTransformer3DModel` (PyTorch, SDPA) in the same run.
+same bidirectional shapes through diffusers' `WanTransformer3DModel` (PyTorch, SDPA) in the same run, eager and
+under `torch.compile` (impl "diffusers_sdpa" / "diffusers_sdpa_compiled").
 
 FLOPs per evaluation (multiply-adds x 2), per block with L query tokens, Lk keys, Lc = 512 text tokens:
 self-attention projections 8 L D^2, scores and values 4 L Lk D, cross-attention 4 L D^2 + 4 Lc D^2 +
@@ -93,8 +95,9 @@ def bench_ours(name, cfg, grid, *, iters: int, rate: float | None) -> list[dict]
   return records
 
 
-def bench_diffusers(name, cfg, grid, *, iters: int, rate: float | None) -> dict | None:
-  """The same bidirectional evaluation through diffusers + PyTorch (SDPA), bf16, on this GPU."""
+def bench_diffusers(name, cfg, grid, *, iters: int, rate: float | None, compiled: bool = False) -> dict | None:
+  """The same bidirectional evaluation through diffusers + PyTorch (SDPA), bf16, on this GPU; `compiled`:
+  the module under `torch.compile` (inductor, default mode; the first warm-up call compiles)."""
   try:
     import torch
     from diffusers import WanTransformer3DModel
@@ -108,6 +111,7 @@ def bench_diffusers(name, cfg, grid, *, iters: int, rate: float | None) -> dict 
       in_channels=cfg.in_channels, out_channels=cfg.out_channels, text_dim=cfg.text_dim,
       freq_dim=cfg.freq_dim, ffn_dim=cfg.ffn_dim, num_layers=cfg.num_layers, cross_attn_norm=cfg.cross_attn_norm,
       qk_norm="rms_norm_across_heads", eps=cfg.eps).to("cuda", torch.bfloat16).eval()
+  forward = torch.compile(model) if compiled else model
   x = torch.randn(1, cfg.in_channels, frames, h, w, device="cuda", dtype=torch.bfloat16)
   t = torch.full((1,), 500.0, device="cuda")
   ctx = torch.randn(1, cfg.text_len, cfg.text_dim, device="cuda", dtype=torch.bfloat16)
@@ -116,15 +120,15 @@ def bench_diffusers(name, cfg, grid, *, iters: int, rate: float | None) -> dict 
     for i in range(3 + iters):
       torch.cuda.synchronize()
       t0 = time.perf_counter()
-      model(hidden_states=x, timestep=t, encoder_hidden_states=ctx, return_dict=False)
+      forward(hidden_states=x, timestep=t, encoder_hidden_states=ctx, return_dict=False)
       torch.cuda.synchronize()
       if i >= 3:
         samples.append(time.perf_counter() - t0)
   timing = {"median_s": float(np.median(samples)), "min_s": min(samples), "max_s": max(samples), "iters": iters}
-  del model
+  del model, forward
   torch.cuda.empty_cache()
   return _record(name, cfg, "bidirectional", grid, timing, dit_flops(cfg, frames, h, w), rate,
-                 impl="diffusers_sdpa")
+                 impl="diffusers_sdpa_compiled" if compiled else "diffusers_sdpa")
 
 
 def _record(name, cfg, mode, grid, timing, flops, rate, *, impl):
@@ -140,6 +144,8 @@ def run(argv: list[str] | None = None) -> list[dict]:
   parser.add_argument("--configs", default="wan2.1-1.3b,wan2.2-ti2v-5b")
   parser.add_argument("--quick", action="store_true", help="the tiny config on CPU (smoke run)")
   parser.add_argument("--no-torch", action="store_true", help="skip the diffusers comparison")
+  parser.add_argument("--torch-compile", choices=("off", "on", "both"), default="both",
+                      help="diffusers eager, under torch.compile, or both (issue 14: the speed table against both)")
   parser.add_argument("--iters", type=int, default=5)
   args = parser.parse_args(argv or [])
   names = ["tiny"] if args.quick else [n.strip() for n in args.configs.split(",") if n.strip()]
@@ -158,9 +164,13 @@ def run(argv: list[str] | None = None) -> list[dict]:
     if not args.quick:
       cfg = dataclasses.replace(cfg, param_dtype="bfloat16", dtype="bfloat16")
     # One failing measurement (e.g. an attention backend a card lacks) must not lose the others.
-    for what, fn in (("hydra0_jax", lambda: bench_ours(name, cfg, LATENT_GRIDS[name], iters=args.iters, rate=rate)),
-                     ("diffusers_sdpa", None if args.no_torch else
-                      lambda: [bench_diffusers(name, cfg, LATENT_GRIDS[name], iters=args.iters, rate=rate)])):
+    torch_runs = [] if args.no_torch else [c == "on" for c in
+                                             {"off": ("off",), "on": ("on",), "both": ("off", "on")}[args.torch_compile]]
+    measurements = [("hydra0_jax", lambda: bench_ours(name, cfg, LATENT_GRIDS[name], iters=args.iters, rate=rate))]
+    measurements += [("diffusers_sdpa_compiled" if c else "diffusers_sdpa",
+                      lambda c=c: [bench_diffusers(name, cfg, LATENT_GRIDS[name], iters=args.iters, rate=rate,
+                                                   compiled=c)]) for c in torch_runs]
+    for what, fn in measurements:
       if fn is None:
         continue
       try:

@@ -15,7 +15,9 @@ chunks are decoded after the rollout inside the same program, the same work as d
 One JSON line per mode (bench/common): median_s, latent and video frames per second, chunk_s (the chunked
 rows), the DiT's analytic FLOPs per clip (`sample_flops`: the visible keys only) and their rate, MFU against the
 datasheet bf16 peak (null on CPU), peak_device_bytes (null on CPU), compiled_bytes. `--warmup 1 --iters 1`
-gives a first figure of the slow rows (the 50-step teachers at TI2V-5B) within one short call.
+gives a first figure of the slow rows (the 50-step teachers at TI2V-5B) within one short call. `--frames 61`
+is the paper's 241-frame clip under the 24-latent cap (9 chunks, the last generated whole and cut): its
+chunk_s and peak_device_bytes against the 21-latent row show whether time per chunk and memory stay flat.
 """
 
 from __future__ import annotations
@@ -60,12 +62,11 @@ def _parse(argv):
   args = parser.parse_args(argv)
   if args.config not in configs.CONFIGS:
     raise SystemExit(f"bench rollout: --config expected one of {sorted(configs.CONFIGS)}, got {args.config!r}")
+  if args.frames < 1:
+    raise SystemExit(f"bench rollout: --frames expected at least 1 latent frame, got {args.frames}")
   modes = tuple(split_csv(args.modes))
   if not modes or any(m not in MODES for m in modes):
     raise SystemExit(f"bench rollout: --modes expected a comma list of {MODES}, got {args.modes!r}")
-  if any(m != "bidirectional" for m in modes) and args.frames % args.chunk_frames:
-    raise SystemExit(f"bench rollout: --frames expected a multiple of --chunk-frames = {args.chunk_frames}, "
-                     f"got {args.frames}")
   overrides = {}
   for item in args.set:
     name, _, value = item.partition("=")
@@ -80,15 +81,17 @@ def sample_flops(cfg, frames: int, h: int, w: int, steps: int, *, chunk_frames: 
   """Analytic model FLOPs of one clip's DiT calls (bench.dit.dit_flops; the VAE not counted).
 
   Bidirectional (`chunk_frames` None): `steps` calls over the whole window. Causal: per chunk c, `steps`
-  denoising calls and one recache of its `chunk_frames` frames, attending to the keys they see: the clean
-  history (min(c * chunk_frames, max_frames) frames: sink + recent window) and the chunk itself. Masked-out
-  cache slots that a dense kernel still computes are not counted (they are not the model's work)."""
+  denoising calls and one recache of its `chunk_frames` frames, attending to the keys they see:
+  min((c + 1) * chunk_frames, max_frames) frames, the cache's sink, its recent window and the chunk itself
+  (`kv_cache.visible_length`). Masked-out cache slots that a dense kernel still computes are not counted
+  (they are not the model's work). A clip that is not a whole number of chunks is generated with its last
+  chunk whole (`causal/rollout.py`): that chunk is counted whole, as it is computed."""
   if chunk_frames is None:
     return steps * dit_flops(cfg, frames, h, w)
-  cap = max_frames or max(frames, 2 * chunk_frames)
-  return float(sum((steps + 1) * dit_flops(cfg, chunk_frames, h, w,
-                                           key_frames=min(c * chunk_frames, cap) + chunk_frames)
-                   for c in range(frames // chunk_frames)))
+  chunks = -(-frames // chunk_frames)
+  cap = max_frames or max(chunks * chunk_frames, 2 * chunk_frames)
+  return float(sum((steps + 1) * dit_flops(cfg, chunk_frames, h, w, key_frames=min((c + 1) * chunk_frames, cap))
+                   for c in range(chunks)))
 
 
 def _decoder(args, cfg, dtype):
@@ -147,7 +150,8 @@ def run(argv) -> list[dict]:
                   tokens=k * (h // cfg.patch[1]) * (w // cfg.patch[2]), **causal)
     if causal:
       config["vae"] = args.vae if vcfg is not None else None
-    per_chunk = {"chunk_s": timing["median_s"] / (k // args.chunk_frames)} if causal else {}
+    # A clip that is not whole chunks (241 frames: 61 latents) runs its last chunk whole (causal/rollout.py).
+    per_chunk = {"chunk_s": timing["median_s"] / -(-k // args.chunk_frames)} if causal else {}
     flops = sample_flops(cfg, k, h, w, steps, **causal)
     peak = datasheet_peak()
     records.append(emit("rollout.sample_latents", config, timing, latent_frames_per_s=b * k / timing["median_s"],

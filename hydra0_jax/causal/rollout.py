@@ -13,6 +13,9 @@ paper: 21 latent frames = 3 chunks). One `jax.lax.scan` over the chunks carries 
   the motion condition C_motion = (M, g) (or the native actions) is computed once in full-window
   coordinates from the first latent frame and sliced at each chunk's absolute frame offset; RoPE
   positions are absolute (`frame_offset = c * chunk_frames`), so the cache ring needs no re-rotation.
+  A clip of K latent frames that is not a whole number of chunks (241 video frames = 61 latents) is generated
+  with its last chunk whole, the extra frames conditioned as the last one, and cut to K: causality makes
+  the kept frames exactly those of the longer rollout.
 
 The distilled student (`distill/`, paper §2.3 "Few-step distillation") samples each chunk with the
 re-noising sampler (`settings.sampler = "renoise"`, 4 steps). Its self-forcing training rollout is this
@@ -39,9 +42,8 @@ from hydra0_jax.models import dit, world
 def _check(model: world.WorldModel, settings, num_frames: int):
   if settings.chunk_frames is None:
     raise ValueError("settings.chunk_frames: expected the causal model's chunk in latent frames, got None")
-  if num_frames % settings.chunk_frames:
-    raise ValueError(f"num_frames: expected a multiple of chunk_frames = {settings.chunk_frames} latent frames, "
-                     f"got {num_frames}")
+  if num_frames < 1:
+    raise ValueError(f"num_frames: expected at least one latent frame, got {num_frames}")
   if model.backbone.experts:
     raise ValueError(f"model.backbone: the causal rollout runs one single-expert network (the paper's causal "
                      f"model is of the TI2V-5B family, §2.3), got the two-expert backbone {model.backbone.experts} "
@@ -65,10 +67,11 @@ def sample_latents(model: world.WorldModel, settings, params, first_latent, cond
   first = jnp.asarray(first_latent, jnp.float32)
   b, h, w, c = first.shape
   cf = settings.chunk_frames
-  num_chunks = num_frames // cf
+  num_chunks = -(-num_frames // cf)
+  padded = num_chunks * cf  # a clip that is not whole chunks: its last chunk is generated whole, then cut
   _, ph, pw = cfg.patch
   # No cap: a cache of the whole window (at least the sink and one more chunk, as the cache requires).
-  max_frames = settings.max_frames or max(num_frames, 2 * cf)
+  max_frames = settings.max_frames or max(padded, 2 * cf)
   cache = dit.init_cache(cfg, b, tokens_per_frame=(h // ph) * (w // pw), chunk_frames=cf, max_frames=max_frames)
   dtype = cfg.compute_dtype
   ctx = jnp.asarray(context).astype(dtype)
@@ -82,6 +85,11 @@ def sample_latents(model: world.WorldModel, settings, params, first_latent, cond
   noise = jax.random.normal(key, (num_chunks, b, cf, h, w, c), jnp.float32)
   frame_in_chunk = jnp.arange(cf)
   cond = world.window_condition(model, cond)  # then sliced at each chunk's absolute offset
+  if padded != num_frames:
+    # The last chunk's extra frames take the last frame's condition. Attention is causal, so they change
+    # none of the kept frames: those are the first num_frames of a padded-length rollout.
+    cond = jax.tree.map(lambda a: jnp.pad(a, [(0, 0), (0, padded - num_frames)] + [(0, 0)] * (a.ndim - 2),
+                                          mode="edge"), cond)
   # The self-forcing rollout: earlier steps and the recache run on gradient-stopped parameters.
   frozen_params = params if exit_step is None else jax.lax.stop_gradient(params)
 
@@ -107,4 +115,4 @@ def sample_latents(model: world.WorldModel, settings, params, first_latent, cond
     return cache, x0
 
   _, chunks = jax.lax.scan(chunk_step, cache, (jnp.arange(num_chunks), noise, chunk_keys))
-  return jnp.moveaxis(chunks, 0, 1).reshape(b, num_frames, h, w, c)
+  return jnp.moveaxis(chunks, 0, 1).reshape(b, padded, h, w, c)[:, :num_frames]

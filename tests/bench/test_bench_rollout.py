@@ -3,6 +3,7 @@ student), and its argument checks."""
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from hydra0_jax.bench import rollout as bench_rollout
@@ -55,9 +56,19 @@ def test_sample_flops_count_every_call_and_the_visible_keys():
   cfg = dataclasses.replace(configs.CONFIGS["tiny"], num_layers=2)
   # Bidirectional: one full-window call per step.
   assert bench_rollout.sample_flops(cfg, 6, 4, 4, 3) == pytest.approx(3 * dit_flops(cfg, 6, 4, 4))
-  # Causal, 3 chunks of 2, a cap of 2 history frames: (steps + 1) calls per chunk, history 0, 2, 2 (capped).
-  want = sum(4 * dit_flops(cfg, 2, 4, 4, key_frames=hist + 2) for hist in (0, 2, 2))
-  assert bench_rollout.sample_flops(cfg, 6, 4, 4, 3, chunk_frames=2, max_frames=2) == pytest.approx(want)
+  # Causal, 3 chunks of 2 under a cap of 4 frames: (steps + 1) calls per chunk over the keys the cache holds
+  # for it (kv_cache.visible_length, counted here from the cache itself): 2, 4, 4 frames.
+  from hydra0_jax.models import kv_cache
+
+  cache, visible = kv_cache.init_cache(1, 1, 2, tokens_per_frame=1, chunk_frames=2, max_frames=4), []
+  for c in range(3):
+    cache = kv_cache.write_chunk(cache, np.ones((1, 2, 1, 2)), np.ones((1, 2, 1, 2)), c)
+    visible.append(int(kv_cache.visible_length(cache, c)))
+  assert visible == [2, 4, 4]
+  want = sum(4 * dit_flops(cfg, 2, 4, 4, key_frames=keys) for keys in visible)
+  assert bench_rollout.sample_flops(cfg, 6, 4, 4, 3, chunk_frames=2, max_frames=4) == pytest.approx(want)
+  # 5 frames: the last chunk is generated (and counted) whole
+  assert bench_rollout.sample_flops(cfg, 5, 4, 4, 3, chunk_frames=2, max_frames=4) == pytest.approx(want)
   # One chunk attending to itself only is the bidirectional call over that chunk, plus the recache.
   assert bench_rollout.sample_flops(cfg, 2, 4, 4, 3, chunk_frames=2, max_frames=8) == pytest.approx(
       4 * dit_flops(cfg, 2, 4, 4))
@@ -68,8 +79,8 @@ def test_sample_flops_count_every_call_and_the_visible_keys():
 def test_bad_arguments_are_named():
   with pytest.raises(SystemExit, match="--config expected one of"):
     bench_rollout.run(["--config", "wan9"])
-  with pytest.raises(SystemExit, match="--frames expected a multiple of --chunk-frames = 7, got 20"):
-    bench_rollout.run(["--config", "tiny", "--frames", "20"])
+  with pytest.raises(SystemExit, match="--frames expected at least 1 latent frame, got 0"):
+    bench_rollout.run(["--config", "tiny", "--frames", "0"])
   with pytest.raises(SystemExit, match=r"--set expected FIELD=INT with FIELD a DiTConfig field, got 'layers=2'"):
     bench_rollout.run(["--config", "tiny", "--set", "layers=2"])
   with pytest.raises(SystemExit, match="two experts"):

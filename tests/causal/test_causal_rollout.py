@@ -82,14 +82,29 @@ def test_a_later_condition_never_changes_an_earlier_chunk():
   assert not np.allclose(runs[0][:, 2 * CHUNK:], runs[1][:, 2 * CHUNK:], atol=1e-4)
 
 
+def test_a_clip_of_part_of_a_chunk_is_the_start_of_the_whole_chunks_rollout():
+  # K - 1 frames (the last chunk one frame short): generated as K frames with the last frame's condition held
+  # for the extra one, then cut; the independent run samples K frames from that padded condition itself.
+  model = tiny_model("side_input")
+  params = live_params(model, seed=2)
+  first, batch, context = tiny_inputs(seed=4)
+  cond = window_cond(model, first, batch)
+  short = jax.tree.map(lambda a: a[:, :K - 1], cond)
+  padded = jax.tree.map(lambda a: np.concatenate([np.asarray(a), np.asarray(a)[:, -1:]], axis=1), short)
+  key = jax.random.key(5)
+  got = causal.sample_latents(model, SETTINGS, params, first, short, context, key, num_frames=K - 1)
+  whole = causal.sample_latents(model, SETTINGS, params, first, padded, context, key, num_frames=K)
+  assert got.shape == (2, K - 1, 4, 4, C)
+  np.testing.assert_allclose(np.asarray(got), np.asarray(whole)[:, :K - 1], rtol=1e-6, atol=1e-6)
+
+
 def test_bad_settings_name_the_field():
   model = tiny_model("side_input")
   params = live_params(model)
   first, batch, context = tiny_inputs()
   cond = window_cond(model, first, batch)
-  with pytest.raises(ValueError, match=r"num_frames: expected a multiple of chunk_frames = 3 latent frames, got 8"):
-    causal.sample_latents(model, dataclasses.replace(SETTINGS, chunk_frames=3), params, first, cond, context,
-                          jax.random.key(0), num_frames=K)
+  with pytest.raises(ValueError, match=r"num_frames: expected at least one latent frame, got 0"):
+    causal.sample_latents(model, SETTINGS, params, first, cond, context, jax.random.key(0), num_frames=0)
   with pytest.raises(ValueError, match=r"guidance: the causal rollout samples without guidance"):
     dataclasses.replace(SETTINGS, guidance=3.0)
   with pytest.raises(ValueError, match=r"max_frames: expected >= 2 \* chunk_frames = 14"):

@@ -11,7 +11,8 @@ taken under an attention pattern the models were not trained with):
 
 One iteration of `make_distill_step` (one batch: first frame, motion condition, text):
 
-  1. every `critic_updates`-th iteration (5: DMD2's two time-scale rule), the generator update:
+  1. every `critic_updates`-th iteration (5: DMD2's two time-scale rule) after the first `critic_warmup`
+     (critic-only) iterations, the generator update:
      self-forcing rollout y = G(noise) chunk by chunk through the KV cache, each chunk stopping at the
      clean estimate of a random denoising step s (one s per rollout; steps before s and the recache run on
      gradient-stopped parameters: no gradient crosses the cache into earlier chunks);
@@ -59,14 +60,20 @@ EXIT_STEPS = ("random", "last")
 class DMDConfig:
   """critic_updates: critic updates per generator update (5). score_t_range: the timesteps of the score
   noise and of the critic's loss (DMD2: [0.02, 0.98] of 1000). exit_step: "random" (self-forcing: a uniform
-  denoising step per rollout) or "last" (always the full 4-step sample)."""
+  denoising step per rollout) or "last" (always the full 4-step sample). critic_warmup: iterations at the
+  start that update the critic alone, so that the fake score has learnt the student's samples before the
+  first distribution-matching direction is taken (0: none; the critic starts as the teacher, whose view of
+  the student's few-step samples is the real score's, and their difference is then noise)."""
   critic_updates: int = 5
   score_t_range: tuple[float, float] = (20.0, 980.0)
   exit_step: str = "random"
+  critic_warmup: int = 0
 
   def __post_init__(self):
     if not is_int(self.critic_updates) or self.critic_updates < 1:
       raise ValueError(f"DMDConfig.critic_updates: expected an integer >= 1, got {self.critic_updates!r}")
+    if not is_int(self.critic_warmup) or self.critic_warmup < 0:
+      raise ValueError(f"DMDConfig.critic_warmup: expected an integer >= 0, got {self.critic_warmup!r}")
     if self.exit_step not in EXIT_STEPS:
       raise ValueError(f"DMDConfig.exit_step: expected one of {EXIT_STEPS}, got {self.exit_step!r}")
     lo, hi = (float(v) for v in self.score_t_range)
@@ -184,6 +191,14 @@ def _exit(dmd: DMDConfig, settings, key):
   return jax.random.randint(key, (), 0, settings.num_steps, jnp.int32)
 
 
+def generator_schedule(step, ratio: int, warmup: int = 0):
+  """(whether iteration `step` makes a generator update, the generator updates made before it): after
+  `warmup` critic-only iterations, iterations warmup, warmup + ratio, warmup + 2 ratio, ... update the student
+  (works on ints and traced int32)."""
+  after = step - warmup
+  return (after >= 0) & (after % ratio == 0), jnp.maximum(after, 0) // ratio
+
+
 def make_distill_step(model: world.WorldModel, objective: objective_lib.Objective, settings, dmd: DMDConfig,
                       student_tx: optax.GradientTransformation, critic_tx: optax.GradientTransformation,
                       optim: step_lib.OptimConfig, *, num_datasets: int = 1, codec=None):
@@ -198,7 +213,7 @@ def make_distill_step(model: world.WorldModel, objective: objective_lib.Objectiv
   check_stage(objective, settings)
   scores = score_objective(objective, dmd)
   lr_schedule = step_lib.learning_rate_schedule(optim)
-  ratio = int(dmd.critic_updates)
+  ratio, warmup = int(dmd.critic_updates), int(dmd.critic_warmup)
 
   def distill_step(state: dict, frozen: nnx.State, batch: Mapping[str, jax.Array]):
     rng, k_gen, k_critic = jax.random.split(state["rng"], 3)
@@ -208,7 +223,7 @@ def make_distill_step(model: world.WorldModel, objective: objective_lib.Objectiv
     cond = world.conditions(model, latents, {**batch, "pristine": pristine})
     context = jnp.asarray(batch["context"])
     real = step_lib.merge_params(state["real"], frozen)
-    student_updates = state["step"] // ratio  # updates made before this iteration's
+    updating, student_updates = generator_schedule(state["step"], ratio, warmup)
 
     def generator_update(_):
       k_roll, k_exit, k_score = jax.random.split(k_gen, 3)
@@ -238,7 +253,7 @@ def make_distill_step(model: world.WorldModel, objective: objective_lib.Objectiv
           "generator_updates": zero, "dmd_loss": zero, "generator_grad_norm": zero, "dmd_direction": zero,
           "dmd_normaliser": zero, "generator_finite": jnp.bool_(True)}
 
-    (params, opt_state, ema), gen = jax.lax.cond(state["step"] % ratio == 0, generator_update, no_update, None)
+    (params, opt_state, ema), gen = jax.lax.cond(updating, generator_update, no_update, None)
 
     # The critic on a fresh sample of the (updated) student: no gradient reaches the student.
     k_roll, k_exit, k_loss = jax.random.split(k_critic, 3)

@@ -144,6 +144,7 @@ def base_config() -> ml_collections.ConfigDict:
   c.distill = ml_collections.ConfigDict()
   c.distill.num_steps = 4  # denoising steps per chunk of the student
   c.distill.critic_updates = 5  # critic updates per generator update (DMD2's two time-scale rule)
+  c.distill.critic_warmup = 0  # iterations at the start that train the critic alone (distill/dmd.py)
   c.distill.exit_step = "random"  # random (self-forcing) | last
   c.distill.score_t_min, c.distill.score_t_max = 20.0, 980.0  # score-noise and critic timesteps
   c.distill.critic_learning_rate = 2e-5
@@ -392,6 +393,7 @@ def make_dmd(c: ml_collections.ConfigDict):
 
   d = c.distill
   return DMDConfig(critic_updates=int(d.critic_updates), exit_step=str(d.exit_step),
+                   critic_warmup=int(d.get("critic_warmup", 0)),
                    score_t_range=(float(d.score_t_min), float(d.score_t_max)))
 
 

@@ -211,6 +211,16 @@ def test_bad_distillation_settings_name_the_field(tmp_path):
 
   with pytest.raises(ValueError, match=r"DMDConfig.critic_updates: expected an integer >= 1, got 0"):
     dmd.DMDConfig(critic_updates=0)
+  with pytest.raises(ValueError, match=r"DMDConfig.critic_warmup: expected an integer >= 0, got -1"):
+    dmd.DMDConfig(critic_warmup=-1)
+  # The generator's iterations: none in the critic-only warm-up, then one every critic_updates iterations,
+  # counted from the end of the warm-up (the student's learning-rate schedule and EMA warm-up read the count).
+  for ratio, warmup in ((5, 0), (5, 12), (1, 3)):
+    steps = jnp.arange(40)
+    updating, before = dmd.generator_schedule(steps, ratio, warmup)
+    want = [s for s in range(40) if s >= warmup and (s - warmup) % ratio == 0]
+    assert np.flatnonzero(np.asarray(updating)).tolist() == want
+    assert [int(before[s]) for s in want] == list(range(len(want)))
   with pytest.raises(ValueError, match=r"DMDConfig.exit_step: expected one of \('random', 'last'\)"):
     dmd.DMDConfig(exit_step="first")
   with pytest.raises(ValueError, match=r"DMDConfig.score_t_range: expected 0 <= lo < hi <= 1000"):

@@ -164,8 +164,7 @@ def run(argv: list[str] | None = None) -> list[dict]:
     if not args.quick:
       cfg = dataclasses.replace(cfg, param_dtype="bfloat16", dtype="bfloat16")
     # One failing measurement (e.g. an attention backend a card lacks) must not lose the others.
-    torch_runs = [] if args.no_torch else [c == "on" for c in
-                                             {"off": ("off",), "on": ("on",), "both": ("off", "on")}[args.torch_compile]]
+    torch_runs = [] if args.no_torch else {"off": [False], "on": [True], "both": [False, True]}[args.torch_compile]
     measurements = [("hydra0_jax", lambda: bench_ours(name, cfg, LATENT_GRIDS[name], iters=args.iters, rate=rate))]
     measurements += [("diffusers_sdpa_compiled" if c else "diffusers_sdpa",
                       lambda c=c: [bench_diffusers(name, cfg, LATENT_GRIDS[name], iters=args.iters, rate=rate,

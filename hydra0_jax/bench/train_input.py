@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import statistics
 import sys
 import time
@@ -91,8 +92,6 @@ def run(argv: list[str] | None = None) -> dict:
 
 
 def _cpus() -> int:
-  import os  # noqa: PLC0415
-
   return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
 
 

@@ -239,11 +239,10 @@ def _combined_record(parts: list[dict]) -> dict:
   """The rollout's record from its cameras' records (one camera: that record)."""
   if len(parts) == 1:
     return parts[0]
-  travel = [p["travel_generated"] for p in parts if p.get("travel_generated") is not None]
+  # The travel is the first camera's, as the ground truth's `travel_truth` (judge_ground_truth).
   return dict(episode_id=parts[0]["episode_id"], policy=parts[0]["policy"], task=parts[0]["task"], camera="all",
               reference=parts[0]["reference"], generated=combine(p["generated"] for p in parts),
-              cameras={p["camera"]: p["generated"] for p in parts},
-              travel_generated=parts[0].get("travel_generated") if travel else None,
+              cameras={p["camera"]: p["generated"] for p in parts}, travel_generated=parts[0].get("travel_generated"),
               psnr=float(np.mean([p["psnr"] for p in parts])),
               psnr_still=float(np.mean([p["psnr_still"] for p in parts])), step=parts[0]["step"])
 
@@ -333,11 +332,11 @@ def generate_rollouts(root: str, out: str, loaded, rollouts: Sequence[Rollout], 
                     psnr=float(metrics.psnr(generated[k:k + 1, 1:], truth[k:k + 1, 1:], data_range=255.0).mean[0]),
                     psnr_still=float(metrics.psnr(still, truth[k:k + 1, 1:], data_range=255.0).mean[0]),
                     step=int(loaded.step))
-      name = r.episode_id if len(cameras[r.episode_id]) == 1 else f"{r.episode_id}.{cam}"
+      stem = r.episode_id if len(cameras[r.episode_id]) == 1 else f"{r.episode_id}.{cam}"
       if write_video:
-        write_mp4(os.path.join(folder, f"{name}.mp4"), np.concatenate([generated[k], truth[k]], axis=2),
+        write_mp4(os.path.join(folder, f"{stem}.mp4"), np.concatenate([generated[k], truth[k]], axis=2),
                   float(c.data.fps))
-      write_json(os.path.join(folder, f"{name}.json"), record)
+      write_json(os.path.join(folder, f"{stem}.json"), record)
       parts[(r.episode_id, cam)] = record
       bar.update(1)
   bar.close()

@@ -172,3 +172,26 @@ class DevicePrefetch:
     while not self._queue.empty():
       self._queue.get_nowait()
     self._thread.join(timeout=10)
+
+
+class _Inline:
+  """`data.device_prefetch = 0`: each step's inputs are made on the loop's thread when it asks for them."""
+
+  def __init__(self, iterator, to_device):
+    self._iterator, self._to_device = iterator, to_device
+
+  def __next__(self):
+    return self._to_device(next(self._iterator))
+
+  def get_state(self):
+    return self._iterator.get_state()
+
+  def close(self) -> None:
+    """Nothing runs in the background."""
+
+
+def step_inputs(iterator, to_device, prefetch: int):
+  """The training loop's inputs: `next()` gives `to_device(batch)`, `get_state()` the pipeline state after the
+  last one handed out, `close()` stops any background work; `prefetch` > 0 batches ahead on a thread
+  (`DevicePrefetch`), 0 on the caller's thread."""
+  return DevicePrefetch(iterator, to_device, prefetch) if prefetch else _Inline(iterator, to_device)

@@ -69,22 +69,6 @@ def _log0(*args):
     print(*args, flush=True)
 
 
-class _Inline:
-  """`data.device_prefetch = 0`: each step's inputs are made on the loop's thread when it asks for them."""
-
-  def __init__(self, iterator, to_device):
-    self._iterator, self._to_device = iterator, to_device
-
-  def __next__(self):
-    return self._to_device(next(self._iterator))
-
-  def get_state(self):
-    return self._iterator.get_state()
-
-  def close(self):
-    pass
-
-
 def build_job(c, *, inputs: bool = True) -> Job:
   """Phases 1 and 3: mesh, model, optimizer (no data, no parameters yet); `inputs=False` leaves out the
   codec and text encoder (callers that feed latents and context, e.g. bench train_step)."""
@@ -370,9 +354,8 @@ def run(c) -> dict:
     arrays, info = data_lib.model_inputs(host_batch, job.text_encoder)
     return parallel.global_batch_from_local(arrays, job.mesh, job.rules), info
 
-  prefetch = int(c.data.get("device_prefetch", 0))
   # Step 7 reads (device batch, host info) from `inputs`; checkpoints take `inputs.get_state()`.
-  inputs = data_lib.DevicePrefetch(iterator, to_device, prefetch) if prefetch else _Inline(iterator, to_device)
+  inputs = data_lib.step_inputs(iterator, to_device, int(c.data.get("device_prefetch", 0)))
   deadline = _deadline(c, time.time())
   try:
     while step < total:

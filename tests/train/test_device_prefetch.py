@@ -67,3 +67,16 @@ def test_a_finite_pipeline_ends_with_stop_iteration_and_size_is_checked():
     prefetch.close()
   with pytest.raises(ValueError, match="data.device_prefetch"):
     DevicePrefetch(Counting(), lambda b: b, size=0)
+
+
+def test_without_prefetch_the_inputs_are_made_on_the_callers_thread_with_the_same_state():
+  from hydra0_jax.train.data import step_inputs
+
+  source = Counting()
+  inline = step_inputs(source, lambda b: ("on device", b), 0)
+  assert [next(inline) for _ in range(3)] == [("on device", i) for i in range(3)]
+  assert inline.get_state() == {"position": 3} and source.thread_names == {threading.current_thread().name}
+  inline.close()
+  threaded = step_inputs(Counting(), lambda b: b, 2)
+  assert isinstance(threaded, DevicePrefetch)
+  threaded.close()

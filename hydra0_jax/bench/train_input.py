@@ -1,4 +1,4 @@
-"""`python -m hydra0_jax.bench train_input --config configs/NAME.py [--config.k=v ...] [--batches N]`.
+"""`python -m hydra0_jax.bench train_input --config configs/NAME.py [--config.k=v ...] [--batches N] [--pipeline-only]`.
 
 The training loop's input path alone, as `python -m hydra0_jax.train` runs it (train/loop.py step 7): the
 config's own pipeline (`make_pipeline_config`: its reader threads, prefetch, window cache and collating
@@ -40,6 +40,9 @@ def _stats(samples: list[float]) -> dict:
 def run(argv: list[str] | None = None) -> dict:
   parser = argparse.ArgumentParser(prog="python -m hydra0_jax.bench train_input")
   parser.add_argument("--batches", type=int, default=20, help="timed batches")
+  parser.add_argument("--pipeline-only", action="store_true",
+                      help="time only the wait for the next collated batch (no host inputs, no transfer): what "
+                           "the reader threads and the collating thread deliver when nothing else runs")
   parser.add_argument("--warm-epochs", type=float, default=1.0,
                       help="passes over the training windows before timing (fills the window cache)")
   args, config_argv = parser.parse_known_args(argv or [])
@@ -71,9 +74,11 @@ def run(argv: list[str] | None = None) -> dict:
     t0 = time.perf_counter()
     batch = next(iterator)
     t1 = time.perf_counter()
-    arrays, _ = data_lib.model_inputs(batch, job.text_encoder)
+    if not args.pipeline_only:
+      arrays, _ = data_lib.model_inputs(batch, job.text_encoder)
     t2 = time.perf_counter()
-    jax.block_until_ready(parallel.global_batch_from_local(arrays, job.mesh, job.rules))
+    if not args.pipeline_only:
+      jax.block_until_ready(parallel.global_batch_from_local(arrays, job.mesh, job.rules))
     t3 = time.perf_counter()
     waits.append(t1 - t0)
     hosts.append(t2 - t1)
@@ -83,7 +88,7 @@ def run(argv: list[str] | None = None) -> dict:
   config = dict(args=list(config_argv), roots=list(c.data.roots), batch=int(c.data.batch_size),
                 local_batch=local_batch, threads=int(c.data.num_threads), prefetch=int(c.data.prefetch),
                 batch_prefetch=int(c.data.batch_prefetch), cache_gb=float(c.data.cache_gb), windows=windows,
-                warm_batches=warm, host_cpus=_cpus())
+                warm_batches=warm, host_cpus=_cpus(), pipeline_only=bool(args.pipeline_only))
   batch_bytes = int(sum(np.asarray(v).nbytes for v in arrays.values()))
   return emit("train.input", config, dict(_stats(totals), iters=args.batches), card=card(),
               next_batch=_stats(waits), host_inputs=_stats(hosts), device_put=_stats(puts),

@@ -121,6 +121,13 @@ def on_host():
 
 def sample_key(seed: int, dataset: int, epoch: int, record: int) -> jax.Array:
   """The typed key of one sample: (seed, dataset position in the mixture, epoch, line in the index)."""
+  return _sample_key(*(np.uint32(v) if 0 <= v < 2**32 else v for v in (seed, dataset, epoch, record)))
+
+
+@jax.jit
+def _sample_key(seed, dataset, epoch, record):
+  # One dispatch instead of four: eagerly, the key and its three fold-ins held the reader threads' GIL for
+  # 3-7 ms a sample, which capped `small_flow`'s input at about 100 samples/s (docs/perf.md, 2026-12-25).
   key = jax.random.key(seed)
   for value in (dataset, epoch, record):
     key = jax.random.fold_in(key, value)

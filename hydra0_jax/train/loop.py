@@ -235,13 +235,17 @@ def _metadata(job: Job, frozen_fingerprint: dict | None) -> dict:
           "frozen_fingerprint": frozen_fingerprint}
 
 
-def _interval_scalars(history: list[dict], elapsed: float, batch_size: int) -> dict:
-  """Means over the log interval (losses per flow mode and per dataset weighted by their counts)."""
+def _interval_scalars(history: list[dict], elapsed: float, batch_size: int, input_wait: float = 0.0) -> dict:
+  """Means over the log interval (losses per flow mode and per dataset weighted by their counts).
+  `input_wait_frac`: the share of the interval the loop's thread spent waiting for its next inputs. Steps
+  are dispatched asynchronously, so near 1 the device idles on the input pipeline; near 0 the loop runs
+  ahead of the device and the step bounds the rate."""
   fetched = jax.device_get(history)
   out = {"loss": float(np.mean([m["loss"] for m in fetched])),
          "grad_norm": float(np.mean([m["grad_norm"] for m in fetched])),
          "learning_rate": float(fetched[-1]["learning_rate"]),
-         "steps_per_s": len(fetched) / max(elapsed, 1e-9), "samples_per_s": len(fetched) * batch_size / max(elapsed, 1e-9)}
+         "steps_per_s": len(fetched) / max(elapsed, 1e-9), "samples_per_s": len(fetched) * batch_size / max(elapsed, 1e-9),
+         "input_wait_frac": min(1.0, input_wait / max(elapsed, 1e-9))}
   from hydra0_jax.train.objective import MODE_NAMES  # noqa: PLC0415
 
   mode_sum = np.sum([m["mode_loss_sum"] for m in fetched], axis=0)
@@ -345,7 +349,7 @@ def run(c) -> dict:
   total = int(c.train.steps)
   log = logs.TrainLog(workdir, total_steps=total, start_step=start_step, enabled=jax.process_index() == 0,
                       progress=bool(c.train.progress))
-  history, infos, interval_start, step = [], [], time.time(), start_step
+  history, infos, interval_start, step, waited = [], [], time.time(), start_step, 0.0
   sampler = evaluate.Evaluator(job, workdir)
   ckpt = checkpoint.Checkpointer(checkpoint.checkpoint_dir(workdir), keep=int(c.train.keep_checkpoints),
                                  interval=int(c.train.checkpoint_every), async_save=bool(c.train.async_checkpoint))
@@ -363,7 +367,9 @@ def run(c) -> dict:
         log.write(f"train.max_minutes = {c.train.max_minutes} / train.stop_at = {c.train.get('stop_at', 0)} "
                   f"reached at step {step}: stopping")
         break
+      asked = time.time()
       batch, info = next(inputs)
+      waited += time.time() - asked
       with parallel.use_rules(job.mesh, job.rules):
         state, metrics = jitted(state, frozen, batch, job.codec)
       step += 1
@@ -372,15 +378,15 @@ def run(c) -> dict:
       log.advance()
       if step % int(c.train.log_every) == 0 or step == total:
         _check_finite(history, infos, step - len(history))
-        log.log(step, _interval_scalars(history, time.time() - interval_start, int(c.data.batch_size)))
-        history, infos, interval_start = [], [], time.time()
+        log.log(step, _interval_scalars(history, time.time() - interval_start, int(c.data.batch_size), waited))
+        history, infos, interval_start, waited = [], [], time.time(), 0.0
       if step % int(c.train.checkpoint_every) == 0:
         ckpt.save(step, state, data_state=inputs.get_state(), metadata=_metadata(job, fingerprint))
       if c.train.sample_every and step % int(c.train.sample_every) == 0 and step != total:
         log.log_eval(step, sampler.run(state, frozen, step, final=False))
     if history:  # a stop between log steps
       _check_finite(history, infos, step - len(history))
-      log.log(step, _interval_scalars(history, time.time() - interval_start, int(c.data.batch_size)))
+      log.log(step, _interval_scalars(history, time.time() - interval_start, int(c.data.batch_size), waited))
     if step > start_step and step not in ckpt.all_steps():  # the last step is always saved
       ckpt.save(step, state, data_state=inputs.get_state(), metadata=_metadata(job, fingerprint), force=True)
     # 8. eval

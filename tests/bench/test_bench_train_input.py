@@ -31,3 +31,11 @@ def test_train_input_times_the_stages_of_the_trainers_input_path(tiny_corpus, tm
 
   frames = int(from_file(config).data.window)
   assert line["batch_bytes"] >= 8 * frames * height * width * 3
+
+
+def test_pipeline_only_times_the_wait_alone(tiny_corpus, tmp_path, capsys):
+  root = tiny_run.copy_corpus(tiny_corpus, tmp_path / "corpus")
+  config = tiny_run.write_config(tmp_path / "config.py", tmp_path / "run", root, {"data.batch_size": 8})
+  line = train_input.run(["--config", config, "--batches", "2", "--warm-epochs", "0", "--pipeline-only"])
+  assert line["config"]["pipeline_only"] and line["host_inputs"]["max_s"] < 1e-3 and line["device_put"]["max_s"] < 1e-3
+  assert line["next_batch"]["max_s"] <= line["max_s"]

@@ -172,6 +172,15 @@ def test_samples_follow_load_window_and_sample_tracks(roots):
   assert len({m for n, c, m in modes if (n, c) == ("alpha", "front")}) >= 2
 
 
+def test_sample_key_is_the_fold_in_chain_over_the_uint32_range():
+  """The jitted key (one dispatch) against eager fold-ins, at the ends of the uint32 range."""
+  for args in [(0, 0, 0, 0), (3, 1, 7, 2**31 - 1), (2**31 + 5, 2, 2**31, 2**32 - 1)]:
+    want = jax.random.key(args[0])
+    for value in args[1:]:
+      want = jax.random.fold_in(want, value)
+    np.testing.assert_array_equal(jax.random.key_data(pipeline.sample_key(*args)), jax.random.key_data(want))
+
+
 def test_precomputed_latents_without_video(roots):
   cfg = config(include_video=False, precomputed_latents="toy")
   batch = next(pipeline.make_iterator([pipeline.DatasetSpec(roots[1])], cfg))

@@ -29,6 +29,7 @@ resampling (they cannot be resampled).
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import functools
 import json
@@ -246,13 +247,15 @@ def build_index(root, *, window: int = 81, fps: float = 16.0, size=None, cameras
                 filters: Sequence[str] = FILTERS, floor_px: float = FLOOR_PX,
                 reference_short_side: int = REFERENCE_SHORT_SIDE, percentile: float = PERCENTILE,
                 caption_patterns: Sequence[str] = DEFAULT_CAPTION_PATTERNS, states: str = "nearest",
-                static_tracks: str = "all", write: bool = True, index: str = INDEX) -> list[dict]:
+                static_tracks: str = "all", write: bool = True, index: str = INDEX,
+                workers: int | None = None) -> list[dict]:
   """Cuts every episode's camera streams (resampled to `fps` and `size`) into windows, runs the filters
   and returns one record per window; with `write`, also ROOT/<index>.jsonl (one JSON record a line)
   and ROOT/<index>.meta.json (the parameters), both atomically. Only the filters named in `filters`
   decide `keep`; every verdict and statistic is recorded. `cameras` restricts the streams; a second
   `index` name keeps e.g. the paper's separate 17-frame wrist-camera windows next to the main index.
-  `static_tracks`: the static filter's population, "all" (the paper) or "foreground" (module docstring)."""
+  `static_tracks`: the static filter's population, "all" (the paper) or "foreground" (module docstring).
+  `workers`: episodes read at once (threads; default min(8, CPUs)); the records do not depend on it."""
   if static_tracks not in STATIC_TRACKS:
     raise ValueError(f"build_index: static_tracks: expected one of {STATIC_TRACKS}, got {static_tracks!r}")
   unknown = set(filters) - set(FILTERS)
@@ -262,14 +265,19 @@ def build_index(root, *, window: int = 81, fps: float = 16.0, size=None, cameras
     re.compile(pattern)
   if not layout.NAME_PATTERN.match(index):
     raise ValueError(f"build_index: index: expected a name matching {layout.NAME_PATTERN.pattern}, got {index!r}")
+  if workers is None:
+    workers = min(8, os.cpu_count() or 1)
+  if not isinstance(workers, int) or workers < 1:
+    raise ValueError(f"build_index: workers: expected an integer >= 1, got {workers!r}")
   manifest = layout.read_manifest(root)
   split_of = {e: s for s, ids in manifest.splits.items() for e in ids}
-  records = []
-  for episode_id in layout.list_episodes(root):
+
+  def episode_records(episode_id: str) -> list[dict]:
+    records = []
     info = layout.read_episode_info(root, episode_id)
     names = [c for c in info["cameras"] if cameras is None or c in cameras]
     if not names:
-      continue
+      return records
     episode = layout.read_episode(root, episode_id, cameras=names, load_video=False, load_extras=False)
     stream = resample_episode(episode, fps=fps, size=size, states=states)
     source = _nearest(resample_positions(episode.num_frames, episode.fps, fps))
@@ -286,7 +294,7 @@ def build_index(root, *, window: int = 81, fps: float = 16.0, size=None, cameras
       visible = jnp.stack([data.flow.visible[s:s + window] for s in starts])
       visible = jnp.pad(visible, ((0, slots - len(starts)), (0, 0), (0, 0)))
       stats = jax.device_get(motion_statistics(tracks, visible, data.flow.category, percentile,
-                                                     static_tracks=static_tracks))
+                                               static_tracks=static_tracks))
       threshold = floor_threshold(*data.size, floor_px=floor_px, reference_short_side=reference_short_side)
       has_embodiment = bool(np.any(np.asarray(data.flow.category) == EMBODIMENT))
       for k, start in enumerate(starts):
@@ -306,6 +314,14 @@ def build_index(root, *, window: int = 81, fps: float = 16.0, size=None, cameras
             width=data.size[0], height=data.size[1], states=states, source_fps=episode.fps,
             source_start=int(source[start]), source_stop=int(source[start + window - 1]) + 1,
             filters=verdicts, keep=all(v["passed"] for v in verdicts.values() if v["enabled"])))
+    return records
+
+  # Episodes in parallel threads (the tracks' zlib decompression and the statistics' XLA calls release the
+  # GIL): on 16 cores the 1000-episode `small` corpus indexes in a fraction of the serial 80-120 s. The
+  # records keep the episodes' order.
+  episode_ids = layout.list_episodes(root)
+  with concurrent.futures.ThreadPoolExecutor(max(1, min(int(workers), len(episode_ids) or 1))) as pool:
+    records = [r for part in pool.map(episode_records, episode_ids) for r in part]
   if write:
     meta = dict(window=window, fps=fps, size=size, cameras=None if cameras is None else list(cameras),
                 filters=list(filters), floor_px=floor_px, reference_short_side=reference_short_side,

@@ -212,6 +212,8 @@ def test_filters_in_the_index(tmp_path):
       motion_episode(rng, "no_caption", steps=scene_moving, category=embodiment, caption="  N/A "),
   ]
   records = windows.build_index(dataset(tmp_path, episodes), window=8, fps=16.0)
+  # the episodes are read in threads: one thread gives the same records in the same order
+  assert windows.build_index(tmp_path, window=8, fps=16.0, write=False, workers=1) == records
   by_id = {}
   for record in records:
     by_id.setdefault(record["episode_id"], []).append(record)

@@ -59,7 +59,12 @@ def _parse(argv):
                                                      "its device time goes (bench/profile.py)")
   parser.add_argument("--set", action="append", default=[], metavar="FIELD=INT",
                       help="override an integer DiTConfig field, e.g. --set num_layers=8 (repeatable)")
+  parser.add_argument("--compile-option", action="append", default=[], metavar="KEY=VALUE",
+                      help="an XLA compiler option (e.g. xla_backend_optimization_level=0: a quick CPU smoke run)")
   args = parser.parse_args(argv)
+  args.compile_options = dict(o.split("=", 1) for o in args.compile_option if "=" in o)
+  if len(args.compile_options) != len(args.compile_option):
+    raise SystemExit(f"bench rollout: --compile-option expected KEY=VALUE, got {args.compile_option}")
   if args.config not in configs.CONFIGS:
     raise SystemExit(f"bench rollout: --config expected one of {sorted(configs.CONFIGS)}, got {args.config!r}")
   if args.frames < 1:
@@ -142,7 +147,8 @@ def run(argv) -> list[dict]:
         pieces.append(piece)
       return jnp.concatenate(pieces, axis=1)
 
-    compiled = jax.jit(sample).lower(params, vparams, first, batch, context, keys[3]).compile()
+    compiled = jax.jit(sample).lower(params, vparams, first, batch, context, keys[3]).compile(
+        args.compile_options or None)
     timing = time_fn(lambda: compiled(params, vparams, first, batch, context, keys[3]), warmup=args.warmup,
                      iters=args.iters)
     config = dict(model=args.config, overrides=overrides, mode=mode, latents=[b, k, h, w, c], steps=steps,

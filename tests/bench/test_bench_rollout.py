@@ -10,7 +10,8 @@ from hydra0_jax.bench import rollout as bench_rollout
 
 TINY = ["--config", "tiny", "--set", "num_layers=1", "--frames", "4", "--height", "4", "--width", "4", "--steps", "2", "--student-steps", "2",
         "--chunk-frames", "2",
-        "--max-frames", "4", "--tracks", "8", "--iters", "1"]
+        "--max-frames", "4", "--tracks", "8", "--iters", "1",
+        "--compile-option", "xla_backend_optimization_level=0"]  # the compiles were most of these tests' time
 
 
 def test_tiny_run_emits_every_mode():

@@ -126,8 +126,8 @@ def sample_key(seed: int, dataset: int, epoch: int, record: int) -> jax.Array:
 
 @jax.jit
 def _sample_key(seed, dataset, epoch, record):
-  # One dispatch instead of four: eagerly, the key and its three fold-ins held the reader threads' GIL for
-  # 3-7 ms a sample, which capped `small_flow`'s input at about 100 samples/s (docs/perf.md, 2026-12-25).
+  # One dispatch instead of four: eagerly, the key and its three fold-ins cost about 2.7 ms of Python a
+  # sample on a reader thread, jitted 20 us, the same key bits (docs/perf.md, "The input pipeline").
   key = jax.random.key(seed)
   for value in (dataset, epoch, record):
     key = jax.random.fold_in(key, value)

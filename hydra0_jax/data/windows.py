@@ -317,8 +317,8 @@ def build_index(root, *, window: int = 81, fps: float = 16.0, size=None, cameras
     return records
 
   # Episodes in parallel threads (the tracks' zlib decompression and the statistics' XLA calls release the
-  # GIL): on 16 cores the 1000-episode `small` corpus indexes in a fraction of the serial 80-120 s. The
-  # records keep the episodes' order.
+  # GIL; the 1000-episode `small` corpus took over 80 s in one thread on the GPU host). The records keep the
+  # episodes' order.
   episode_ids = layout.list_episodes(root)
   with concurrent.futures.ThreadPoolExecutor(max(1, min(int(workers), len(episode_ids) or 1))) as pool:
     records = [r for part in pool.map(episode_records, episode_ids) for r in part]

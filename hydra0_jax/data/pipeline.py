@@ -121,7 +121,7 @@ def on_host():
 
 def sample_key(seed: int, dataset: int, epoch: int, record: int) -> jax.Array:
   """The typed key of one sample: (seed, dataset position in the mixture, epoch, line in the index)."""
-  return _sample_key(*(np.uint32(v) if 0 <= v < 2**32 else v for v in (seed, dataset, epoch, record)))
+  return _sample_key(*map(np.uint32, (seed, dataset, epoch, record)))  # one dtype: one compile
 
 
 @jax.jit

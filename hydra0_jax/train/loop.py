@@ -245,7 +245,7 @@ def _interval_scalars(history: list[dict], elapsed: float, batch_size: int, inpu
          "grad_norm": float(np.mean([m["grad_norm"] for m in fetched])),
          "learning_rate": float(fetched[-1]["learning_rate"]),
          "steps_per_s": len(fetched) / max(elapsed, 1e-9), "samples_per_s": len(fetched) * batch_size / max(elapsed, 1e-9),
-         "input_wait_frac": min(1.0, input_wait / max(elapsed, 1e-9))}
+         "input_wait_frac": input_wait / max(elapsed, 1e-9)}
   from hydra0_jax.train.objective import MODE_NAMES  # noqa: PLC0415
 
   mode_sum = np.sum([m["mode_loss_sum"] for m in fetched], axis=0)

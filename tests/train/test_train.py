@@ -236,7 +236,7 @@ def test_cli_kill_and_resume_continue_like_an_uninterrupted_run(tmp_path, tiny_c
   assert sorted(reference) == list(range(1, 11))
   with open(straight / "metrics.jsonl") as f:  # every interval says how much of it waited on the input
     waits = [r["input_wait_frac"] for r in map(json.loads, f) if "loss" in r]
-  assert len(waits) == 10 and all(0.0 <= w <= 1.0 for w in waits)
+  assert len(waits) == 10 and all(isinstance(w, float) and 0.0 <= w <= 1.0 for w in waits)
 
   config = _write_config(tmp_path, killed, root, **{"eval.num_windows": 0})  # the straight run tested the eval
   proc = subprocess.Popen([sys.executable, "-m", "hydra0_jax.train", f"--config={config}"], cwd=ROOT,

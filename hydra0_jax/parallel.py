@@ -256,6 +256,32 @@ def data_parallel_size(mesh: Mesh, rules: str | Rules | None = None) -> int:
   return math.prod(mesh.shape[a] for a in _axes_tuple(axes))
 
 
+class Rows:
+  """A host batch field kept as its rows, one array per sample, not stacked on the host (the pipeline's
+  `stack_video` False).
+
+  `shape`, `dtype`, `ndim` and `nbytes` are those of the stacked array; `np.asarray(rows)` stacks it, so a
+  consumer that wants the array gets it; `global_batch_from_local` moves the rows to the devices that hold
+  them and stacks them there, so the host never copies the whole field once more."""
+
+  def __init__(self, rows: Sequence[np.ndarray]):
+    self.rows = tuple(rows)
+    if not self.rows or len({(r.shape, r.dtype) for r in self.rows}) != 1:
+      raise ValueError(f"Rows: expected at least one row and one shape and dtype for all, got "
+                       f"{sorted({(r.shape, str(r.dtype)) for r in self.rows})}")
+    self.dtype = self.rows[0].dtype
+    self.shape = (len(self.rows),) + self.rows[0].shape
+    self.ndim = len(self.shape)
+    self.nbytes = sum(r.nbytes for r in self.rows)
+
+  def __len__(self) -> int:
+    return len(self.rows)
+
+  def __array__(self, dtype=None, copy=None):
+    out = np.stack(self.rows)
+    return out if dtype is None else out.astype(dtype, copy=False)
+
+
 def global_batch_from_local(local_batch, mesh: Mesh, rules: str | Rules, *,
                             sequence_axis: int | None = None):
   """Global `jax.Array`s from this process's part of the batch (`jax.make_array_from_process_local_data`).
@@ -266,7 +292,8 @@ def global_batch_from_local(local_batch, mesh: Mesh, rules: str | Rules, *,
   dp = data_parallel_size(mesh, rules)
 
   def one(path, leaf):
-    leaf = np.asarray(leaf)
+    if not isinstance(leaf, Rows):
+      leaf = np.asarray(leaf)
     rows = leaf.shape[0] * jax.process_count() if leaf.ndim else None
     if rows is None or rows % dp:
       raise ValueError(f"local_batch{jax.tree_util.keystr(path)}: expected a leading batch axis with a "
@@ -274,9 +301,32 @@ def global_batch_from_local(local_batch, mesh: Mesh, rules: str | Rules, *,
                        f"data-parallel size {dp}, got shape {leaf.shape} locally")
     seq = sequence_axis if sequence_axis is not None and leaf.ndim > sequence_axis else None
     sharding = batch_sharding(mesh, rules, leaf.ndim, sequence_axis=seq)
+    if isinstance(leaf, Rows):
+      return _from_rows(sharding, leaf)
     return jax.make_array_from_process_local_data(sharding, leaf)
 
   return jax.tree_util.tree_map_with_path(one, local_batch)
+
+
+@jax.jit
+def _stack_rows(rows):
+  return jax.numpy.stack(rows)
+
+
+def _from_rows(sharding: NamedSharding, rows: Rows) -> jax.Array:
+  """The global array of `rows` (this process's rows of the batch): each device gets its rows and stacks them
+  itself. A sharding that splits more than the batch axis, or whose local rows are not one block, goes through
+  `make_array_from_process_local_data` on the stacked rows instead."""
+  shape = (rows.shape[0] * jax.process_count(),) + rows.shape[1:]
+  placed = sharding.addressable_devices_indices_map(shape)
+  spans = {device: index[0].indices(shape[0])[:2] for device, index in placed.items()}
+  whole = all(all(s == slice(None) for s in index[1:]) for index in placed.values())
+  start = min(a for a, _ in spans.values())
+  if not whole or max(b for _, b in spans.values()) - start != len(rows):
+    return jax.make_array_from_process_local_data(sharding, np.asarray(rows))
+  shards = [_stack_rows(jax.device_put(list(rows.rows[a - start:b - start]), device))
+            for device, (a, b) in spans.items()]
+  return jax.make_array_from_single_device_arrays(shape, sharding, shards)
 
 
 # ---------------------------------------------------------------------------------------------------

@@ -317,6 +317,33 @@ def test_batch_helpers_and_describe(state):
     parallel.describe(mesh, shardings, state, opt_state=state)
 
 
+@pytest.mark.parametrize("preset", ["dp", "fsdp_tp", "fsdp_cp"])
+def test_rows_reach_each_device_as_the_stacked_array_would(preset, monkeypatch):
+  """A field given as its rows (pipeline.Rows) is placed like the stacked array: every device holds the same
+  shard, values bit-equal, stacked on the device (one stack per device); a sequence-split field takes the
+  stacked path; np.asarray stacks."""
+  stacks = []
+  stack = parallel._stack_rows
+  monkeypatch.setattr(parallel, "_stack_rows", lambda rows: stacks.append(len(rows)) or stack(rows))
+  mesh = parallel.make_mesh(MESHES[preset])
+  rng = np.random.default_rng(2)
+  rows = [rng.integers(0, 255, (4, 3, 5), dtype=np.uint8) for _ in range(BATCH)]
+  want = np.stack(rows)
+  np.testing.assert_array_equal(np.asarray(parallel.Rows(rows)), want)
+  for seq in (None, 1):
+    got = parallel.global_batch_from_local({"v": parallel.Rows(rows)}, mesh, preset, sequence_axis=seq)["v"]
+    ref = parallel.global_batch_from_local({"v": want}, mesh, preset, sequence_axis=seq)["v"]
+    assert got.sharding == ref.sharding and got.shape == ref.shape and got.dtype == np.uint8
+    split = preset == "fsdp_cp" and seq == 1
+    assert stacks == ([] if split else [BATCH // parallel.data_parallel_size(mesh, preset)] * len(mesh.devices.flat))
+    stacks.clear()
+    for a, b in zip(got.addressable_shards, ref.addressable_shards):
+      assert a.device == b.device and a.index == b.index
+      np.testing.assert_array_equal(np.asarray(a.data), np.asarray(b.data))
+  with pytest.raises(ValueError, match="one shape and dtype"):
+    parallel.Rows([rows[0], rows[1][:2]])
+
+
 def test_paper_scale_memory_on_an_abstract_mesh():
   """Per-device bytes of Wan2.1-1.3B under fsdp=64 without 64 devices, against numpy arithmetic."""
   mesh = jax.sharding.AbstractMesh((2, 64, 1, 1), parallel.MESH_AXES,

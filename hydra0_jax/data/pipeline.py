@@ -21,7 +21,8 @@ read from `<camera>/latents/<codec>.npy`. The iterator is grain's: `get_state()`
 exactly (the state is the next element index; everything downstream is a function of it).
 
 Batch (B = batch_size, T frames, N = max_tracks, K = 1 + (T - 1) / 4 latent frames):
-  video uint8 [B, T, H, W, 3] (include_video; model input is video / 127.5 - 1), latents float32
+  video uint8 [B, T, H, W, 3] (include_video; model input is video / 127.5 - 1; `Rows` of [T, H, W, 3] with
+  stack_video False), latents float32
   [B, K, h, w, C] (codec or precomputed_latents), tracks float32 [B, T, N, 2] pixels of the output video,
   tracks_norm [B, T, N, 2], visible bool [B, T, N], latent_tracks [B, K, N, 2], latent_visible [B, K, N],
   category int8 [B, N], mode / num_tracks int32 [B], actions float32 [B, T, action_dim] (with action_dim),
@@ -52,6 +53,7 @@ from hydra0_jax.flow import sampling
 from hydra0_jax.flow.motion import pool_to_latent
 from hydra0_jax.flow.tracks import PADDING, to_normalized
 from hydra0_jax.models.codec import num_latent_frames
+from hydra0_jax.parallel import Rows
 
 
 @dataclasses.dataclass(frozen=True)
@@ -78,7 +80,9 @@ memory (first come, first kept), so later epochs of a small corpus skip the vide
 adds the world action model's per-frame action and state targets with their masks (data/targets.py).
 `num_threads` / `prefetch`: grain's reader threads and the samples they read ahead; `batch_prefetch`:
 collated batches kept ready by a background thread (0: collate when the consumer asks), so the
-training loop's thread only dispatches steps."""
+training loop's thread only dispatches steps. `stack_video` False leaves the batch's video as its `Rows`
+(one array per sample), which `parallel.global_batch_from_local` moves to the devices row by row and stacks
+there: the host then never writes the batch's ~220 MB of video a second time (no codec in the pipeline)."""
   batch_size: int = 8
   seed: int = 0
   max_tracks: int = 1024
@@ -99,6 +103,7 @@ training loop's thread only dispatches steps."""
   num_threads: int = 2
   prefetch: int = 16
   batch_prefetch: int = 2
+  stack_video: bool = True
 
 
 @functools.cache
@@ -172,6 +177,9 @@ def check_config(config: PipelineConfig) -> tuple[int, int]:
     raise ValueError(f"PipelineConfig.codec: expected a models.codec.Codec, got {type(config.codec).__name__}")
   if config.precomputed_latents is not None and not layout.NAME_PATTERN.match(str(config.precomputed_latents)):
     raise ValueError(f"PipelineConfig.precomputed_latents: expected a codec name, got {config.precomputed_latents!r}")
+  if not config.stack_video and config.codec is not None:
+    raise ValueError("PipelineConfig.stack_video: expected True with a codec in the pipeline (it encodes the stacked "
+                     "video on the host), got False")
   if not (config.include_video or config.codec is not None or config.precomputed_latents is not None):
     raise ValueError("PipelineConfig: expected include_video, a codec or precomputed_latents, got none of them")
   index = jax.process_index() if config.shard_index is None else config.shard_index
@@ -281,7 +289,8 @@ def load_sample(spec: DatasetSpec, name: str, dataset: int, line: int, record: d
 def _load_sample(spec: DatasetSpec, name: str, dataset: int, line: int, record: dict, epoch: int,
                  config: PipelineConfig, cache: WindowCache | None) -> dict[str, Any]:
   need_video = config.include_video or config.codec is not None
-  load = lambda: windows.load_window(spec.root, record, load_video=need_video, load_extras=False)  # noqa: E731
+  load = lambda: _host_flows(windows.load_window(spec.root, record, load_video=need_video,  # noqa: E731
+                                                 load_extras=False))
   window = load() if cache is None else cache.get((dataset, line), load)
   data = window.cameras[record["camera"]]
   video, tracks, visible = data.video, np.asarray(data.flow.tracks), np.asarray(data.flow.visible)
@@ -322,6 +331,17 @@ def _load_sample(spec: DatasetSpec, name: str, dataset: int, line: int, record: 
   return sample
 
 
+def _host_flows(window):
+  """The window with each camera's tracks as numpy arrays: `ActionFlow` holds JAX arrays, and turning those
+  into numpy for every sample of a cached window cost ~2.8 ms of a reader thread's time (docs/perf.md)."""
+  cameras = {}
+  for name, data in window.cameras.items():
+    flow = data.flow.replace(tracks=np.asarray(data.flow.tracks), visible=np.asarray(data.flow.visible),
+                             category=np.asarray(data.flow.category))
+    cameras[name] = dataclasses.replace(data, flow=flow)
+  return dataclasses.replace(window, cameras=cameras)
+
+
 def _padded_actions(states: layout.States, width: int) -> np.ndarray:
   """Per-frame native actions `[T, width]`: `frame_actions` of the window's end effectors, zero-padded
   (an embodiment with fewer end effectors than the widest of the mixture)."""
@@ -346,12 +366,16 @@ def _condition(tracks, visible, width: int, height: int, stride: int):
 TARGET_FIELDS = ("target_actions", "target_action_mask", "target_states", "target_state_mask")
 
 
-def _stack_same(samples: Sequence[dict], field: str) -> np.ndarray:
+def _check_same(samples: Sequence[dict], field: str) -> None:
   shapes = {np.shape(s[field]) for s in samples}
   if len(shapes) > 1:
     seen = {np.shape(s[field]): s["episode_id"] for s in samples}
     raise ValueError(f"batch: {field}: expected one shape per batch, got "
                      + ", ".join(f"{shape} (episode {e!r})" for shape, e in seen.items()))
+
+
+def _stack_same(samples: Sequence[dict], field: str) -> np.ndarray:
+  _check_same(samples, field)
   return np.stack([s[field] for s in samples])
 
 
@@ -376,7 +400,10 @@ def collate(samples: Sequence[dict], config: PipelineConfig, encode=None) -> dic
     batch[field] = np.asarray([s[field] for s in samples], dtype)
   for field in ("caption", "episode_id", "camera"):
     batch[field] = np.asarray([s[field] for s in samples], str)
-  if "video" in samples[0]:
+  if "video" in samples[0] and not config.stack_video:
+    _check_same(samples, "video")
+    batch["video"] = Rows([s["video"] for s in samples])
+  elif "video" in samples[0]:
     video = _stack_same(samples, "video")
     if config.codec is not None:
       batch["latents"] = np.asarray(jax.device_get(encode(video.astype(np.float32) / 127.5 - 1.0)), np.float32)

@@ -89,7 +89,8 @@ def specs(c, split: str | None) -> list[pipeline.DatasetSpec]:
 
 def model_inputs(batch: Mapping[str, np.ndarray], text_encoder) -> tuple[dict, dict]:
   """(device arrays of the step, host info) from a pipeline batch; the caption becomes `context`."""
-  arrays = {k: np.asarray(batch[k]) for k in DEVICE_FIELDS if k in batch}
+  arrays = {k: batch[k] if isinstance(batch[k], pipeline.Rows) else np.asarray(batch[k])
+            for k in DEVICE_FIELDS if k in batch}
   arrays["context"] = text_encoder.encode([str(s) for s in batch["caption"]])
   info = {k: np.asarray(batch[k]) for k in HOST_FIELDS if k in batch}
   return arrays, info

@@ -270,6 +270,12 @@ def test_window_cache_gives_the_same_batches_and_skips_decoding(roots, monkeypat
   calls.clear()
   take(pipeline.make_iterator(specs, config(num_threads=0, cache_bytes=1, batch_prefetch=0)), 3)
   assert len(calls) == 12  # a cache too small for one window keeps nothing
+  # The video left as its rows (stack_video False): the same batches once stacked, the rows the cached arrays.
+  rows = take(pipeline.make_iterator(specs, config(num_threads=0, cache_bytes=2**30, stack_video=False)), 3)
+  for batch in rows:
+    assert isinstance(batch["video"], pipeline.Rows) and batch["video"].shape == (4, WINDOW, H, W, 3)
+    batch["video"] = np.asarray(batch["video"])
+  assert_batches_equal(expected, rows)
 
 
 # ---------------------------------------------------------------------------------- mixture and shards
@@ -307,6 +313,7 @@ def test_shards_are_disjoint_and_cover_the_index(roots):
     (dict(batch_size=0), "batch_size: expected an integer >= 1, got 0"),
     (dict(codec=PixelShuffleCodec(4), precomputed_latents="toy"), "at most one of codec and precomputed_latents"),
     (dict(include_video=False), "expected include_video, a codec or precomputed_latents"),
+    (dict(codec=PixelShuffleCodec(4), stack_video=False), "stack_video: expected True with a codec"),
     (dict(shard_index=2, shard_count=2), "shard_index: expected in [0, 2), got 2"),
     (dict(resolution=(15, 16)), "resolution: expected (W, H) even positive integers"),
 ])

@@ -305,7 +305,8 @@ def test_paper_configs_build_abstractly(name, devices):
 @pytest.mark.slow
 def test_train_loop_under_fsdp_matches_one_device(tmp_path, tiny_corpus):
   """The whole loop (global batches from host-local data, sharded init, jit with shardings and
-  donation, checkpoint) on 8 fake CPU devices equals the same run on one device, step by step."""
+  donation, checkpoint) on 8 fake CPU devices equals the same run on one device, step by step; the sharded
+  run takes its video as rows (data.stack_video False: each device stacks its own)."""
   from hydra0_jax.train import loop  # noqa: PLC0415
 
   root = tiny_run.copy_corpus(tiny_corpus, tmp_path / "data")
@@ -316,6 +317,7 @@ def test_train_loop_under_fsdp_matches_one_device(tmp_path, tiny_corpus):
     c.model.num_heads, c.model.dim, c.model.ffn_dim = 4, 32, 64
     c.mesh.data, c.mesh.fsdp, c.mesh.preset = mesh.get("data", 1), mesh.get("fsdp", 1), preset
     c.eval.num_windows = 0
+    c.data.stack_video = name == "one"
     loop.run(c)
     runs[name] = _losses(tmp_path / name)
   assert sorted(runs["one"]) == [1, 2, 3]

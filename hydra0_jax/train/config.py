@@ -71,9 +71,10 @@ def base_config() -> ml_collections.ConfigDict:
   # Steps' inputs moved onto the device ahead of the step by a background thread (train/data.py DevicePrefetch),
   # so the transfer overlaps the step (0: none, the loop's own thread transfers between steps).
   c.data.device_prefetch = 2
-  # False: the pipeline hands the video over as one array per sample (pipeline.Rows), which each device stacks
-  # itself, so the host does not copy a batch's video once more before the transfer.
-  c.data.stack_video = True
+  # False: the training pipeline hands the video over as one array per sample (parallel.Rows), which each device
+  # stacks itself, so the host does not copy a batch's video once more before the transfer: 4 -> 8 steps/s for
+  # small_flow alone on an H200 (docs/perf.md, 2026-12-25). Evaluation always stacks (it reads the video).
+  c.data.stack_video = False
   c.data.cache_gb = 0.0  # keep this many GiB of decoded windows in host memory (small corpora: all of it)
   c.data.eval_splits = ("val", "test")  # held-out windows of the training embodiments
   c.data.heldout_splits = ("train", "val", "test")  # windows of held-out embodiments (zero-shot), any split
@@ -425,7 +426,7 @@ def make_pipeline_config(c: ml_collections.ConfigDict, codec, model: world.World
       cache_bytes=int(float(d.cache_gb) * 2**30),
       action_dim=model.action_dim if model.condition == "native_action" else None,
       robot_targets=robot_targets(c) if stage(c) == "wam" else None, num_threads=int(d.num_threads), prefetch=int(d.prefetch),
-      batch_prefetch=int(d.batch_prefetch), stack_video=bool(d.get("stack_video", True)), **overrides)
+      batch_prefetch=int(d.batch_prefetch), **overrides)
 
 
 def make_sample_settings(c: ml_collections.ConfigDict, **overrides) -> SampleSettings:

@@ -312,7 +312,8 @@ def run(c) -> dict:
   # 2. data
   data_lib.ensure_corpus(c, log=_log0)
   local_batch = data_lib.local_batch_size(int(c.data.batch_size))
-  pcfg = config_lib.make_pipeline_config(c, job.codec, job.model, batch_size=local_batch)
+  pcfg = config_lib.make_pipeline_config(c, job.codec, job.model, batch_size=local_batch,
+                                         stack_video=bool(c.data.get("stack_video", False)))
   # 4 + 6. shardings, then restore or init straight into them
   state, frozen, data_state, plan = restore_or_init(job, workdir)
   iterator = pipeline.make_iterator(data_lib.specs(c, "train"), pcfg, data_state)

@@ -46,8 +46,11 @@ def get_config():
   # Batch 32 with rematerialised blocks (model.remat below): 424 samples/s alone on an H200 against 266 at batch 16
   # without remat (docs/perf.md, 2026-12-22).
   c.data.batch_size = 32
-  c.data.num_threads = 8
-  c.data.prefetch = 8
+  # 16 reader threads with 64 samples in flight: the input path alone then served 12 batches/s on an H200's host
+  # (the pipeline 18 ms a batch, the rows' transfer 61 ms), against the trainer's 8 steps/s with 8 threads and 8
+  # samples in flight (docs/perf.md, 2026-12-25). A GPU step is ~85 ms.
+  c.data.num_threads = 16
+  c.data.prefetch = 64
   # The decoded training windows stay in memory (~10 MB each: ~12 GB for the ~1200 of 1000 episodes), so later
   # epochs skip the video decode, which 8 threads could not do at the step's rate.
   c.data.cache_gb = 20.0

@@ -27,7 +27,6 @@ import sys
 import time
 
 import jax
-import numpy as np
 
 from hydra0_jax.bench.common import card, emit
 from hydra0_jax.bench.train_step import _load_config
@@ -90,7 +89,7 @@ def run(argv: list[str] | None = None) -> dict:
                 local_batch=local_batch, threads=int(c.data.num_threads), prefetch=int(c.data.prefetch),
                 batch_prefetch=int(c.data.batch_prefetch), cache_gb=float(c.data.cache_gb), windows=windows,
                 warm_batches=warm, host_cpus=_cpus(), pipeline_only=bool(args.pipeline_only))
-  batch_bytes = int(sum(np.asarray(v).nbytes for v in arrays.values()))
+  batch_bytes = int(sum(v.nbytes for v in arrays.values()))  # parallel.Rows has nbytes too
   return emit("train.input", config, dict(_stats(totals), iters=args.batches), card=card(),
               next_batch=_stats(waits), host_inputs=_stats(hosts), device_put=_stats(puts),
               batch_bytes=batch_bytes, samples_per_s=args.batches * local_batch / elapsed,

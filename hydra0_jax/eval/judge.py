@@ -30,7 +30,13 @@ run on a thousand generated videos and its own error measured on the ground-trut
    place on the object centre, drag_rope on the grasped rope point.
 
 A video in which the object's points are lost before the end leaves the judge undecided (None); the
-evaluation reports how often.
+evaluation reports how often. The blob tracker (`track_blob`, the default for the built-in corpus' objects)
+looks for a lost object at its frame-0 place and where it would be had it moved with the effector since the
+grasp (dragged or carried), and takes it back where enough of its colour is found there and the move passes
+the contact gate; a rope's own colour around its grasped point is not counted as background. On a new scene
+seed these lifted the judge's agreement with the simulator from Pearson 0.91 to 0.95 and cut its MAE from
+10.6 to 6.7 pp, and a still video (frame 0 repeated) is judged a success in no rollout (docs/results.md,
+2026-12-25).
 """
 
 from __future__ import annotations
@@ -47,6 +53,7 @@ from hydra0_jax.eval.tracking import track_video
 JUDGED_TASKS = ("push", "pick_place", "drag_rope")
 ROPE_RADIUS = 0.025  # m: frame-0 rope pixels within this of the grasped rope point are its query points
 MIN_POINTS = 3  # tracked points needed at a frame to decide it
+ROPE_OWN_COLOUR = 10.0  # Lab: ring colours this near a rope's own are the rest of the rope, not background
 CONTACT = 0.08  # m: the blob tracker moves an object only while the effector is this near it (xy)
 
 
@@ -241,7 +248,8 @@ def _lab(frame) -> np.ndarray:
 
 
 def track_blob(video, query_uv, *, iterations: int = 4, max_colour: float = 40.0, min_share: float = 0.1,
-               ring_colours: int = 24, gate=None) -> tuple[np.ndarray, np.ndarray]:
+               ring_colours: int = 24, gate=None, reacquire=None, reacquire_share: float = 0.5,
+               own_colour: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
   """A colour mean-shift tracker of one object: (centre [T, 2] pixels, held [T] bool).
 
   The object's colour is the mean CIE Lab colour of its frame-0 pixels `query_uv[N, 2]`; the background's
@@ -250,7 +258,11 @@ def track_blob(video, query_uv, *, iterations: int = 4, max_colour: float = 40.0
   colour and within `max_colour` of it; a window (the object's radius + 2 px) moves to the centroid of
   the object pixels inside it, `iterations` times, starting where the last frame ended. A frame with
   fewer than `min_share` of frame 0's object pixels in the window is not held (the window stays), and
-  so is a move that `gate(t, old, new)` (pixels) refuses."""
+  so is a move that `gate(t, old, new)` (pixels) refuses. A frame not held tries the windows
+  `reacquire(t)` proposes (pixels), in order: the first with at least `reacquire_share` of frame 0's object
+  pixels that the gate lets through is held. `own_colour` > 0 drops the background colours within that
+  distance of the object's (the rest of a rope is the same object). Frame 0's window is run to its fixed
+  point first, so a still video gives a still centre even on an elongated object."""
   import cv2
 
   video = np.asarray(video)
@@ -278,6 +290,8 @@ def track_blob(video, query_uv, *, iterations: int = 4, max_colour: float = 40.0
     cv2.setRNGSeed(0)
     _, _, ring = cv2.kmeans(ring, ring_colours, None, criteria, 2, cv2.KMEANS_PP_CENTERS)
   ring = np.asarray(ring, np.float64)
+  if own_colour > 0:  # the object's own colour around it (the rest of a rope): not the background
+    ring = ring[np.linalg.norm(ring - colour, axis=-1) >= own_colour]
 
   def object_pixels(lab):
     d_obj = np.linalg.norm(lab - colour, axis=-1)
@@ -296,13 +310,26 @@ def track_blob(video, query_uv, *, iterations: int = 4, max_colour: float = 40.0
       window = np.array([u[here].mean(), v[here].mean()])
     return window, count
 
-  _, base = shift(video[0], centre0)
+  # The frame-0 window run to its fixed point: on an elongated object (a rope) mean shift keeps sliding
+  # along it, which a still video would otherwise read as motion.
+  window, base = centre0.copy(), 0
+  for _ in range(8):
+    moved, base = shift(video[0], window)
+    done = np.linalg.norm(moved - window) < 0.05
+    window = moved
+    if done:
+      break
   base = max(base, 1)
-  centres, held = np.repeat(centre0[None], num_frames, 0), np.ones(num_frames, bool)
-  window = centre0.copy()
+  centres, held = np.repeat(window[None], num_frames, 0), np.ones(num_frames, bool)
   for t in range(1, num_frames):
     proposal, count = shift(video[t], window)
     held[t] = count >= min_share * base
+    if not held[t] and reacquire is not None:
+      for guess in reacquire(t):
+        found, n = shift(video[t], np.asarray(guess, np.float64))
+        if n >= reacquire_share * base and (gate is None or gate(t, window, found)):
+          proposal, held[t] = found, True
+          break
     if held[t] and gate is not None and not gate(t, window, proposal):
       proposal = window
     if held[t]:
@@ -338,12 +365,27 @@ def judge_video(spec: JudgeSpec, video, *, tracker: str = "blob", **options) -> 
   def contact(t, old, new):
     """An object moves only with the effector near it: the effector within CONTACT (m) of the camera ray
     through the moved object (the object then lies near the effector on the table or in its grip), or a
-    move under a pixel (tracking noise)."""
-    if np.linalg.norm(new - old) < 1.0:
+    move under a pixel (tracking noise), or a return to within a pixel of its frame-0 place."""
+    if np.linalg.norm(new - old) < 1.0 or np.linalg.norm(new - centre0) < 1.0:  # noise, or back at its place
       return True
     return bool(ray_distance(spec.K, spec.T_CW, new - centre0 + start[0], spec.ee[t]) < CONTACT)
 
-  centre, held = track_blob(video, spec.query_uv, gate=contact, **options)
+  grasp = int(np.argmin(np.linalg.norm(spec.ee - spec.key0, axis=1)))
+
+  def reacquire(t):
+    """Where to look for a lost object: its frame-0 place (it did not move), then where it would be had it
+    moved with the effector since the grasp, dragged along the table or carried (the effector's motion is
+    the replayed command, which the judge knows)."""
+    if t <= grasp:
+      return [centre0]
+    move = spec.ee[t] - spec.ee[grasp]
+    dragged = project(spec.K, spec.T_CW, point + np.array([move[0], move[1], 0.0]))[0]
+    carried = project(spec.K, spec.T_CW, point + move)[0]
+    return [centre0] + [g - start[0] + centre0 for g in (dragged, carried)]
+
+  if spec.task == "drag_rope":
+    options = {"own_colour": ROPE_OWN_COLOUR, **options}
+  centre, held = track_blob(video, spec.query_uv, gate=contact, reacquire=reacquire, **options)
   # One point: the mean frame-0 world point, seen at its projection and moved by the blob's shift.
   single = dataclasses.replace(spec, points=point, query_uv=start)
   tracks = start[None] + (centre - centre[0])[:, None]

@@ -280,6 +280,38 @@ def test_blob_tracker_follows_a_shaded_disc_over_a_checker():
   assert held[:12].all() and not held[12:].any() and np.ptp(centre[12:], axis=0).max() == 0
 
 
+def test_blob_tracker_on_a_still_rope_stays_put_and_finds_a_lost_disc_where_it_is_told_to_look():
+  h, w, num = 64, 96, 12
+  rows, cols = np.mgrid[0:h, 0:w]
+  frame = np.full((h, w, 3), (150, 140, 120), np.uint8)
+  rope = (np.abs(rows + 0.5 - 30.0) < 1.2) & (cols >= 20) & (cols < 70)  # a thin bar, 2 px x 50 px
+  frame[rope] = (30, 60, 200)
+  still = np.repeat(frame[None], num, 0)
+  end = np.stack([cols[rope & (cols < 25)] + 0.5, rows[rope & (cols < 25)] + 0.5], -1)  # its left end
+  # The rest of the rope is in the background ring: it hides the end's colour unless excluded.
+  assert not judge_lib.track_blob(still, end)[1][1:].any()
+  centre, held = judge_lib.track_blob(still, end, own_colour=judge_lib.ROPE_OWN_COLOUR)
+  assert held.all() and np.ptp(centre, axis=0).max() == 0  # mean shift run to its fixed point: no drift
+
+  truth = np.stack([20 + 1.0 * np.arange(num), np.full(num, 30.0)], -1)
+  truth[6:] += np.array([30.0, 15.0])  # hidden at frames 4-5, then far beyond the window's reach
+  video = np.repeat(np.full((h, w, 3), (150, 140, 120), np.uint8)[None], num, 0)
+  for t in set(range(num)) - {4, 5}:
+    video[t][np.hypot(cols + 0.5 - truth[t, 0], rows + 0.5 - truth[t, 1]) < 3.0] = (30, 60, 200)
+  disc = np.hypot(cols + 0.5 - truth[0, 0], rows + 0.5 - truth[0, 1]) < 3.0
+  queries = np.stack([cols[disc] + 0.5, rows[disc] + 0.5], -1)
+  centre, held = judge_lib.track_blob(video, queries)
+  assert held[:4].all() and not held[4:].any()  # lost for good without a hint
+  look = lambda t: [truth[t] + np.array([1.5, -1.0])]  # noqa: E731 - near where it is
+  centre, held = judge_lib.track_blob(video, queries, reacquire=look)
+  assert held[:4].all() and not held[4:6].any() and held[6:].all()
+  np.testing.assert_allclose(centre[6:], truth[6:], atol=0.5)
+  elsewhere = lambda t: [truth[t] + np.array([0.0, -12.0])]  # noqa: E731 - nothing of its colour there
+  assert not judge_lib.track_blob(video, queries, reacquire=elsewhere)[1][4:].any()
+  refused = judge_lib.track_blob(video, queries, reacquire=look, gate=lambda t, old, new: False)[1]
+  assert not refused[4:].any()  # a found object still has to pass the gate
+
+
 def test_a_rendered_rollout_is_judged_from_its_own_video():
   preset = generate.Preset("judge_test", 160, 120, 33, 16, 1, shadows=False, wrist=False, lossless=True)
   rollouts = policy_eval.plan_rollouts(["expert", "early_release"], ["pick_place"], 1, ["arm7"])

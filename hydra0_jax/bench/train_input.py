@@ -60,7 +60,7 @@ def run(argv: list[str] | None = None) -> dict:
   data_lib.ensure_corpus(c, log=lambda *a: print(*a, file=sys.stderr))
   local_batch = data_lib.local_batch_size(int(c.data.batch_size))
   pcfg = config_lib.make_pipeline_config(c, job.codec, job.model, batch_size=local_batch,
-                                         stack_video=bool(c.data.get("stack_video", False)))
+                                         stack_video=bool(c.data.stack_video))
   specs = data_lib.specs(c, "train")
   windows = sum(len(pipeline.load_records(s)) for s in specs)
   iterator = pipeline.make_iterator(specs, pcfg)

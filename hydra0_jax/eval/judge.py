@@ -34,8 +34,8 @@ evaluation reports how often. The blob tracker (`track_blob`, the default for th
 looks for a lost object at its frame-0 place and where it would be had it moved with the effector since the
 grasp (dragged or carried), and takes it back where enough of its colour is found there and the move passes
 the contact gate; a rope's own colour around its grasped point is not counted as background. On a new scene
-seed these lifted the judge's agreement with the simulator from Pearson 0.91 to 0.95 and cut its MAE from
-10.6 to 6.7 pp, and a still video (frame 0 repeated) is judged a success in no rollout (docs/results.md,
+seed these lifted the judge's agreement with the simulator from Pearson 0.91 to 0.96 and cut its MAE from
+10.6 to 6.1 pp, and a still video (frame 0 repeated) is judged a success in no rollout (docs/results.md,
 2026-12-25).
 """
 
@@ -162,6 +162,11 @@ class Verdict:
   tracked: np.ndarray  # [T] int points held per frame
 
 
+def grasp_frame(spec: JudgeSpec) -> int:
+  """The frame of the effector's closest approach to the target's key point: the grasp."""
+  return int(np.argmin(np.linalg.norm(spec.ee - spec.key0, axis=1)))
+
+
 def estimate_path(spec: JudgeSpec, tracks, visible, *, lift: float = 1.2 * task_lib.LIFT_MIN,
                   min_points: int = MIN_POINTS) -> Verdict:
   """The key point's path from tracked pixels tracks[T, N, 2] / visible[T, N] (module docstring, item 2)."""
@@ -170,7 +175,7 @@ def estimate_path(spec: JudgeSpec, tracks, visible, *, lift: float = 1.2 * task_
   if spec.ee.shape[0] != num_frames:
     raise ValueError(f"judge: ee: expected the video's {num_frames} frames, got {spec.ee.shape[0]}")
   X = spec.points
-  grasp = int(np.argmin(np.linalg.norm(spec.ee - spec.key0, axis=1)))
+  grasp = grasp_frame(spec)
   offsets = X - spec.ee[grasp]
   path = np.repeat(spec.key0[None], num_frames, axis=0)
   carried = np.zeros(num_frames, bool)
@@ -365,12 +370,12 @@ def judge_video(spec: JudgeSpec, video, *, tracker: str = "blob", **options) -> 
   def contact(t, old, new):
     """An object moves only with the effector near it: the effector within CONTACT (m) of the camera ray
     through the moved object (the object then lies near the effector on the table or in its grip), or a
-    move under a pixel (tracking noise), or a return to within a pixel of its frame-0 place."""
-    if np.linalg.norm(new - old) < 1.0 or np.linalg.norm(new - centre0) < 1.0:  # noise, or back at its place
+    move under a pixel (tracking noise)."""
+    if np.linalg.norm(new - old) < 1.0:
       return True
     return bool(ray_distance(spec.K, spec.T_CW, new - centre0 + start[0], spec.ee[t]) < CONTACT)
 
-  grasp = int(np.argmin(np.linalg.norm(spec.ee - spec.key0, axis=1)))
+  grasp = grasp_frame(spec)
 
   def reacquire(t):
     """Where to look for a lost object: its frame-0 place (it did not move), then where it would be had it

@@ -313,7 +313,7 @@ def run(c) -> dict:
   data_lib.ensure_corpus(c, log=_log0)
   local_batch = data_lib.local_batch_size(int(c.data.batch_size))
   pcfg = config_lib.make_pipeline_config(c, job.codec, job.model, batch_size=local_batch,
-                                         stack_video=bool(c.data.get("stack_video", False)))
+                                         stack_video=bool(c.data.stack_video))
   # 4 + 6. shardings, then restore or init straight into them
   state, frozen, data_state, plan = restore_or_init(job, workdir)
   iterator = pipeline.make_iterator(data_lib.specs(c, "train"), pcfg, data_state)

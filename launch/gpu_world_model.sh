@@ -3,9 +3,11 @@
 #   1. generate the built-in `small` corpus (python -m hydra0_jax.data.synth, all CPU cores; skipped when
 #      runs/data/small already holds EPISODES episodes, e.g. on the second call of a chained session); without
 #      the wrist camera as the small configs (data.generate_wrist), unless SYNTH_ARGS says otherwise;
-#   2. train every RUNS entry (CONFIG:SEED) *concurrently* on the one GPU, each with an equal share of its
-#      memory and the CPU threads, the same step budget and wall-clock limit (equal compute per run);
-#      a run whose workdir holds a checkpoint resumes from it (chained calls on one warm machine);
+#   2. train every RUNS entry (CONFIG:SEED) one after another, each alone on the card with all CPU threads,
+#      the same step budget and wall-clock limit (equal compute per run); CONCURRENT=1 trains them side by side
+#      instead, each with an equal share of the GPU's memory and the threads. Alone is much faster: on one H200
+#      small_flow ran 11.6-11.9 steps/s alone and 1.5 steps/s each as a concurrent pair (docs/perf.md,
+#      2026-12-25). A run whose workdir holds a checkpoint resumes from it (chained calls on one warm machine);
 #   3. each run ends with its held-out evaluation (val + held-out embodiment: PSNR, SSIM, gripper / robot /
 #      object EPE with their references);
 #   4. the paired comparison of each flow run against the native run of the same seed (eval.compare).
@@ -13,7 +15,7 @@
 #      (python -m hydra0_jax.train.evaluate; $RESULTS/<run>.eval.json): one step is the network's mean
 #      estimate of the change, which scores higher PSNR than a multi-step sample (docs/results.md).
 # Summaries, metrics, per-window scores, sample videos and logs go to $RESULTS.
-# Usage: RESULTS=DIR [EPISODES=1000] [STEPS=100000] [MINUTES=6] [RUNS="small_flow:0 small_native:0"]
+# Usage: RESULTS=DIR [EPISODES=1000] [STEPS=100000] [MINUTES=6] [RUNS="small_flow:0 small_native:0"] [CONCURRENT=1]
 #        [SYNTH_ARGS=--no-wrist] [EVAL_STEPS=1,30] [EVAL_FLOW_MODES=none] [EVAL_WINDOWS=64 [EVAL_NUM_STEPS=1] [EVAL_BATCH=16]]
 #        bash launch/gpu_world_model.sh [--config.key=value ...]   (overrides apply to every run)
 set -euo pipefail
@@ -25,8 +27,10 @@ RUNS=${RUNS:-"small_flow:0 small_native:0"}
 read -r -a runs <<< "$RUNS"
 n=${#runs[@]}
 WORKERS=${WORKERS:-$(( $(nproc) > 2 ? $(nproc) - 1 : 1 ))}
-THREADS=${THREADS:-$(( $(nproc) / n > 1 ? $(nproc) / n : 1 ))}
-FRACTION=${FRACTION:-$(python3 -c "print(round(0.9 / $n, 3))")}
+CONCURRENT=${CONCURRENT:-0}
+share=$([ "$CONCURRENT" = 1 ] && echo "$n" || echo 1)
+THREADS=${THREADS:-$(( $(nproc) / share > 1 ? $(nproc) / share : 1 ))}
+FRACTION=${FRACTION:-$(python3 -c "print(round(0.9 / $share, 3))")}
 mkdir -p "$RESULTS"
 export MUJOCO_GL=${MUJOCO_GL:-egl} PYTHONUNBUFFERED=1
 # Compiled executables persist between chained calls on one warm machine: a resumed run loads its step and
@@ -44,6 +48,7 @@ fi
 echo "generation: $(( $(date +%s) - start )) s" | tee -a "$RESULTS/generate.log"
 
 pids=()
+status=0
 for entry in "${runs[@]}"; do
   config=${entry%%:*}; seed=${entry##*:}; name="${config}_s${seed}"
   XLA_PYTHON_CLIENT_MEM_FRACTION=$FRACTION python3 -m hydra0_jax.train --config "configs/$config.py" \
@@ -52,11 +57,16 @@ for entry in "${runs[@]}"; do
     --config.train.max_minutes="$MINUTES" --config.data.num_threads="$THREADS" --config.train.progress=False \
     "$@" > "$RESULTS/$name.log" 2>&1 &
   pids+=($!)
-  # The first run builds the window index; the others wait for it (ensure_corpus is not concurrent-safe).
-  while [ ! -f runs/data/small/windows.meta.json ] && kill -0 "${pids[0]}" 2>/dev/null; do sleep 1; done
+  if [ "$CONCURRENT" = 1 ]; then
+    # The first run builds the window index; the others wait for it (ensure_corpus is not concurrent-safe).
+    while [ ! -f runs/data/small/windows.meta.json ] && kill -0 "${pids[0]}" 2>/dev/null; do sleep 1; done
+  else
+    wait "${pids[-1]}" || status=$?
+  fi
 done
-status=0
-for pid in "${pids[@]}"; do wait "$pid" || status=$?; done
+if [ "$CONCURRENT" = 1 ]; then
+  for pid in "${pids[@]}"; do wait "$pid" || status=$?; done
+fi
 for entry in "${runs[@]}"; do
   name="${entry%%:*}_s${entry##*:}"
   for f in summary.json metrics.jsonl; do

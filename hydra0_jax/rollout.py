@@ -180,11 +180,28 @@ def decode(model: world.WorldModel, codec, latents, first_frame, first_latent) -
   (`WorldModel.target == "change"`) through a linear codec (`codec.linear`: the DCT and pixel-shuffle
   codecs) decodes that change and adds it to the observed first frame `[B, H, W, 3]` in [-1, 1]: frame 0
   and everything that does not move keep the image's own detail, which the codec's truncation would lose
-  (by linearity this equals decode(latents) + first_frame - decode(first_latent)). Otherwise decode(latents)."""
+  (by linearity this equals decode(latents) + first_frame - decode(first_latent)). Otherwise decode(latents).
+
+  With `model.still_detail_tau` > 0 that detail (first_frame - decode(first_latent), what the codec loses of
+  it) is kept only where the content stays: in a latent cell whose change from frame 0 has RMS r over the
+  channels, with weight 1 - min(r / tau, 1) (upsampled bilinearly; a latent frame's weight holds for its
+  video frames). Where the robot moved away, the first frame's edges would otherwise stay behind: no latent
+  can remove what the codec cannot represent (docs/results.md, 2026-12-25)."""
   if model.target != "change" or not getattr(codec, "linear", False):
     return codec.decode(latents)
-  change = jnp.asarray(latents, jnp.float32) - jnp.asarray(first_latent, jnp.float32)[:, None]
-  return jnp.asarray(first_frame, jnp.float32)[:, None] + codec.decode(change)
+  first_latent = jnp.asarray(first_latent, jnp.float32)
+  change = jnp.asarray(latents, jnp.float32) - first_latent[:, None]
+  frame = jnp.asarray(first_frame, jnp.float32)
+  video = frame[:, None] + codec.decode(change)
+  tau = float(model.still_detail_tau)
+  if tau <= 0.0:
+    return video
+  detail = frame - codec.decode(first_latent[:, None])[:, 0]  # [B, H, W, 3]
+  moving = jnp.clip(jnp.sqrt(jnp.mean(change ** 2, axis=-1)) / tau, 0.0, 1.0)  # [B, K, h, w]
+  moving = jnp.concatenate([moving[:, :1], jnp.repeat(moving[:, 1:], codec.temporal_stride, axis=1)], axis=1)
+  batch, frames, height, width = video.shape[:4]
+  moving = jax.image.resize(moving, (batch, frames, height, width), "linear")
+  return video - moving[..., None] * detail[:, None]
 
 
 def make_rollout(model: world.WorldModel, codec, settings: SampleSettings = SampleSettings()):

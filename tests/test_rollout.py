@@ -163,6 +163,51 @@ def test_change_decode_adds_the_decoded_change_to_the_observed_first_frame():
                              np.asarray(codec.decode(latents)), atol=1e-6)
 
 
+def _upsample_linear(x, axis, size):
+  """numpy float64 linear upsampling along one axis, half-pixel centres, edge samples clamped."""
+  x = np.moveaxis(np.asarray(x, np.float64), axis, 0)
+  n = x.shape[0]
+  out = np.zeros((size,) + x.shape[1:])
+  for p in range(size):
+    c = min(max((p + 0.5) * n / size - 0.5, 0.0), n - 1.0)
+    i0 = int(np.floor(c))
+    f = c - i0
+    out[p] = (1.0 - f) * x[i0] + f * x[min(i0 + 1, n - 1)]
+  return np.moveaxis(out, 0, axis)
+
+
+def test_change_decode_keeps_the_first_frames_detail_only_where_nothing_changed():
+  # model.still_detail_tau: the observed first frame's detail (what the lossy codec drops of it) is kept with
+  # weight 1 - min(RMS change / tau, 1) per latent cell; reference in numpy float64 from the docstring.
+  codec = codec_lib.DCTCodec(spatial_stride=4, channels=8)
+  rng = np.random.default_rng(1)
+  video = rng.uniform(-1, 1, (2, 9, 8, 12, 3)).astype(np.float32)
+  first_latent = np.asarray(codec.encode(video[:, :1]), np.float64)[:, 0]  # [2, 2, 3, 8]
+  latents = np.repeat(first_latent[:, None], 3, axis=1)
+  latents[:, 2, 0, 1] += 3.0  # a cell that changes a lot at latent frame 2 (RMS 3 > tau)
+  latents[:, 1, 1, 2] += 0.1  # one that changes a little at latent frame 1 (RMS 0.1 < tau)
+  tau = 0.5
+  model = dataclasses.replace(_MODEL, target="change", still_detail_tau=tau)
+  out = np.asarray(rollout_lib.decode(model, codec, latents, video[:, 0], first_latent), np.float64)
+  base = np.asarray(codec.decode(latents), np.float64)
+  detail = video[:, 0].astype(np.float64) - np.asarray(codec.decode(first_latent[:, None]), np.float64)[:, 0]
+  weight = np.clip(np.sqrt(np.mean((latents - first_latent[:, None]) ** 2, axis=-1)) / tau, 0.0, 1.0)
+  per_frame = weight[:, [0] + [1 + (t - 1) // codec.temporal_stride for t in range(1, 9)]]  # [2, 9, 2, 3]
+  moving = _upsample_linear(_upsample_linear(per_frame, 2, 8), 3, 12)
+  expected = base + (1.0 - moving[..., None]) * detail[:, None]
+  np.testing.assert_allclose(out, expected, atol=1e-5)
+  # tau 0 (the default) keeps the detail everywhere; the changed cell is where the two differ.
+  everywhere = np.asarray(rollout_lib.decode(dataclasses.replace(model, still_detail_tau=0.0), codec, latents,
+                                             video[:, 0], first_latent), np.float64)
+  assert np.abs(everywhere - out)[:, 5:, :4, 4:8].max() > 0.05
+  np.testing.assert_allclose(everywhere[:, :5], out[:, :5], atol=0.1 / tau * np.abs(detail).max() + 1e-6)
+  still = np.asarray(rollout_lib.decode(model, codec, np.repeat(first_latent[:, None], 3, axis=1), video[:, 0],
+                                        first_latent))
+  np.testing.assert_allclose(still, np.broadcast_to(video[:, :1], still.shape), atol=1e-5)
+  with pytest.raises(ValueError, match="still_detail_tau: expected a value >= 0"):
+    dataclasses.replace(model, still_detail_tau=-0.5)
+
+
 def test_the_key_decides_the_video_and_a_second_call_does_not_retrace(setup):
   loaded, inputs, fn, traces = setup
   assert len(traces) == 1

@@ -17,6 +17,18 @@ first frame's own pixel as G_k falls, and is the first frame where no track reac
 each repeated over its latent frame's 4 video frames, are encoded by the same codec: the prior is that
 encoding minus the first latent frame (zero at k = 0). A weight-free linear codec (DCT, pixel shuffle) does
 this inside the training step at the cost of one more encode of the window.
+
+With `erase`, the warp also takes the robot out of where it was. Moving the first frame's pixels leaves the
+robot's frame-0 image where no track reaches at frame k, and the models trained on that prior drew a faded
+copy of the frame-0 arm behind the moved one (docs/results.md, 2026-12-25). The vacated weight V_k splats,
+at each track's frame-0 position, how far it has moved since (its displacement in latent cells, clipped to 1;
+1 once it is no longer seen), and the erase weight E_k = clip(min(2 V_k, 1) - G_k, 0) is the part of a cell
+that the flow vacated and does not cover again (saturated at half coverage: a splat's weight falls off within
+a cell, and the robot's rim would otherwise stay half-erased). There the warped frame shows an estimate of the
+background behind the robot: the first frame with the footprint F of its frame-0 tracks masked out (kept
+weight 1 - min(2 F, 1), upsampled), filled in from the pixels around it by a push-pull pyramid. A warped pixel is G moved + E background + (1 - G - E) first frame.
+The background behind the robot was never seen, so the estimate is a smooth fill, not a reconstruction; the
+network still has to draw it.
 """
 
 from __future__ import annotations
@@ -41,12 +53,53 @@ def displacement_field(tracks_norm, visible, grid: tuple[int, int], *, beta: flo
   return mean, jnp.clip(weight, 0.0, 1.0)
 
 
-def warp_frames(first_frame, displacement, gate) -> jax.Array:
+def vacated_field(tracks_norm, visible, grid: tuple[int, int], *, beta: float = 220.0, top_k: int = 2,
+                  impl: str = "scatter"):
+  """(V `[K, h, w]`, F `[h, w]`) for one sample (module docstring, `erase`): V the splat at the tracks' frame-0
+  positions of how far each moved since, in cells of this grid, clipped to [0, 1] per track (1 once it is not
+  seen at frame k); F the footprint of the tracks seen at frame 0, their frame-0 splat weight clipped to [0, 1].
+  Arguments as `displacement_field`."""
+  tracks_norm = jnp.asarray(tracks_norm, jnp.float32)
+  visible = jnp.asarray(visible, bool)
+  h, w = (int(x) for x in grid)
+  cell = 2.0 / float(min(h, w))  # one cell in normalised units (architecture.md §3)
+  moved = jnp.linalg.norm(tracks_norm - tracks_norm[:1], axis=-1) / cell
+  moved = jnp.where(visible, jnp.clip(moved, 0.0, 1.0), 1.0)  # [K, N]
+  at_start = jnp.broadcast_to(tracks_norm[:1], tracks_norm.shape)
+  seen = jnp.broadcast_to(visible[:1], visible.shape)  # presence m_{n,0} at every k: where it was, not where it is
+  total, weight = motion.splat(moved[..., None], at_start, seen, grid, beta=beta, top_k=top_k, impl=impl)
+  return jnp.clip(total[..., 0], 0.0, 1.0), jnp.clip(weight[0], 0.0, 1.0)
+
+
+def fill_background(frame, keep, *, levels: int = 6) -> jax.Array:
+  """`[H, W, 3]`: `frame` where `keep` `[H, W]` (in [0, 1]) is 1, elsewhere filled in from the kept pixels around
+  it by a push-pull pyramid: each level is the kept-weighted mean of the frame at 1 / 2^l of the size (area
+  averaging), the coarsest level fills everything, and each finer level replaces it where at least half its area is kept."""
+  frame = jnp.asarray(frame, jnp.float32)
+  keep = jnp.clip(jnp.asarray(keep, jnp.float32), 0.0, 1.0)
+  height, width, channels = frame.shape
+  fill = None
+  for level in range(levels, -1, -1):
+    size = (max(1, height >> level), max(1, width >> level))
+    num = jax.image.resize(frame * keep[..., None], (*size, channels), "linear", antialias=True)
+    den = jax.image.resize(keep, size, "linear", antialias=True)
+    estimate = num / jnp.maximum(den, 1e-6)[..., None]
+    if fill is not None:
+      coarse = jax.image.resize(fill, (*size, channels), "linear")
+      trust = jnp.clip(2.0 * den, 0.0, 1.0)[..., None]
+      estimate = trust * estimate + (1.0 - trust) * coarse
+    fill = estimate
+  return keep[..., None] * frame + (1.0 - keep[..., None]) * fill
+
+
+def warp_frames(first_frame, displacement, gate, erase=None, background=None) -> jax.Array:
   """Frames `[K, H, W, 3]` of the first frame `[H, W, 3]` moved by a displacement field on a coarser grid of
   cells (`displacement` `[K, h, w, 2]` normalised, `gate` `[K, h, w]`, H / h = W / w = the stride).
 
   Both fields are upsampled bilinearly with half-pixel centres (cell j's centre is pixel (j + 1/2) H / h),
-  the frame is sampled bilinearly at p - D(p) (edges clamped) and blended with the unmoved frame by the gate."""
+  the frame is sampled bilinearly at p - D(p) (edges clamped) and blended with the unmoved frame by the gate.
+  With `erase` `[K, h, w]` (upsampled the same way) and `background` `[H, W, 3]`, a pixel is
+  G moved + E' background + (1 - G - E') first frame, E' = min(E, 1 - G) (module docstring)."""
   frame = jnp.asarray(first_frame, jnp.float32)
   height, width, _ = frame.shape
   k = displacement.shape[0]
@@ -62,21 +115,38 @@ def warp_frames(first_frame, displacement, gate) -> jax.Array:
                       for c in range(frame.shape[-1])], axis=-1)
 
   moved = jax.vmap(one)(d)
-  return g[..., None] * moved + (1.0 - g[..., None]) * frame[None]
+  if erase is None:
+    return g[..., None] * moved + (1.0 - g[..., None]) * frame[None]
+  e = jax.image.resize(jnp.asarray(erase, jnp.float32), (k, height, width), "linear")
+  e = jnp.clip(e, 0.0, 1.0 - g)[..., None]
+  g = g[..., None]
+  return g * moved + e * jnp.asarray(background, jnp.float32)[None] + (1.0 - g - e) * frame[None]
 
 
 def pixel_warp_prior(codec, first_latent, latent_tracks, latent_visible, *, beta: float = 220.0, top_k: int = 2,
-                     impl: str = "scatter") -> jax.Array:
+                     impl: str = "scatter", erase: bool = False) -> jax.Array:
   """The change `[B, K, h, w, C]` the action flow implies through pixels (module docstring), zero at k = 0.
 
   codec: a weight-free linear codec (its `decode` of the first latent frame is the first frame it sees);
-  first_latent `[B, h, w, C]`; latent_tracks `[B, K, N, 2]` normalised, latent_visible `[B, K, N]`."""
+  first_latent `[B, h, w, C]`; latent_tracks `[B, K, N, 2]` normalised, latent_visible `[B, K, N]`; erase (static):
+  also replace what the flow vacated by the background estimate (module docstring)."""
   first_latent = jnp.asarray(first_latent, jnp.float32)
   _, h, w, _ = first_latent.shape
   first = codec.decode(first_latent[:, None])[:, 0]  # [B, H, W, 3]
   field = jax.vmap(lambda x, v: displacement_field(x, v, (h, w), beta=beta, top_k=top_k, impl=impl))
   d, g = field(latent_tracks, latent_visible)
-  frames = jax.vmap(warp_frames)(first, d[:, 1:], g[:, 1:])  # [B, K - 1, H, W, 3]
+  if erase:
+    vacated = jax.vmap(lambda x, v: vacated_field(x, v, (h, w), beta=beta, top_k=top_k, impl=impl))
+    v, footprint = vacated(latent_tracks, latent_visible)
+    height, width = first.shape[1:3]
+    # Both are saturated at half a cell's coverage: a splat's weight falls off within a cell, and at the robot's
+    # edge a half-covered cell is still robot (otherwise its rim stays, half-erased, or colours the fill).
+    keep = 1.0 - jnp.clip(2.0 * jax.image.resize(footprint, (footprint.shape[0], height, width), "linear"), 0.0, 1.0)
+    background = jax.vmap(fill_background)(first, keep)
+    e = jnp.clip(jnp.clip(2.0 * v, 0.0, 1.0) - g, 0.0, 1.0)
+    frames = jax.vmap(warp_frames)(first, d[:, 1:], g[:, 1:], e[:, 1:], background)
+  else:
+    frames = jax.vmap(warp_frames)(first, d[:, 1:], g[:, 1:])  # [B, K - 1, H, W, 3]
   video = jnp.concatenate([first[:, None], jnp.repeat(frames, codec.temporal_stride, axis=1)], axis=1)
   encoded = codec.encode(video)
   return encoded - encoded[:, :1]

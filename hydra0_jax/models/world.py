@@ -81,6 +81,10 @@ class WorldModel:
     for small models trained from scratch.
   warp_codec: the weight-free linear codec of "pixel_warp" (the training codec; a static, hashable value), else
     None.
+  still_detail_tau: for target "change" through a linear codec, keep the observed first frame's detail only
+    where a latent cell's change from frame 0 is small (`rollout.decode`); 0 keeps it everywhere.
+  warp_erase: with "pixel_warp", also replace what the flow vacated (where the robot was at frame 0 and no
+    track is now) by a smooth estimate of the background (`flow.warp`, erase).
   heads: the world action model's action and state heads (paper §2.4, models/action_heads.py), or None;
     their parameters are trainable besides `trainable` and LoRA.
   expert: for a two-expert backbone (module docstring), the expert this model is ("high" or "low"), or None for
@@ -101,6 +105,8 @@ class WorldModel:
   min_sigma: float = 0.05
   prior: str = "none"
   warp_codec: object = None
+  warp_erase: bool = False
+  still_detail_tau: float = 0.0
   heads: action_heads.HeadsSpec | None = None
   expert: str | None = None
 
@@ -122,6 +128,11 @@ class WorldModel:
     if (self.prior == "pixel_warp") != (self.warp_codec is not None):
       raise ValueError(f"WorldModel.warp_codec: expected a weight-free linear codec for prior 'pixel_warp' and None "
                        f"otherwise, got {self.warp_codec!r} with prior {self.prior!r}")
+    if not float(self.still_detail_tau) >= 0.0:
+      raise ValueError(f"WorldModel.still_detail_tau: expected a value >= 0 (0: the first frame's detail everywhere), "
+                       f"got {self.still_detail_tau!r}")
+    if self.warp_erase and self.prior != "pixel_warp":
+      raise ValueError(f"WorldModel.warp_erase: expected prior 'pixel_warp' (it erases in pixels), got {self.prior!r}")
     if self.warp_codec is not None and (not getattr(self.warp_codec, "linear", False)
                                         or jax.tree_util.tree_leaves(self.warp_codec)):
       raise ValueError(f"WorldModel.warp_codec: expected a weight-free linear codec (DCT, pixel shuffle: it encodes "
@@ -393,7 +404,7 @@ def conditions(model: WorldModel, x0, batch: Mapping[str, jax.Array]) -> dict[st
   elif model.prior == "pixel_warp":
     cond["prior"] = warp_lib.pixel_warp_prior(model.warp_codec, x0[:, 0], batch["latent_tracks"],
                                               batch["latent_visible"], beta=model.beta, top_k=model.top_k,
-                                              impl=model.splat_impl)
+                                              impl=model.splat_impl, erase=model.warp_erase)
   if model.condition == "i2v":
     pristine = batch.get("pristine")
     if pristine is None:

@@ -113,6 +113,10 @@ def base_config() -> ml_collections.ConfigDict:
   # none | warp | pixel_warp (change + sample + action flow: the network adds to the flow-warped first frame; warp
   # in latents, pixel_warp in pixels through the codec, which must be weight-free: dct or pixel_shuffle)
   c.model.prior = "none"
+  c.model.warp_erase = False  # pixel_warp: also put a background estimate where the robot was (flow/warp.py)
+  # target "change": keep the observed first frame's detail only where a latent cell's change RMS is below this
+  # (rollout.decode); 0: everywhere
+  c.model.still_detail_tau = 0.0
   c.model.codec = "dct"  # dct (lossy, Wan-like rate) | pixel_shuffle (lossless) | wan2.1-vae | wan2.2-vae
   c.model.codec_path = ""  # wan2.x-vae: a diffusers AutoencoderKLWan dir, an official .safetensors or a converted dir
   c.model.codec_stride = 4
@@ -289,7 +293,8 @@ def make_world_model(c: ml_collections.ConfigDict) -> world.WorldModel:
                           lora_spec=spec, trainable=tuple(m.trainable), action_dim=int(m.action_dim),
                           beta=float(m.beta), top_k=int(m.top_k), splat_impl=m.splat_impl,
                           target=str(m.target), prediction=str(m.prediction), prior=str(m.prior), heads=heads,
-                          warp_codec=_warp_codec(c), expert=str(m.expert) or None)
+                          warp_codec=_warp_codec(c), warp_erase=bool(m.warp_erase),
+                          still_detail_tau=float(m.still_detail_tau), expert=str(m.expert) or None)
 
 
 def _warp_codec(c: ml_collections.ConfigDict):

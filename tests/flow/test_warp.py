@@ -341,6 +341,89 @@ def test_pixel_warp_prior_single_track_integer_shift():
       assert np.abs(got - frames[:, rows, cols]).max() > 0.1  # not the unmoved frame
 
 
+# --- erase: the vacated field, the background fill and the prior that uses them ---------------------------------
+
+def ref_vacated(tracks, visible, grid, beta, top_k):
+  """(V, F) of `warp.vacated_field` from its docstring: each track's displacement since frame 0 in cells
+  (1 once unseen), splatted at its frame-0 position wherever it was seen at frame 0."""
+  tracks = np.asarray(tracks, np.float64)
+  visible = np.asarray(visible, bool)
+  cell = 2.0 / min(grid)
+  moved = np.where(visible, np.clip(np.linalg.norm(tracks - tracks[:1], axis=-1) / cell, 0.0, 1.0), 1.0)
+  at_start = np.broadcast_to(tracks[:1], tracks.shape)
+  seen = np.broadcast_to(visible[:1], visible.shape)
+  total, weight, _ = ref_splat(moved[..., None], at_start, seen, grid, beta, top_k)
+  return np.clip(total[..., 0], 0.0, 1.0), np.clip(weight[0], 0.0, 1.0)
+
+
+@pytest.mark.parametrize("impl", motion.IMPLS)
+def test_vacated_field_matches_reference(impl):
+  rng = np.random.default_rng(11)
+  tracks, visible = random_tracks(rng, extent=0.8)
+  tracks[:, 3] = tracks[:1, 3]  # one track that never moves vacates nothing
+  v, footprint = warp.vacated_field(tracks, visible, GRID, beta=8.0, top_k=2, impl=impl)
+  ref_v, ref_f = ref_vacated(tracks, visible, GRID, 8.0, 2)
+  assert v.shape == (K, *GRID) and footprint.shape == GRID
+  np.testing.assert_allclose(np.asarray(v), ref_v, atol=1e-5)
+  np.testing.assert_allclose(np.asarray(footprint), ref_f, atol=1e-5)
+  np.testing.assert_array_equal(np.asarray(v)[0], 0.0)  # nothing has moved at frame 0
+  assert ref_v[1:].max() > 0.5
+
+
+def test_fill_background_keeps_kept_pixels_and_fills_a_hole_from_its_side():
+  height, width = 16, 24
+  left, right, robot = np.array([0.8, -0.2, 0.1]), np.array([-0.6, 0.5, -0.9]), np.array([0.0, 0.9, 0.9])
+  frame = np.where(np.arange(width)[None, :, None] < width // 2, left, right) * np.ones((height, 1, 1))
+  frame[6:10, 4:8] = robot  # something in front of the left half's background
+  keep = np.ones((height, width), np.float32)
+  np.testing.assert_allclose(np.asarray(warp.fill_background(frame, keep)), frame, atol=1e-6)
+  keep[6:10, 4:8] = 0.0
+  out = np.asarray(warp.fill_background(frame.astype(np.float32), keep))
+  np.testing.assert_allclose(out[keep > 0], frame[keep > 0], atol=1e-6)
+  hole = out[6:10, 4:8].reshape(-1, 3)
+  # The hole is filled from the background around it: nearer the left colour than the right one, and no
+  # trace of what was in front of it.
+  assert np.linalg.norm(hole - left, axis=-1).max() < 0.25 * np.linalg.norm(left - right)
+  assert np.linalg.norm(hole - robot, axis=-1).min() > 0.5 * np.linalg.norm(left - robot)
+
+
+def _block_scene():
+  """A uniform background with a square patch and tracks on the patch that move it 4 px right at frame 1
+  and 8 px at frame 2 (normalised units: 2 / 12 per 12 px)."""
+  height, width = FRAME
+  background, patch = np.array([0.5, -0.5, 0.2]), np.array([-0.8, 0.7, 0.9])
+  frame = np.broadcast_to(background, (height, width, 3)).copy()
+  frame[4:8, 2:6] = patch
+  pixels = 0.5 * min(height, width)
+  ys, xs = np.meshgrid(np.arange(4.5, 8.0), np.arange(2.5, 6.0), indexing="ij")
+  start = np.stack([(xs.ravel() - width / 2) / pixels, (ys.ravel() - height / 2) / pixels], -1)  # 16 tracks
+  tracks = np.stack([start + np.array([4.0 * k / pixels, 0.0]) for k in range(K)]).astype(np.float32)
+  return frame.astype(np.float32), background, patch, tracks, np.ones(tracks.shape[:2], bool)
+
+
+BETA_BLOCK = 20.0  # the patch's tracks 1 px apart cover its cells (weight ~1), and reach ~1 cell beyond it
+
+
+def test_pixel_warp_prior_erase_takes_the_patch_out_of_where_it_was():
+  frame, background, patch, tracks, visible = _block_scene()
+  latent = CODEC.encode(jnp.asarray(frame)[None, None])[:, 0]
+  x, v = jnp.asarray(tracks)[None], jnp.asarray(visible)[None]
+  plain = _decode_prior(np.asarray(warp.pixel_warp_prior(CODEC, latent, x, v, beta=BETA_BLOCK)), latent)[0]
+  erased = _decode_prior(np.asarray(warp.pixel_warp_prior(CODEC, latent, x, v, beta=BETA_BLOCK, erase=True)), latent)[0]
+  last = 1 + 4 * (K - 1) - 1  # a video frame of the last latent frame: the patch moved 8 px, to columns 10-13
+  left_behind = lambda video: np.linalg.norm(video[last, 4:8, 2:6] - background, axis=-1).mean()  # noqa: E731
+  # Without erase the vacated place keeps much of the patch; with it, it is nearer the background.
+  assert left_behind(plain) > 0.5 * np.linalg.norm(patch - background)
+  assert left_behind(erased) < 0.1 * left_behind(plain)
+  # Where the patch arrived, erase changes nothing; far from the patch, neither prior changes the frame.
+  np.testing.assert_allclose(erased[last, 4:8, 10:14], plain[last, 4:8, 10:14], atol=1e-4)
+  np.testing.assert_allclose(erased[:, 11:, :], np.broadcast_to(frame[11:, :], erased[:, 11:].shape), atol=1e-4)
+  # Still tracks vacate nothing: the erase prior of a still flow is zero too.
+  still = jnp.broadcast_to(x[:, :1], x.shape)
+  np.testing.assert_allclose(np.asarray(warp.pixel_warp_prior(CODEC, latent, still, v, beta=BETA_BLOCK, erase=True)),
+                             0.0, atol=1e-5)
+
+
 # --- validation: models/world.py and train/config.py ---------------------------------------------------------
 
 BACKBONE = configs.DiTConfig(in_channels=CODEC.channels, out_channels=CODEC.channels, dim=32, ffn_dim=64,
@@ -364,6 +447,10 @@ def test_world_model_validates_pixel_warp():
   for target, prediction in (("latents", "sample"), ("change", "velocity"), ("latents", "velocity")):
     with pytest.raises(ValueError, match="target='change' and prediction='sample'"):
       _world(prior="pixel_warp", warp_codec=CODEC, target=target, prediction=prediction)
+  assert _world(prior="pixel_warp", warp_codec=CODEC, warp_erase=True).warp_erase
+  for prior in ("none", "warp"):
+    with pytest.raises(ValueError, match="warp_erase: expected prior 'pixel_warp'"):
+      _world(prior=prior, warp_erase=True)
 
 
 def test_make_world_model_pixel_warp_needs_a_weight_free_codec():
@@ -382,3 +469,24 @@ def test_make_world_model_pixel_warp_needs_a_weight_free_codec():
   c.model.codec = "wan2.1-vae"
   with pytest.raises(ValueError, match="model.codec"):
     config.make_world_model(c)
+
+
+def test_world_conditions_pass_warp_erase_to_the_prior():
+  # model.warp_erase reaches the prior the step adds the network's output to (world.conditions), config to model.
+  from hydra0_jax.train import config  # noqa: PLC0415
+
+  c = importlib.import_module("configs.demo").get_config().unlock()
+  assert config.make_world_model(c).warp_erase is False
+  c.model.warp_erase = True
+  assert config.make_world_model(c).warp_erase is True
+  frame, _, _, tracks, visible = _block_scene()
+  x0 = CODEC.encode(jnp.asarray(np.broadcast_to(frame, (4 * (K - 1) + 1, *frame.shape)))[None])  # [1, K, h, w, C]
+  batch = dict(latent_tracks=jnp.asarray(tracks)[None], latent_visible=jnp.asarray(visible)[None])
+  priors = {}
+  for erase in (False, True):
+    model = _world(prior="pixel_warp", warp_codec=CODEC, warp_erase=erase, beta=BETA_BLOCK)
+    priors[erase] = np.asarray(world.conditions(model, x0, batch)["prior"])
+    expected = warp.pixel_warp_prior(CODEC, x0[:, 0], batch["latent_tracks"], batch["latent_visible"],
+                                     beta=model.beta, top_k=model.top_k, erase=erase)
+    np.testing.assert_allclose(priors[erase], np.asarray(expected), atol=1e-6)
+  assert np.abs(priors[True] - priors[False]).max() > 0.1

@@ -3,7 +3,7 @@
     python -m hydra0_jax.eval --checkpoint RUN[@STEP] [--checkpoint RUN2 ...] [--name NAME ...]
         [--split val,heldout[,train]] [--windows 100] [--out DIR] [--batch 8] [--num-steps N] [--no-epe]
         [--lpips alex|vgg|none] [--fvd] [--tracks DIR] [--export-tracking] [--videos-from OUT] [--panels 8]
-        [--devices N]
+        [--devices N] [--still-detail-tau TAU]
 
 RUN: a training run's workdir (its latest step, or `@STEP`) or a shipped weights folder. Every checkpoint is
 evaluated on the same windows as the trainer's final evaluation (train/evaluate.py: the first `--windows`
@@ -11,7 +11,9 @@ of each split in index order, conditioned on the robot's own action flow, or the
 baseline), generated `--batch` windows at a time on the accelerator, and scored on the host: PSNR, SSIM,
 LPIPS (eval/lpips.py) with the first frame held still as reference; gripper / robot / object EPE with the
 static and tracker-floor references (eval/tracking.py; `--tracks DIR` scores another tracker's tracks of
-the same videos instead of the Lucas-Kanade fallback); with `--fvd`, FVD (eval/fvd.py: I3D logits of
+the same videos instead of the Lucas-Kanade fallback); `--still-detail-tau TAU` decodes a change model keeping
+the first frame's detail only where its latents change less than TAU (`rollout.decode`; default the run's own
+`model.still_detail_tau`); with `--fvd`, FVD (eval/fvd.py: I3D logits of
 16-frame clips, stride 16, bilinear 224 x 224) of each split's windows against the ground truth, with the
 still-frame reference.
 
@@ -78,8 +80,10 @@ class CheckpointEvaluation:
     self.loaded, self.settings, self.folder, self.progress = loaded, settings, folder, progress
     c = loaded.config.unlock()
     c.eval.num_steps = settings.num_steps
+    c.model.still_detail_tau = settings.still_detail_tau
     self.config = c.lock()
-    self.job = dataclasses.replace(loaded.job, config=self.config)
+    self.job = dataclasses.replace(loaded.job, config=self.config, model=dataclasses.replace(
+        loaded.job.model, still_detail_tau=settings.still_detail_tau))
     # Checkpoints of one model and sampler share one jitted rollout (`compiled`: key -> it), so that a
     # second checkpoint of a run is not compiled again; the codec is bound per checkpoint.
     key = json.dumps({k: v for k, v in self.config.to_dict().items() if k not in ("workdir", "train", "optim")},
@@ -298,6 +302,9 @@ def main(argv=None) -> int:
   parser.add_argument("--batch", type=int, default=8, help="windows generated at once")
   parser.add_argument("--num-steps", type=int, default=0, help="sampler steps (default: the run's eval.num_steps)")
   parser.add_argument("--seed", type=int, default=0, help="the generation noise seed")
+  parser.add_argument("--still-detail-tau", type=float, default=None,
+                      help="decode keeping the first frame's detail only where latents change less than this "
+                           "(model.still_detail_tau, rollout.decode; 0: everywhere); default: the run's")
   parser.add_argument("--no-ema", action="store_true", help="the live weights instead of the EMA")
   parser.add_argument("--no-epe", action="store_true", help="skip the tracker-based EPE")
   parser.add_argument("--lpips", default="alex", help="LPIPS trunk: alex, vgg or none")
@@ -323,6 +330,8 @@ def main(argv=None) -> int:
     for flag, value, low in (("--windows", args.windows, 1), ("--batch", args.batch, 1), ("--panels", args.panels, 0)):
       if value < low:
         raise ValueError(f"{flag}: expected an integer >= {low}, got {value}")
+    if args.still_detail_tau is not None and not args.still_detail_tau >= 0.0:
+      raise ValueError(f"--still-detail-tau: expected a value >= 0, got {args.still_detail_tau}")
     if args.tracks and args.no_epe:
       raise ValueError("--tracks: imported tracks are for the EPE, which --no-epe turns off")
     checkpoints = [parse_checkpoint(text) for text in args.checkpoint]
@@ -342,7 +351,9 @@ def main(argv=None) -> int:
                           lpips="" if args.lpips in ("", "none") else args.lpips, fvd=args.fvd,
                           panels=args.panels, export_tracking=args.export_tracking,
                           videos_from=os.path.join(os.path.abspath(args.videos_from), safe_name(name))
-                          if args.videos_from else "")
+                          if args.videos_from else "",
+                          still_detail_tau=float(loaded.config.model.still_detail_tau if args.still_detail_tau is None
+                                                 else args.still_detail_tau))
       folder = os.path.join(out, safe_name(name))
       summary = CheckpointEvaluation(loaded, settings, folder, progress=not args.quiet, compiled=compiled).run()
       if not summary:  # another process than 0 of a multi-host evaluation: it generated, process 0 writes

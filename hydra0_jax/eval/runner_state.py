@@ -15,7 +15,7 @@ WINDOWS_FILE = "windows.jsonl"
 # batch and key whatever the total), the panel count and splits only choose what is written.
 RESUMABLE = ("windows", "splits", "panels", "export_tracking", "name", "videos_from")
 # What decides the generated videos: an evaluation may take them from another (`--videos-from`) that agrees.
-GENERATION = ("run", "step", "num_steps", "batch", "seed", "use_ema")
+GENERATION = ("run", "step", "num_steps", "batch", "seed", "use_ema", "still_detail_tau")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -36,6 +36,7 @@ class Settings:
   panels: int
   export_tracking: bool
   videos_from: str = ""  # an earlier evaluation folder whose exported videos stand in for generation
+  still_detail_tau: float = 0.0  # the decoding's model.still_detail_tau (rollout.decode)
 
   def record(self) -> dict:
     return {"schema": SCHEMA, **dataclasses.asdict(self), "splits": list(self.splits)}
@@ -55,8 +56,9 @@ def check_settings(folder: str, settings: Settings) -> None:
   new = settings.record()
   if os.path.isfile(path):
     old = read_json(path)
+    defaults = {f.name: f.default for f in dataclasses.fields(Settings) if f.default is not dataclasses.MISSING}
     for key, value in new.items():
-      if key not in RESUMABLE and old.get(key) != value:
+      if key not in RESUMABLE and old.get(key, defaults.get(key)) != value:  # a key added later: its default
         fail(path, key, f"{old.get(key)!r} (the evaluation in this folder; use another --out to evaluate "
              f"with other settings)", repr(value))
   write_json(path, new)
@@ -68,8 +70,9 @@ def check_videos_from(folder: str, settings: Settings) -> None:
   if not os.path.isfile(path):
     fail(folder, "settings.json", "an evaluation folder of eval/runner.py (--videos-from)", "no such file")
   old, new = read_json(path), settings.record()
+  defaults = {f.name: f.default for f in dataclasses.fields(Settings) if f.default is not dataclasses.MISSING}
   for key in GENERATION:
-    if old.get(key) != new[key]:
+    if old.get(key, defaults.get(key)) != new[key]:
       fail(path, key, f"{new[key]!r} (what this evaluation would generate)", repr(old.get(key)))
   if not old.get("export_tracking"):
     fail(path, "export_tracking", "true (its generated videos exported losslessly)", old.get("export_tracking"))

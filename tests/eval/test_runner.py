@@ -20,6 +20,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(__file__)))
 import tiny_run  # noqa: E402
 
 from hydra0_jax.eval import compare, metrics, runner, tracking  # noqa: E402
+from hydra0_jax.train import inference  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 WINDOWS, BATCH, PANELS = 3, 2, 2
@@ -155,6 +156,24 @@ def test_a_killed_evaluation_resumes_to_the_same_numbers(run, evaluated, tmp_pat
   assert runner.main(_argv(run, out, "--fvd", "--num-steps", "3")) == 2
   err = capsys.readouterr().err
   assert "settings.json: num_steps: expected 2" in err and "got 3" in err
+  # The decoding's still_detail_tau is a setting too. A folder written before the key existed reads as its
+  # default (0), so it resumes as it was and refuses another value.
+  for name in NAMES:
+    path = out / name / "settings.json"
+    record = json.loads(path.read_text())
+    assert record.pop("still_detail_tau") == 0.0  # the tiny run's own
+    path.write_text(json.dumps(record))
+  assert runner.main(_argv(run, out, "--fvd")) == 0
+  capsys.readouterr()
+  assert runner.main(_argv(run, out, "--fvd", "--still-detail-tau", "0.5")) == 2
+  err = capsys.readouterr().err
+  assert "settings.json: still_detail_tau: expected 0.0" in err and "got 0.5" in err
+  # ... and the value reaches the model that decodes (rollout.decode reads model.still_detail_tau).
+  record = {k: v for k, v in json.loads((folder / "settings.json").read_text()).items() if k != "schema"}
+  settings = runner.Settings(**{**record, "splits": tuple(record["splits"]), "still_detail_tau": 0.5})
+  evaluation = runner.CheckpointEvaluation(inference.load_run(run, devices=1), settings, str(tmp_path / "tau"),
+                                           progress=False)
+  assert evaluation.job.model.still_detail_tau == 0.5 and evaluation.config.model.still_detail_tau == 0.5
 
 
 def test_imported_tracks_of_the_exported_videos_give_the_fallback_epe(run, evaluated, tmp_path, monkeypatch):

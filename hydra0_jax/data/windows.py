@@ -146,9 +146,14 @@ def _resample_camera(data: layout.CameraData, position: np.ndarray, span: slice,
   if tracks_mode == "linear":  # resample_time re-times the whole stream; keep the span
     flow = flow_video.resample_time(flow, src_fps, dst_fps)
     flow = flow.replace(tracks=flow.tracks[span], visible=flow.visible[span])
+    flow = flow_video.resize(flow, dw, dh)
   else:
-    flow = flow.replace(tracks=flow.tracks[index], visible=flow.visible[index])
-  flow = flow_video.resize(flow, dw, dh)
+    # numpy, not eager JAX: this runs for every uncached sample in the reader threads, and eager JAX compiles
+    # its gathers again for every new track count (a corpus of imported tracks has one per episode): 287 ms a
+    # window of 20 distinct counts against 5.8 ms in numpy, and 6.1 against 5.2 ms for one count (CPU)
+    scale = np.asarray([dw / w, dh / h], np.float32)
+    flow = flow.replace(tracks=np.asarray(flow.tracks)[index] * scale, visible=np.asarray(flow.visible)[index],
+                        category=np.asarray(flow.category), width=int(dw), height=int(dh))
   rows, cols = _pixel_centres(h, dh), _pixel_centres(w, dw)
   query_frames = None
   if data.query_frames is not None:  # the target frame nearest in time to each query, from the span start

@@ -26,9 +26,9 @@ at each track's frame-0 position, how far it has moved since (its displacement i
 that the flow vacated and does not cover again (saturated at half coverage: a splat's weight falls off within
 a cell, and the robot's rim would otherwise stay half-erased). There the warped frame shows an estimate of the
 background behind the robot: the first frame with the footprint F of its frame-0 tracks masked out (kept
-weight 1 - min(2 F, 1), upsampled), filled in from the pixels around it by a push-pull pyramid. A warped pixel is G moved + E background + (1 - G - E) first frame.
-The background behind the robot was never seen, so the estimate is a smooth fill, not a reconstruction; the
-network still has to draw it.
+weight 1 - min(2 F, 1), upsampled), filled in from the pixels around it by a push-pull pyramid. A warped pixel
+is G moved + E background + (1 - G - E) first frame. The background behind the robot was never seen, so the
+estimate is a smooth fill, not a reconstruction; the network still has to draw it.
 """
 
 from __future__ import annotations
@@ -74,7 +74,8 @@ def vacated_field(tracks_norm, visible, grid: tuple[int, int], *, beta: float = 
 def fill_background(frame, keep, *, levels: int = 6) -> jax.Array:
   """`[H, W, 3]`: `frame` where `keep` `[H, W]` (in [0, 1]) is 1, elsewhere filled in from the kept pixels around
   it by a push-pull pyramid: each level is the kept-weighted mean of the frame at 1 / 2^l of the size (area
-  averaging), the coarsest level fills everything, and each finer level replaces it where at least half its area is kept."""
+  averaging), the coarsest level fills everything, and each finer level replaces it where at least half its
+  area is kept."""
   frame = jnp.asarray(frame, jnp.float32)
   keep = jnp.clip(jnp.asarray(keep, jnp.float32), 0.0, 1.0)
   height, width, channels = frame.shape

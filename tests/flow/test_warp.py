@@ -375,10 +375,12 @@ def test_fill_background_keeps_kept_pixels_and_fills_a_hole_from_its_side():
   left, right, robot = np.array([0.8, -0.2, 0.1]), np.array([-0.6, 0.5, -0.9]), np.array([0.0, 0.9, 0.9])
   frame = np.where(np.arange(width)[None, :, None] < width // 2, left, right) * np.ones((height, 1, 1))
   frame[6:10, 4:8] = robot  # something in front of the left half's background
+  frame = frame.astype(np.float32)
+  fill = jax.jit(warp.fill_background)
   keep = np.ones((height, width), np.float32)
-  np.testing.assert_allclose(np.asarray(warp.fill_background(frame, keep)), frame, atol=1e-6)
+  np.testing.assert_allclose(np.asarray(fill(frame, keep)), frame, atol=1e-6)
   keep[6:10, 4:8] = 0.0
-  out = np.asarray(warp.fill_background(frame.astype(np.float32), keep))
+  out = np.asarray(fill(frame, keep))
   np.testing.assert_allclose(out[keep > 0], frame[keep > 0], atol=1e-6)
   hole = out[6:10, 4:8].reshape(-1, 3)
   # The hole is filled from the background around it: nearer the left colour than the right one, and no
@@ -408,8 +410,10 @@ def test_pixel_warp_prior_erase_takes_the_patch_out_of_where_it_was():
   frame, background, patch, tracks, visible = _block_scene()
   latent = CODEC.encode(jnp.asarray(frame)[None, None])[:, 0]
   x, v = jnp.asarray(tracks)[None], jnp.asarray(visible)[None]
-  plain = _decode_prior(np.asarray(warp.pixel_warp_prior(CODEC, latent, x, v, beta=BETA_BLOCK)), latent)[0]
-  erased = _decode_prior(np.asarray(warp.pixel_warp_prior(CODEC, latent, x, v, beta=BETA_BLOCK, erase=True)), latent)[0]
+  prior = {erase: jax.jit(lambda z, t, m, erase=erase: warp.pixel_warp_prior(CODEC, z, t, m, beta=BETA_BLOCK,
+                                                                            erase=erase)) for erase in (False, True)}
+  plain = _decode_prior(np.asarray(prior[False](latent, x, v)), latent)[0]
+  erased = _decode_prior(np.asarray(prior[True](latent, x, v)), latent)[0]
   last = 1 + 4 * (K - 1) - 1  # a video frame of the last latent frame: the patch moved 8 px, to columns 10-13
   left_behind = lambda video: np.linalg.norm(video[last, 4:8, 2:6] - background, axis=-1).mean()  # noqa: E731
   # Without erase the vacated place keeps much of the patch; with it, it is nearer the background.
@@ -420,8 +424,7 @@ def test_pixel_warp_prior_erase_takes_the_patch_out_of_where_it_was():
   np.testing.assert_allclose(erased[:, 11:, :], np.broadcast_to(frame[11:, :], erased[:, 11:].shape), atol=1e-4)
   # Still tracks vacate nothing: the erase prior of a still flow is zero too.
   still = jnp.broadcast_to(x[:, :1], x.shape)
-  np.testing.assert_allclose(np.asarray(warp.pixel_warp_prior(CODEC, latent, still, v, beta=BETA_BLOCK, erase=True)),
-                             0.0, atol=1e-5)
+  np.testing.assert_allclose(np.asarray(prior[True](latent, still, v)), 0.0, atol=1e-5)
 
 
 # --- validation: models/world.py and train/config.py ---------------------------------------------------------
@@ -485,8 +488,9 @@ def test_world_conditions_pass_warp_erase_to_the_prior():
   priors = {}
   for erase in (False, True):
     model = _world(prior="pixel_warp", warp_codec=CODEC, warp_erase=erase, beta=BETA_BLOCK)
-    priors[erase] = np.asarray(world.conditions(model, x0, batch)["prior"])
-    expected = warp.pixel_warp_prior(CODEC, x0[:, 0], batch["latent_tracks"], batch["latent_visible"],
-                                     beta=model.beta, top_k=model.top_k, erase=erase)
+    priors[erase] = np.asarray(jax.jit(lambda z, b, model=model: world.conditions(model, z, b)["prior"])(x0, batch))
+    expected = jax.jit(lambda z, t, m, erase=erase: warp.pixel_warp_prior(CODEC, z, t, m, beta=BETA_BLOCK, top_k=2,
+                                                                         erase=erase))(
+        x0[:, 0], batch["latent_tracks"], batch["latent_visible"])
     np.testing.assert_allclose(priors[erase], np.asarray(expected), atol=1e-6)
   assert np.abs(priors[True] - priors[False]).max() > 0.1

@@ -36,6 +36,9 @@ def get_config():
   # noise level weighted alike) measured best of the 600-step variants. With "pixel_warp" instead of the
   # latent "warp" the 600-step model beats the still frame on both splits (docs/results.md, 2026-12-22).
   c.model.target, c.model.prediction, c.model.prior = "change", "sample", "pixel_warp"
+  # The warp also puts a background fill where the robot left (flow/warp.py, erase): 600 steps score 27.91 / 29.93 dB
+  # (val / held out) against 26.79 / 29.56 without, and +1.02 dB on 16 training windows (docs/results.md, 2026-12-25).
+  c.model.warp_erase = True
   c.objective.loss_space = "sample"
   c.model.trainable = (".*",)
   c.optim.learning_rate = 3e-4

@@ -479,9 +479,9 @@ def test_world_conditions_pass_warp_erase_to_the_prior():
   from hydra0_jax.train import config  # noqa: PLC0415
 
   c = importlib.import_module("configs.demo").get_config().unlock()
-  assert config.make_world_model(c).warp_erase is False
-  c.model.warp_erase = True
-  assert config.make_world_model(c).warp_erase is True
+  for erase in (False, True):
+    c.model.warp_erase = erase
+    assert config.make_world_model(c).warp_erase is erase
   frame, _, _, tracks, visible = _block_scene()
   x0 = CODEC.encode(jnp.asarray(np.broadcast_to(frame, (4 * (K - 1) + 1, *frame.shape)))[None])  # [1, K, h, w, C]
   batch = dict(latent_tracks=jnp.asarray(tracks)[None], latent_visible=jnp.asarray(visible)[None])

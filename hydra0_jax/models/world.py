@@ -132,7 +132,8 @@ class WorldModel:
       raise ValueError(f"WorldModel.still_detail_tau: expected a value >= 0 (0: the first frame's detail everywhere), "
                        f"got {self.still_detail_tau!r}")
     if self.warp_erase and self.prior != "pixel_warp":
-      raise ValueError(f"WorldModel.warp_erase: expected prior 'pixel_warp' (it erases in pixels), got {self.prior!r}")
+      raise ValueError(f"WorldModel.warp_erase: expected prior 'pixel_warp' (it erases in pixels), got {self.prior!r}; "
+                       f"with another prior set model.warp_erase = False (configs/demo.py turns it on)")
     if self.warp_codec is not None and (not getattr(self.warp_codec, "linear", False)
                                         or jax.tree_util.tree_leaves(self.warp_codec)):
       raise ValueError(f"WorldModel.warp_codec: expected a weight-free linear codec (DCT, pixel shuffle: it encodes "

@@ -462,6 +462,9 @@ def test_make_world_model_pixel_warp_needs_a_weight_free_codec():
   demo = importlib.import_module("configs.demo")  # the repository's configs/demo.py, a valid tiny setup
   c = demo.get_config().unlock()
   c.model.prior = "warp"  # the latent warp needs no codec
+  with pytest.raises(ValueError, match="set model.warp_erase = False"):
+    config.make_world_model(c)  # the demo's erase belongs to the pixel warp
+  c.model.warp_erase = False
   assert config.make_world_model(c).warp_codec is None
   c.model.prior = "pixel_warp"
   model = config.make_world_model(c)

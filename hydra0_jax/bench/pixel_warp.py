@@ -57,9 +57,11 @@ def main(argv: list[str]) -> None:
   frames = warp_all(first, d, g)
   video = jnp.concatenate([first[:, None], jnp.repeat(frames, codec.temporal_stride, axis=1)], axis=1)
   encode = jax.jit(codec.encode)
-  prior = jax.jit(lambda z, x, v: warp.pixel_warp_prior(codec, z, x, v, beta=beta, top_k=top_k, impl=impl))
+  erase = bool(c.model.warp_erase)  # the whole prior as the config's step calls it (flow/warp.py, erase)
+  prior = jax.jit(lambda z, x, v: warp.pixel_warp_prior(codec, z, x, v, beta=beta, top_k=top_k, impl=impl,
+                                                        erase=erase))
   config = dict(args=config_argv, batch=b, latents=[k, h, w, channels], tracks=n, pixels=list(video.shape[2:4]),
-                codec=str(c.model.codec), splat_impl=impl)
+                codec=str(c.model.codec), splat_impl=impl, erase=erase)
   parts = {"field": lambda: field(tracks, visible), "decode": lambda: decode(first_latent),
            "warp": lambda: warp_all(first, d, g), "encode": lambda: encode(video),
            "prior": lambda: prior(first_latent, tracks, visible)}
